@@ -1,0 +1,53 @@
+"""Real-format fixtures written to tmp_path: tiny KITTI trees and SAV folders."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+P2 = "7.070493e+02 0.0 6.040814e+02 4.575831e+01 0.0 7.070493e+02 1.805066e+02 -3.454157e-01 0.0 0.0 1.0 4.981016e-03"
+CALIB = f"P0: {P2}\nP1: {P2}\nP2: {P2}\nP3: {P2}\nR0_rect: 1 0 0 0 1 0 0 0 1\n"
+
+
+def car(x1, y1, x2, y2, cls="Car", trunc=0.0, occ=0, z=20.0):
+    return f"{cls} {trunc:.2f} {occ} -1.50 {x1:.2f} {y1:.2f} {x2:.2f} {y2:.2f} 1.50 1.60 3.90 1.00 1.60 {z:.2f} -1.55"
+
+
+def image(w: int, h: int, seed: int = 0) -> np.ndarray:
+    """A textured BGR image (gradients + noise) so crops are distinguishable."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.stack([xx * 255 // max(w - 1, 1), yy * 255 // max(h - 1, 1), (xx + yy) % 256], -1).astype(np.uint8)
+    return np.clip(img.astype(int) + rng.integers(-20, 20, img.shape), 0, 255).astype(np.uint8)
+
+
+def kitti_tree(root: Path, frames: dict[str, list[str]], size=(160, 90), calib: str = CALIB) -> Path:
+    """frames: id -> label lines. Writes training/{image_2,label_2,calib}."""
+    t = Path(root) / "training"
+    for d in ("image_2", "label_2", "calib"):
+        (t / d).mkdir(parents=True, exist_ok=True)
+    for i, (fid, lines) in enumerate(sorted(frames.items())):
+        cv2.imwrite(str(t / "image_2" / f"{fid}.png"), image(*size, seed=i))
+        (t / "label_2" / f"{fid}.txt").write_text("".join(ln + "\n" for ln in lines))
+        (t / "calib" / f"{fid}.txt").write_text(calib)
+    return Path(root)
+
+
+def sav_line(frame, bev, vid=1, dist=12.5, yaw=90.0, front=(0.1, 0.2, 0.4, 0.6), top=(0.4, 0.3, 0.5, 0.5)):
+    return ", ".join([frame, bev, f"{vid:09d}", "004067225593", f"{dist:.3f}", f"{yaw:.3f}", *(f"{v:.3f}" for v in front), *(f"{v:.3f}" for v in top)])
+
+
+def sav_folder(root: Path, lines: list[str], size=(192, 108), name="annotations.txt") -> Path:
+    """Writes every frame the lines name (as JPEG) and the annotation file."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    for i, ln in enumerate(lines):
+        for f in (x.strip() for x in ln.split(",")[:2]):
+            p = root / f
+            if f.endswith(".jpg") and ".." not in f and not p.exists():
+                p.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(p), image(*size, seed=i))
+    (root / name).write_text("".join(ln + "\n" for ln in lines))
+    return root

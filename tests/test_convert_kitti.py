@@ -1,0 +1,207 @@
+"""`convert kitti` end to end: real sample frames, stock readers, determinism, bad input."""
+
+import json
+import tarfile
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import webdataset as wds
+from typer.testing import CliRunner
+
+from builders import car, kitti_tree
+from monobev_data import schemas
+from monobev_data.pipeline import convert as C
+from monobev_data.pipeline.cli import app
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def table(out):
+    return pq.read_table(sorted(out.glob("*.parquet"))).to_pylist()
+
+
+@pytest.fixture(scope="module")
+def real_out(tmp_path_factory):
+    from conftest import KITTI_SAMPLE
+    if not KITTI_SAMPLE.exists():
+        pytest.skip(f"real sample data not present at {KITTI_SAMPLE}")
+    out = tmp_path_factory.mktemp("kitti_out")
+    r = run("convert", "kitti", KITTI_SAMPLE, out, "--workers", 1, "--image-format", "png")
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_real_manifest(real_out):
+    m = json.loads((real_out / "manifest.json").read_text())
+    schemas.validate(m, schemas.MANIFEST_SCHEMA)
+    assert m["format"] == "monobev-shards" and m["version"] == 1 and m["dataset"] == "kitti"
+    # 000000: 1 Pedestrian; 000001: Truck Car Cyclist; 000002: Misc Car; 000003: Car; 000004: 2 Car; 000005: Pedestrian
+    assert m["samples"] == 10 and m["splits"] == {"training": {"samples": 10, "shards": 1}}
+    assert m["rejected"] == 0 and m["dontcare"] == 4 + 2 + 5 + 4
+    # 000001's Truck is 12.34 m long: L = (12.34 - 3.5) / 3.5 > 1, counted, not clipped
+    assert m["out_of_range"]["L"] == 1 and m["out_of_range"]["samples"] == 1
+
+
+def test_real_fields_hand_computed(real_out):
+    rows = {r["key"]: r for r in table(real_out)}
+    assert "DontCare" not in {r["class"] for r in rows.values()}
+    p = rows["kitti_000000_000"]
+    # Pedestrian 0.00 0 -0.20 712.40 143.00 810.73 307.92 1.89 0.48 1.20 1.84 1.47 8.41 0.01
+    assert p["image_size"] == [1224, 370] and p["class"] == "Pedestrian" and p["object_index"] == 0
+    np.testing.assert_allclose(p["front_box"], [2 * 712.40 / 1224 - 1, 2 * 143.00 / 370 - 1, 2 * 810.73 / 1224 - 1, 2 * 307.92 / 370 - 1])
+    assert p["crop_window"] == [712, 143, 811, 308]
+    np.testing.assert_allclose(p["target"], [1.84 / 40, (1.47 - 2) / 2, (8.41 - 50) / 50, (0.48 - 1.5) / 1.5, (1.20 - 3.5) / 3.5, (1.89 - 1.5) / 1.5, np.sin(0.01), np.cos(0.01)])
+    assert p["target_mask"] == [True] * 8 and p["difficulty"] == 0
+    assert p["location"] == [1.84, 1.47, 8.41] and p["dimensions_hwl"] == [1.89, 0.48, 1.20]
+    assert p["P2"][0] == pytest.approx(707.0493) and p["top_box_frame"] == "kitti_bev_80x100m"
+    assert p["source"] == "training/label_2/000000.txt" and p["shard"] == "training-000000.tar"
+    assert {rows[k]["image_size"][0] for k in rows if not k.startswith("kitti_000000")} == {1242}
+    # difficulty: Truck 32.85 px tall, unoccluded -> moderate; Car 21.58 px -> ignored; Cyclist occluded 3 -> ignored
+    assert [rows[f"kitti_000001_{i:03d}"]["difficulty"] for i in range(3)] == [1, -1, -1]
+    assert rows["kitti_000001_000"]["out_of_range"] == ["L"]
+    for r in rows.values():
+        r.pop("shard")
+        schemas.validate(r, schemas.SAMPLE_SCHEMA)
+
+
+def test_real_crops_are_the_window(real_out, kitti_root):
+    img = cv2.imread(str(kitti_root / "training/image_2/000000.png"))
+    with tarfile.open(real_out / "training-000000.tar") as tf:
+        names = tf.getnames()
+        crop = cv2.imdecode(np.frombuffer(tf.extractfile("kitti_000000_000.front.png").read(), np.uint8), cv2.IMREAD_COLOR)
+        info = tf.getmember("kitti_000000_000.json")
+    assert names == sorted(names) and info.mtime == 0 and info.uid == 0 and info.uname == ""
+    want = cv2.resize(img[143:308, 712:811], (224, 224), interpolation=cv2.INTER_LINEAR)
+    assert crop.shape == (224, 224, 3)
+    np.testing.assert_array_equal(crop, want)
+
+
+def test_stock_webdataset_reads_shards(real_out):
+    ds = wds.WebDataset(str(real_out / "training-000000.tar"), shardshuffle=False).decode("rgb")
+    samples = list(ds)
+    assert len(samples) == 10
+    s = samples[0]
+    assert s["__key__"] == "kitti_000000_000" and s["front.png"].shape == (224, 224, 3)
+    assert s["json"]["key"] == s["__key__"]
+
+
+def test_deterministic_bytes_any_worker_count(kitti_root, tmp_path):
+    outs = []
+    for i, workers in enumerate((1, 1, 2)):
+        out = tmp_path / f"o{i}"
+        r = run("convert", "kitti", kitti_root, out, "--workers", workers, "--shard-size", 3)
+        assert r.exit_code == 0, r.output
+        outs.append(out)
+    files = sorted(p.name for p in outs[0].iterdir())
+    assert files == sorted(p.name for p in outs[2].iterdir())
+    assert len([f for f in files if f.endswith(".tar")]) >= 3  # several shards, frames never split
+    for o in outs[1:]:
+        for f in files:
+            assert (o / f).read_bytes() == (outs[0] / f).read_bytes(), f
+    m = json.loads((outs[0] / "manifest.json").read_text())
+    assert sum(s["samples"] for s in m["shards"]) == 10
+    assert all(s["samples"] >= 3 for s in m["shards"][:-1])
+
+
+def test_splits_and_classes(kitti_root, tmp_path):
+    src = tmp_path / "kitti"
+    (src / "ImageSets").mkdir(parents=True)
+    (src / "training").symlink_to(kitti_root / "training")
+    (src / "ImageSets/train.txt").write_text("000000\n000002\n")
+    (src / "ImageSets/val.txt").write_text("000004\n")
+    other = tmp_path / "mine.txt"
+    other.write_text("000001\n")
+    out = tmp_path / "out"
+    r = run("convert", "kitti", src, out, "--split", "train,val", "--split-file", other, "--classes", "Car,Pedestrian", "--workers", 1)
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "manifest.json").read_text())
+    assert {k: v["samples"] for k, v in m["splits"].items()} == {"train": 2, "val": 2, "mine": 1}
+    assert sorted(p.name for p in out.glob("*.tar")) == ["mine-000000.tar", "train-000000.tar", "val-000000.tar"]
+    rows = table(out)
+    assert {r["class"] for r in rows} == {"Car", "Pedestrian"}  # 000002's Misc is filtered, not rejected
+    assert m["rejected"] == 0
+    r = run("convert", "kitti", src, tmp_path / "o2", "--split", "nope")
+    assert r.exit_code == 2 and "ImageSets/nope.txt: no such split list" in r.output
+    r = run("convert", "kitti", src, tmp_path / "o3", "--classes", "Car,Bus")
+    assert r.exit_code == 2 and "unknown class 'Bus'" in r.output
+
+
+def test_empty_label_file_is_a_frame_without_samples(tmp_path):
+    src = kitti_tree(tmp_path / "k", {"000000": [], "000001": [car(10, 10, 60, 50)]})
+    r = run("convert", "kitti", src, tmp_path / "out", "--workers", 1)
+    assert r.exit_code == 0, r.output
+    assert [row["key"] for row in table(tmp_path / "out")] == ["kitti_000001_000"]
+
+
+BAD = [
+    # (what to break, expected fragment of the one-line error)
+    ("wrong field count", "label_2/000001.txt:2: expected 15 or 16 fields, got 5"),
+    ("non-numeric", "label_2/000001.txt:2: field 'x1' is not a number"),
+    ("unknown class", "label_2/000001.txt:2: unknown class 'Spaceship'"),
+    ("degenerate after clipping", "label_2/000001.txt:2: crop window (160, 10, 160, 40) is empty after clipping"),
+    ("missing calib", "calib/000001.txt: file not found"),
+    ("missing image", "image_2/000001.png: file not found"),
+    ("truncated image", "image_2/000001.png: truncated PNG"),
+    ("not an image", "image_2/000001.png: not a PNG or JPEG file"),
+]
+
+
+def _broken_tree(tmp_path, what):
+    line2 = {"wrong field count": "Car 0 0 1 2", "non-numeric": car(10, 10, 60, 50).replace("10.00", "ten", 1),
+             "unknown class": car(10, 10, 60, 50, cls="Spaceship"), "degenerate after clipping": car(170, 10, 200, 40)}.get(what, car(70, 10, 120, 60))
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)], "000001": [car(10, 10, 60, 50), line2], "000002": [car(20, 20, 80, 70)]})
+    t = src / "training"
+    if what == "missing calib":
+        (t / "calib/000001.txt").unlink()
+    elif what == "missing image":
+        (t / "image_2/000001.png").unlink()
+    elif what == "truncated image":
+        data = (t / "image_2/000001.png").read_bytes()
+        (t / "image_2/000001.png").write_bytes(data[: len(data) // 2])
+    elif what == "not an image":
+        (t / "image_2/000001.png").write_bytes(b"hello")
+    return src
+
+
+@pytest.mark.parametrize("what, message", BAD)
+def test_bad_input_fail_is_one_line_and_no_manifest(tmp_path, what, message):
+    src = _broken_tree(tmp_path, what)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text("{}")  # a stale commit point must not survive a failed run
+    r = run("convert", "kitti", src, out, "--workers", 1)
+    assert r.exit_code == 1
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and message in lines[0], r.output
+    assert "Traceback" not in r.output
+    assert not (out / "manifest.json").exists()
+
+
+@pytest.mark.parametrize("what, message", BAD)
+def test_bad_input_skip_converts_the_rest(tmp_path, what, message):
+    src = _broken_tree(tmp_path, what)
+    out = tmp_path / "out"
+    r = run("convert", "kitti", src, out, "--workers", 1, "--on-error", "skip")
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "manifest.json").read_text())
+    rejects = [json.loads(ln) for ln in (out / "rejects.jsonl").read_text().splitlines()]
+    assert m["rejected"] == len(rejects) >= 1
+    assert message.split(": ", 1)[1].split(" (")[0] in rejects[0]["reason"] or message in f"{rejects[0]['file']}:{rejects[0]['line']}: {rejects[0]['reason']}"
+    assert rejects[0]["file"].endswith(message.split(":")[0])
+    keys = [row["key"] for row in table(out)]
+    assert "kitti_000000_000" in keys and "kitti_000002_000" in keys
+    frame_level = what.startswith(("missing", "truncated", "not an"))
+    assert ("kitti_000001_000" in keys) != frame_level  # a bad object spares its frame's other objects
+
+
+def test_convert_library_api_errors(tmp_path):
+    with pytest.raises(ValueError, match="on_error 'ignore' not allowed"):
+        C.Options("kitti", on_error="ignore")
+    with pytest.raises(FileNotFoundError, match="training/label_2: no such folder"):
+        C.convert_kitti(tmp_path, tmp_path / "o", C.Options("kitti"))
