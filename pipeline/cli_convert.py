@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
@@ -17,37 +16,47 @@ Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (d
 OnError = Annotated[str, typer.Option(help="fail: stop, exit 1, write no manifest. skip: convert the rest, list rejects in OUT/rejects.jsonl.")]
 ImageFormat = Annotated[str, typer.Option(help="Crop encoding: jpg or png.")]
 Quality = Annotated[int, typer.Option(min=1, max=100, help="JPEG quality of the crops.")]
-Out = Annotated[Path, typer.Argument(file_okay=False, help="Output folder (created).")]
+Out = Annotated[str, typer.Argument(help="Output folder or URL (s3://bucket/prefix, gs://, file://); created.")]
+Resume = Annotated[bool, typer.Option(help="Keep shards already complete and verified (sidecar hash and count); redo the rest.")]
+Executor = Annotated[str, typer.Option(help="local: a process pool on this machine. ray: one Ray task per shard.")]
+RayAddress = Annotated[Optional[str], typer.Option(help="Ray cluster address (default: RAY_ADDRESS, else a local instance).")]
 
 
 def _classes(text: Optional[str]):
     return tuple(c.strip() for c in text.split(",") if c.strip()) if text else None
 
 
+def _run(workers, executor, ray_address, resume) -> dict:
+    return {"workers": workers or C.default_workers(), "executor": executor, "ray_address": ray_address, "resume": resume}
+
+
 @app.command("kitti")
 def kitti_cmd(
-    src: Annotated[Path, typer.Argument(exists=True, file_okay=False, help="KITTI object root (holds training/ and ImageSets/).")],
+    src: Annotated[str, typer.Argument(help="KITTI object root, a path or URL (holds training/ and ImageSets/).")],
     out: Out,
     split: Annotated[Optional[str], typer.Option(help="Comma-separated split names read from SRC/ImageSets/NAME.txt (default: every frame under SRC/training, split 'training').")] = None,
-    split_file: Annotated[Optional[list[Path]], typer.Option(exists=True, dir_okay=False, help="A split list file (one frame id a line); split name = file stem. Repeatable.")] = None,
+    split_file: Annotated[Optional[list[str]], typer.Option(help="A split list file (one frame id a line); split name = file stem. Repeatable.")] = None,
     classes: Annotated[Optional[str], typer.Option(help="Comma-separated classes to keep (default: every labeled class except DontCare).")] = None,
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
     workers: Workers = None,
     on_error: OnError = "fail",
     image_format: ImageFormat = "jpg",
     quality: Quality = 95,
+    resume: Resume = False,
+    executor: Executor = "local",
+    ray_address: RayAddress = None,
 ):
     """Convert a KITTI object tree: one 224x224 crop and annotation per labeled object."""
     with fail():
         opts = C.Options("kitti", _classes(classes), shard_size, on_error, image_format, quality)
         names = [s.strip() for s in split.split(",") if s.strip()] if split else None
-        manifest = C.convert_kitti(src, out, opts, splits=names, split_files=split_file, workers=workers or C.default_workers())
+        manifest = C.convert_kitti(src, out, opts, splits=names, split_files=split_file, **_run(workers, executor, ray_address, resume))
     report(out, manifest)
 
 
 @app.command("sav")
 def sav_cmd(
-    src: Annotated[Path, typer.Argument(exists=True, help="An SAV annotation file, or a folder searched recursively for *.txt annotation files.")],
+    src: Annotated[str, typer.Argument(help="An SAV annotation file, or a folder searched recursively for *.txt annotation files (path or URL).")],
     out: Out,
     split: Annotated[str, typer.Option(help="Split name of the output shards.")] = "train",
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
@@ -55,9 +64,12 @@ def sav_cmd(
     on_error: OnError = "fail",
     image_format: ImageFormat = "jpg",
     quality: Quality = 95,
+    resume: Resume = False,
+    executor: Executor = "local",
+    ray_address: RayAddress = None,
 ):
     """Convert SAV annotations: frontal and bird's-eye 224x224 crops per vehicle line."""
     with fail():
         opts = C.Options("sav", None, shard_size, on_error, image_format, quality)
-        manifest = C.convert_sav(src, out, opts, split=split, workers=workers or C.default_workers())
+        manifest = C.convert_sav(src, out, opts, split=split, **_run(workers, executor, ray_address, resume))
     report(out, manifest)

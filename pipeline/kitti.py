@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 from .errors import InputError
 
@@ -144,15 +143,6 @@ def parse_split_list(text: str, path: str = "<split>") -> list[str]:
     return sorted(set(ids))
 
 
-def frame_paths(root: Path, frame: str) -> dict[str, Path]:
-    """The three files of a training frame."""
-    t = Path(root) / "training"
-    return {"image": t / "image_2" / f"{frame}.png", "label": t / "label_2" / f"{frame}.txt", "calib": t / "calib" / f"{frame}.txt"}
-
-
-def list_training_frames(root: Path) -> list[str]:
-    """Every frame id with a label under ``root/training/label_2``, sorted."""
-    d = Path(root) / "training" / "label_2"
-    if not d.is_dir():
-        raise FileNotFoundError(f"{d}: no such folder (expected a KITTI object tree with training/label_2)")
-    return sorted(p.stem for p in d.iterdir() if p.suffix == ".txt")
+def frame_names(frame: str) -> dict[str, str]:
+    """The three files of a training frame, relative to the KITTI root (posix)."""
+    return {"image": f"training/image_2/{frame}.png", "label": f"training/label_2/{frame}.txt", "calib": f"training/calib/{frame}.txt"}

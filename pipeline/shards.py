@@ -2,8 +2,9 @@
 
 Reproducible like WebDataset's TarWriter and MosaicML Streaming's index.json, but with
 fixed metadata: members in sorted order, mtime 0, uid/gid 0, no user names, mode 0444,
-so the same samples give byte-identical files. Every file is written to a temporary name
-and renamed into place; the manifest is written last, only after every shard is complete.
+so the same samples give byte-identical files. Each file is finished under a temporary
+name and then renamed (local) or uploaded whole (object store); the per-shard sidecar
+``<stem>.done.json`` follows its shard, and the manifest is written last, after every shard.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import io
 import json
 import os
 import tarfile
+import tempfile
 from pathlib import Path
 
 import pyarrow as pa
@@ -20,14 +22,21 @@ import pyarrow.parquet as pq
 
 from monobev_data import schemas
 
+from .storage import Store
+
 FORMAT = "monobev-shards"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 REJECTS = "rejects.jsonl"
+SIDECAR_VERSION = 1
 
 
 def shard_stem(split: str, index: int) -> str:
     return f"{split}-{index:06d}"
+
+
+def sidecar_name(stem: str) -> str:
+    return f"{stem}.done.json"
 
 
 def dumps(obj) -> bytes:
@@ -35,7 +44,7 @@ def dumps(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, allow_nan=False, separators=(",", ":"), ensure_ascii=False).encode()
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
+def sha256_file(path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         while b := f.read(chunk):
@@ -43,15 +52,13 @@ def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary sibling and an atomic rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+def sha256_stream(f, chunk: int = 1 << 20) -> tuple[str, int]:
+    """(sha256 hex, bytes) of a binary file object, read in chunks."""
+    h, n = hashlib.sha256(), 0
+    while b := f.read(chunk):
+        h.update(b)
+        n += len(b)
+    return h.hexdigest(), n
 
 
 class ShardWriter:
@@ -59,16 +66,17 @@ class ShardWriter:
 
     ``add(sample, files)``: ``sample`` is the schema dict, ``files`` maps extensions
     (``"front.jpg"``, ``"top.jpg"``) to bytes; ``<key>.json`` is added from the sample.
-    ``close()`` commits both files atomically and returns the manifest's shard record.
+    ``close()`` commits both files and returns the manifest's shard record.
     """
 
-    def __init__(self, out_dir: Path, split: str, index: int, *, validate: bool = True):
-        self.out_dir = Path(out_dir)
+    def __init__(self, out: Store, split: str, index: int, *, validate: bool = True):
+        self.out = out
         self.split, self.stem = split, shard_stem(split, index)
-        self.tar_path = self.out_dir / f"{self.stem}.tar"
-        self.table_path = self.out_dir / f"{self.stem}.parquet"
-        self._tmp = self.out_dir / f".{self.stem}.tar.tmp-{os.getpid()}"
-        self._file = open(self._tmp, "wb")
+        self.tar_name, self.table_name = f"{self.stem}.tar", f"{self.stem}.parquet"
+        stage = out.root if out.local else tempfile.gettempdir()
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.stem}.tar.tmp-", dir=stage)
+        self._tmp = Path(tmp)
+        self._file = os.fdopen(fd, "wb")
         self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.PAX_FORMAT)
         self._rows: list[dict] = []
         self._keys: set[str] = set()
@@ -91,7 +99,7 @@ class ShardWriter:
         members[f"{key}.json"] = dumps(sample)
         for name in sorted(members):
             self._member(name, members[name])
-        self._rows.append({**sample, "shard": f"{self.stem}.tar"})
+        self._rows.append({**sample, "shard": self.tar_name})
 
     def abort(self) -> None:
         self._tar.close()
@@ -103,34 +111,38 @@ class ShardWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        os.replace(self._tmp, self.tar_path)
+        tar_sha, tar_bytes = sha256_file(self._tmp), self._tmp.stat().st_size
         table = pa.Table.from_pylist(self._rows, schema=schemas.arrow_schema())
         buf = pa.BufferOutputStream()
         pq.write_table(table, buf, compression="zstd")
-        atomic_write_bytes(self.table_path, buf.getvalue().to_pybytes())
-        record = {
-            "split": self.split, "name": self.tar_path.name, "samples": len(self._rows),
-            "bytes": self.tar_path.stat().st_size, "sha256": sha256_file(self.tar_path),
-            "table": {"name": self.table_path.name, "rows": table.num_rows,
-                      "bytes": self.table_path.stat().st_size, "sha256": sha256_file(self.table_path)},
+        table_bytes = buf.getvalue().to_pybytes()
+        self.out.put_file(self._tmp, self.tar_name)
+        self.out.write_bytes(self.table_name, table_bytes)
+        return {
+            "split": self.split, "name": self.tar_name, "samples": len(self._rows),
+            "bytes": tar_bytes, "sha256": tar_sha,
+            "table": {"name": self.table_name, "rows": table.num_rows, "bytes": len(table_bytes),
+                      "sha256": hashlib.sha256(table_bytes).hexdigest()},
         }
-        return record
 
 
-def write_manifest(out_dir: Path, manifest: dict) -> None:
+def write_manifest(out: Store, manifest: dict) -> None:
     """Validate and commit ``manifest.json`` (pretty, sorted keys): the run's commit point."""
     schemas.validate(manifest, schemas.MANIFEST_SCHEMA)
-    text = json.dumps(manifest, sort_keys=True, indent=2, allow_nan=False) + "\n"
-    atomic_write_bytes(Path(out_dir) / MANIFEST, text.encode())
+    out.write_bytes(MANIFEST, (json.dumps(manifest, sort_keys=True, indent=2, allow_nan=False) + "\n").encode())
 
 
-def read_manifest(out_dir: Path) -> dict:
-    path = Path(out_dir) / MANIFEST
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no manifest (not a monobev-shards folder, or its conversion did not finish)")
-    m = json.loads(path.read_text())
-    if m.get("format") != FORMAT:
-        raise ValueError(f"{path}: format {m.get('format')!r} is not {FORMAT!r}")
+def read_manifest(out: Store) -> dict:
+    """The manifest of a shard folder or URL; clear errors for a missing or foreign one."""
+    where = out.display(MANIFEST)
+    try:
+        m = json.loads(out.read_bytes(MANIFEST))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{where}: no manifest (not a monobev-shards dataset, or its conversion did not finish)") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{where}: not valid JSON ({e.msg} at line {e.lineno})") from None
+    if not isinstance(m, dict) or m.get("format") != FORMAT:
+        raise ValueError(f"{where}: format {m.get('format') if isinstance(m, dict) else None!r} is not {FORMAT!r}")
     if m.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: format version {m.get('version')!r} not supported (this reader reads {FORMAT_VERSION})")
+        raise ValueError(f"{where}: format version {m.get('version')!r} not supported (this reader reads {FORMAT_VERSION})")
     return m
