@@ -5,11 +5,14 @@ from __future__ import annotations
 import typer
 
 from . import __version__
-from . import cli_convert
+from . import cli_convert, cli_eval, cli_shards
 
 app = typer.Typer(help="monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False)
 app.add_typer(cli_convert.app, name="convert")
+app.command("verify")(cli_shards.verify_cmd)
+app.command("head")(cli_shards.head_cmd)
+app.command("eval-kitti")(cli_eval.eval_kitti)
 
 
 def _version(value: bool):

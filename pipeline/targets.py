@@ -47,8 +47,12 @@ TOP_BOX_FRAMES = {
 
 
 def wrap_angle(a):
-    """Wrap radians to [-pi, pi). Works on floats and numpy arrays."""
-    w = np.mod(np.asarray(a, dtype=np.float64) + math.pi, 2 * math.pi) - math.pi
+    """Wrap radians to [-pi, pi). Works on floats and numpy arrays.
+
+    Values already in range come back unchanged (no rounding noise on labeled angles).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    w = np.where((a >= -math.pi) & (a < math.pi), a, np.mod(a + math.pi, 2 * math.pi) - math.pi)
     return float(w) if np.ndim(w) == 0 else w
 
 

@@ -32,3 +32,36 @@ def kitti_splits_dir() -> Path:
 @pytest.fixture
 def sav_root() -> Path:
     return _need(SAV_SAMPLE)
+
+
+@pytest.fixture(scope="session")
+def s3_bucket():
+    """A real S3 endpoint on loopback: moto's standalone server, with a fresh bucket.
+
+    The code under test sees only the standard AWS configuration (AWS_ENDPOINT_URL,
+    credentials, region), exactly as it would with MinIO, R2 or S3.
+    """
+    import os
+    import socket
+
+    moto_server = pytest.importorskip("moto.server")
+    boto3 = pytest.importorskip("boto3")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    env = {"AWS_ENDPOINT_URL": f"http://127.0.0.1:{port}", "AWS_ACCESS_KEY_ID": "testing",
+           "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        boto3.client("s3", endpoint_url=env["AWS_ENDPOINT_URL"]).create_bucket(Bucket="monobev")
+        yield "s3://monobev"
+    finally:
+        server.stop()
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v

@@ -1,0 +1,165 @@
+"""Augmentation: the flip keeps crop and annotation consistent; seeds make it reproducible."""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from monobev_data.pipeline.targets import encode_target, wrap_angle
+from monobev_data.train.augment import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, hflip_annotation, hflip_sample,
+                                        make_augment, sample_to_tensors, to_tensor)
+
+RED, BLUE = (255, 0, 0), (0, 0, 255)
+FLIP_ONLY = AugmentConfig(p_flip=1.0, p_brightness=0, p_contrast=0, p_hue_saturation=0, p_noise=0)
+
+
+def _crop(size: int = 32) -> np.ndarray:
+    img = np.zeros((size, size, 3), np.uint8)
+    img[:, : size // 2] = RED
+    img[:, size // 2:] = BLUE
+    return img
+
+
+def _ann(rotation_y: float = 0.7) -> dict:
+    location, hwl = [4.0, 1.6, 20.0], [1.5, 1.6, 3.9]
+    return {
+        "key": "kitti_000001_000", "dataset": "kitti", "class": "Car", "image_size": [1242, 375],
+        "front_box_px": [700.0, 150.0, 900.0, 250.0], "crop_window": [700, 150, 900, 250],
+        "front_box": [0.127, -0.2, 0.449, 0.333], "top_box": [0.05, 0.55, 0.15, 0.65],
+        "top_box_frame": "kitti_bev_80x100m", "location": location, "dimensions_hwl": hwl,
+        "rotation_y": rotation_y, "alpha": wrap_angle(rotation_y - math.atan2(4.0, 20.0)),
+        "target": [float(v) for v in encode_target(location, hwl, rotation_y)], "target_mask": [True] * 8,
+    }
+
+
+def _same_angle(a: float, b: float) -> bool:
+    return abs(wrap_angle(a - b)) < 1e-9
+
+
+def test_forced_flip_keeps_crop_and_annotation_consistent():
+    img, ann = _crop(), _ann()
+    before_img, before_ann = img.copy(), copy.deepcopy(ann)
+    out_img, out = make_augment(seed=0, config=FLIP_ONLY)(img, ann)
+    # the crop: left half now blue, right half red
+    assert (out_img[:, :16] == BLUE).all() and (out_img[:, 16:] == RED).all()
+    # the annotation, by SPEC 3
+    assert out["front_box"] == pytest.approx([-0.449, -0.2, -0.127, 0.333])
+    assert out["top_box"] == pytest.approx([-0.15, 0.55, -0.05, 0.65])
+    t0, t1 = np.array(ann["target"]), np.array(out["target"])
+    assert t1[0] == pytest.approx(-t0[0]) and t1[7] == pytest.approx(-t0[7])  # X and cos negated
+    assert t1[6] == pytest.approx(t0[6])  # sin kept
+    np.testing.assert_allclose(t1[1:6], t0[1:6])
+    assert _same_angle(out["rotation_y"], math.pi - ann["rotation_y"])
+    assert -math.pi <= out["rotation_y"] < math.pi
+    assert _same_angle(out["alpha"], math.pi - ann["alpha"])
+    assert out["location"] == [-4.0, 1.6, 20.0]
+    assert out["front_box_px"] == pytest.approx([342.0, 150.0, 542.0, 250.0])
+    assert out["crop_window"] == [342, 150, 542, 250]
+    # the flipped target is the target of the flipped 3D box
+    np.testing.assert_allclose(t1, encode_target(out["location"], out["dimensions_hwl"], out["rotation_y"]), atol=1e-12)
+    # inputs untouched
+    assert (img == before_img).all() and ann == before_ann
+
+
+def test_flip_with_photometric_still_mirrors():
+    out_img, out = make_augment(seed=5, p=1.0)(_crop(), _ann())
+    left, right = out_img[:, :16].reshape(-1, 3).mean(0), out_img[:, 16:].reshape(-1, 3).mean(0)
+    assert left[2] > left[0] and right[0] > right[2]
+    assert out["front_box"] == pytest.approx([-0.449, -0.2, -0.127, 0.333])
+
+
+def test_null_fields_survive_flip():
+    ann = {"key": "sav_x_0000001", "dataset": "sav", "front_box": [-0.5, -0.5, 0.0, 0.0], "top_box": None,
+           "target": [0.0] * 8, "target_mask": [False] * 8, "rotation_y": None, "alpha": None, "location": None}
+    out = hflip_annotation(ann)
+    assert out["top_box"] is None and out["rotation_y"] is None and out["alpha"] is None
+    assert out["front_box"] == [0.0, -0.5, 0.5, 0.0]
+
+
+finite = st.floats(-2, 2, allow_nan=False)
+angle = st.floats(-math.pi, math.pi, allow_nan=False, exclude_max=True)
+
+
+@settings(max_examples=200, deadline=None)
+@given(box=st.lists(finite, min_size=4, max_size=4), top=st.none() | st.lists(finite, min_size=4, max_size=4),
+       target=st.lists(st.none() | finite, min_size=8, max_size=8), ry=st.none() | angle, alpha=st.none() | angle,
+       loc=st.none() | st.lists(st.floats(-80, 80, allow_nan=False), min_size=3, max_size=3),
+       width=st.integers(100, 2000))
+def test_flip_twice_is_identity(box, top, target, ry, alpha, loc, width):
+    ann = {"front_box": box, "top_box": top, "target": target, "rotation_y": ry, "alpha": alpha, "location": loc,
+           "image_size": [width, 375], "front_box_px": [10.5, 20.0, 50.25, 90.0], "crop_window": [10, 20, 51, 90],
+           "class": "Car"}
+    back = hflip_annotation(hflip_annotation(ann))
+    assert back.keys() == ann.keys()
+    assert back["front_box"] == pytest.approx(box)
+    assert back["top_box"] is None if top is None else back["top_box"] == pytest.approx(top)
+    assert [v is None for v in back["target"]] == [v is None for v in target]
+    assert [v for v in back["target"] if v is not None] == pytest.approx([v for v in target if v is not None])
+    for name in ("rotation_y", "alpha"):
+        assert (back[name] is None) if ann[name] is None else _same_angle(back[name], ann[name])
+    assert back["location"] == (None if loc is None else pytest.approx(loc))
+    assert back["front_box_px"] == pytest.approx(ann["front_box_px"])
+    assert back["crop_window"] == ann["crop_window"] and back["class"] == "Car"
+
+
+def test_image_flip_twice_is_identity():
+    img = np.random.default_rng(0).integers(0, 256, (9, 7, 3), dtype=np.uint8)
+    again, _ = hflip_sample(*hflip_sample(img, _ann()))
+    assert (again == img).all()
+
+
+def test_p_zero_changes_nothing():
+    aug = make_augment(seed=1, p=0.0)
+    img, ann = _crop(), _ann()
+    for _ in range(20):
+        out_img, out = aug(img, ann)
+        assert (out_img == img).all() and out == ann and out is not ann
+
+
+def test_same_seed_same_result_different_seed_differs():
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (24, 24, 3), dtype=np.uint8) for _ in range(24)]
+    ann = _ann()
+
+    def run(seed):
+        aug = make_augment(seed)
+        return [aug(im, ann) for im in images]
+
+    a, b, c = run(7), run(7), run(8)
+    assert all((x[0] == y[0]).all() and x[1] == y[1] for x, y in zip(a, b))
+    assert any(not (x[0] == y[0]).all() or x[1] != y[1] for x, y in zip(a, c))
+    # about a quarter flip (24 draws at p = 0.25)
+    flips = sum(r[1]["front_box"][0] != ann["front_box"][0] for r in a)
+    assert 1 <= flips <= 15
+    aug = make_augment(7)
+    first = [aug(im, ann) for im in images[:3]]
+    aug.reseed(7)
+    assert all((x[0] == y[0]).all() for x, y in zip(first, [aug(im, ann) for im in images[:3]]))
+
+
+def test_to_tensor_normalises():
+    img = np.full((224, 224, 3), 255, np.uint8)
+    x = to_tensor(img)
+    assert x.shape == (3, 224, 224) and x.dtype == torch.float32
+    expect = [(1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]
+    torch.testing.assert_close(x[:, 0, 0], torch.tensor(expect))
+
+
+def test_sample_to_tensors_masks_nulls():
+    ann = {"front_box": [-0.5, -0.5, 0.0, 0.0], "top_box": None,
+           "target": [0.1, None, float("nan"), 0.0, 0.0, 0.0, 0.5, 0.5], "target_mask": [True] * 8}
+    s = sample_to_tensors(np.zeros((224, 224, 3), np.uint8), ann)
+    assert set(s) == {"image", "front_box", "top_box", "top_mask", "target", "target_mask"}
+    assert s["image"].shape == (3, 224, 224)
+    assert s["top_box"].tolist() == [0.0] * 4 and not s["top_mask"].item() and s["top_mask"].dtype == torch.bool
+    assert s["target_mask"].tolist() == [True, False, False, True, True, True, True, True]
+    assert torch.isfinite(s["target"]).all() and s["target"].dtype == torch.float32
+    batch = torch.utils.data.default_collate([s, sample_to_tensors(np.zeros((224, 224, 3), np.uint8), _ann())])
+    assert batch["image"].shape == (2, 3, 224, 224) and batch["top_mask"].tolist() == [False, True]
+    assert batch["target"].shape == (2, 8) and batch["target_mask"].shape == (2, 8)

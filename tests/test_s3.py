@@ -1,0 +1,73 @@
+"""Conversion, verification and streaming against a real S3 endpoint on loopback (moto server)."""
+
+import json
+
+import fsspec
+import pytest
+import webdataset as wds
+from typer.testing import CliRunner
+
+from builders import car, kitti_tree, sav_folder, sav_line
+from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.stream import open_dataset, register_webdataset_fsspec
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture
+def kitti_src(tmp_path):
+    frames = {f"{i:06d}": [car(5 + i, 5, 60 + i, 50), car(70, 10, 120, 60, cls="Van", z=40.0 + i)] for i in range(6)}
+    return kitti_tree(tmp_path / "kitti", frames)
+
+
+def test_convert_to_s3_same_bytes_as_local_and_verified(kitti_src, tmp_path, s3_bucket):
+    local, remote = tmp_path / "local", f"{s3_bucket}/kitti-out"
+    assert run("convert", "kitti", kitti_src, local, "--shard-size", 4, "--workers", 2).exit_code == 0
+    r = run("convert", "kitti", kitti_src, remote, "--shard-size", 4, "--workers", 2)
+    assert r.exit_code == 0, r.output
+    fs = fsspec.filesystem("s3")
+    names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(remote[5:]))
+    assert names == sorted(p.name for p in local.iterdir())
+    for n in names:
+        assert fs.cat_file(f"{remote[5:]}/{n}") == (local / n).read_bytes(), n
+    r = run("verify", remote)
+    assert r.exit_code == 0 and "ok: 6 files checked" in r.output, r.output
+    # corrupt one shard in the bucket: verify names it and fails
+    fs.pipe_file(f"{remote[5:]}/training-000001.tar", b"not a tar")
+    fs.rm_file(f"{remote[5:]}/training-000002.parquet")
+    r = run("verify", remote)
+    assert r.exit_code == 1
+    assert "corrupt: training-000001.tar" in r.output and "missing: training-000002.parquet" in r.output
+
+
+def test_convert_from_s3_source(tmp_path, s3_bucket):
+    src = sav_folder(tmp_path / "sav", [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(3) for v in range(2)])
+    fs = fsspec.filesystem("s3")
+    fs.put(str(src) + "/", f"{s3_bucket[5:]}/sav-src/", recursive=True)
+    r = run("convert", "sav", f"{s3_bucket}/sav-src", tmp_path / "out", "--workers", 1)
+    assert r.exit_code == 0, r.output
+    ref = tmp_path / "ref"
+    assert run("convert", "sav", src, ref, "--workers", 1).exit_code == 0
+    assert (tmp_path / "out/train-000000.tar").read_bytes() == (ref / "train-000000.tar").read_bytes()
+    r = run("convert", "sav", f"{s3_bucket}/sav-src/annotations.txt", tmp_path / "out2", "--workers", 1)
+    assert r.exit_code == 0 and (tmp_path / "out2/train-000000.tar").read_bytes() == (ref / "train-000000.tar").read_bytes()
+    r = run("convert", "sav", f"{s3_bucket}/no-such-prefix", tmp_path / "out3")
+    assert r.exit_code == 2 and "no such annotation file or folder" in r.output
+
+
+def test_stream_and_stock_webdataset_from_s3(kitti_src, s3_bucket):
+    remote = f"{s3_bucket}/kitti-stream"
+    assert run("convert", "kitti", kitti_src, remote, "--shard-size", 5, "--workers", 1).exit_code == 0
+    keys = sorted(x["__key__"] for x in open_dataset(remote))
+    assert len(keys) == 12 and keys[0] == "kitti_000000_000"
+    first = next(iter(open_dataset(remote)))
+    assert first["front"].shape == (224, 224, 3) and first["json"]["dataset"] == "kitti"
+    register_webdataset_fsspec()
+    stock = list(wds.WebDataset(f"{remote}/training-000000.tar", shardshuffle=False))
+    assert [s["__key__"] for s in stock] == keys[:len(stock)] and json.loads(stock[0]["json"])["key"] == keys[0]
+    r = run("head", remote, "-n", 3)
+    assert r.exit_code == 0 and [json.loads(ln)["key"] for ln in r.output.splitlines()] == keys[:3]

@@ -1,0 +1,170 @@
+"""Training augmentation (SPEC 6) and the sample -> tensors conversion.
+
+Each of five augmentations fires with p = 0.25: horizontal flip, brightness, contrast,
+hue/saturation, additive Gaussian noise. The flip is the only geometric one and it must
+change the annotation with the crop (SPEC 3), so it is decided here, once per sample, by
+this module's own RNG, and applied to the image (np.fliplr) and to the annotation
+(``pipeline.targets`` helpers) together. The photometric four run in an ``A.Compose``
+with its own seed; they never touch the annotation.
+
+Seeding: ``make_augment(seed)`` is deterministic for a given seed and call order. Give
+every DataLoader worker (and every DDP rank, and every cached view) its own seed, e.g.
+``augment.reseed(base_seed + 1000 * rank + worker_id)`` in ``worker_init_fn``; a
+forked copy of one seeded augment would otherwise repeat the same sequence in every worker.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import albumentations as A
+import numpy as np
+import torch
+
+from monobev_data.pipeline.targets import flip_angle, flip_box, flip_box_px, flip_target
+
+# ImageNet statistics of torchvision's ResNet weights (RGB, on [0, 1] pixels).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class AugmentConfig:
+    """Probabilities and strengths. ``make_augment(seed, p)`` sets every probability to p."""
+
+    p_flip: float = 0.25  # horizontal flip of crop and annotation
+    p_brightness: float = 0.25
+    p_contrast: float = 0.25
+    p_hue_saturation: float = 0.25
+    p_noise: float = 0.25
+    brightness_limit: float = 0.2  # +- fraction of the max value (albumentations' default)
+    contrast_limit: float = 0.2  # +- contrast factor
+    hue_shift_limit: int = 20  # +- OpenCV hue units (0..180 scale)
+    sat_shift_limit: int = 30  # +- saturation units (0..255)
+    noise_std_range: tuple[float, float] = (0.02, 0.08)  # std as a fraction of 255
+
+    @classmethod
+    def uniform(cls, p: float) -> AugmentConfig:
+        return cls(p_flip=p, p_brightness=p, p_contrast=p, p_hue_saturation=p, p_noise=p)
+
+
+def hflip_annotation(ann: dict) -> dict:
+    """The annotation of the horizontally flipped crop (a new dict; ``ann`` is untouched).
+
+    Normalised boxes mirror about 0 with corners swapped (``flip_box``); the target's X and
+    cos change sign (``flip_target``); rotation_y and alpha become pi - angle, wrapped;
+    location x is negated (it is the X of the target); pixel boxes mirror in the frame's
+    width. Null fields stay null; fields with no left-right meaning are kept.
+    """
+    out = copy.deepcopy(ann)
+    out["front_box"] = flip_box(ann["front_box"])
+    if ann.get("top_box") is not None:
+        out["top_box"] = flip_box(ann["top_box"])
+    if ann.get("target") is not None:
+        t = flip_target(ann["target"])  # None entries come back as NaN; keep them None
+        out["target"] = [None if v is None else float(f) for v, f in zip(ann["target"], t)]
+    for name in ("rotation_y", "alpha"):
+        if ann.get(name) is not None:
+            out[name] = flip_angle(ann[name])
+    if ann.get("location") is not None:
+        x, y, z = ann["location"]
+        out["location"] = [-x, y, z]
+    if ann.get("image_size") is not None:
+        width = ann["image_size"][0]
+        for name in ("front_box_px", "crop_window"):
+            if ann.get(name) is not None:
+                out[name] = [type(v)(f) for v, f in zip(ann[name], flip_box_px(ann[name], width))]
+    return out
+
+
+def hflip_sample(image: np.ndarray, ann: dict) -> tuple[np.ndarray, dict]:
+    """Flip an (H,W,3) crop and its annotation together; inputs are not mutated."""
+    return np.ascontiguousarray(image[:, ::-1]), hflip_annotation(ann)
+
+
+class Augment:
+    """``augment(image (H,W,3) uint8 RGB, ann) -> (image, ann)``, new objects every call."""
+
+    def __init__(self, seed: int | None, config: AugmentConfig | None = None):
+        self.config = config or AugmentConfig()
+        self.reseed(seed)
+
+    def reseed(self, seed: int | None) -> None:
+        """Restart both random streams from ``seed`` (None: fresh OS entropy)."""
+        c = self.config
+        flip_ss, photo_ss = np.random.SeedSequence(seed).spawn(2)
+        self._rng = np.random.default_rng(flip_ss)
+        self._photometric = A.Compose([
+            A.RandomBrightnessContrast(brightness_limit=c.brightness_limit, contrast_limit=0.0, p=c.p_brightness),
+            A.RandomBrightnessContrast(brightness_limit=0.0, contrast_limit=c.contrast_limit, p=c.p_contrast),
+            A.HueSaturationValue(hue_shift_limit=c.hue_shift_limit, sat_shift_limit=c.sat_shift_limit,
+                                 val_shift_limit=0, p=c.p_hue_saturation),
+            A.GaussNoise(std_range=c.noise_std_range, p=c.p_noise),
+        ], seed=int(photo_ss.generate_state(1)[0]))
+
+    def __call__(self, image: np.ndarray, ann: dict) -> tuple[np.ndarray, dict]:
+        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"expected an (H,W,3) uint8 RGB image, got {image.shape} {image.dtype}")
+        # draw the flip first and always, so the stream does not depend on p
+        flip = self._rng.random() < self.config.p_flip
+        if flip:
+            image, ann = hflip_sample(image, ann)
+        else:
+            ann = copy.deepcopy(ann)
+        image = self._photometric(image=image)["image"]
+        return image, ann
+
+
+def make_augment(seed: int | None, p: float = 0.25, config: AugmentConfig | None = None) -> Augment:
+    """The SPEC 6 augmentation, every transform with probability ``p`` (or ``config``)."""
+    return Augment(seed, config if config is not None else AugmentConfig.uniform(p))
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input).
+
+    Crops in the shards are 224x224; no resizing happens here.
+    """
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float().div_(255.0)
+    mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+    return (x - mean) / std
+
+
+def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
+    """The model's view of one annotation, as fixed-shape, NaN-free numpy arrays.
+
+    front_box (4,) f32; top_box (4,) f32, zeros where null; top_mask () bool;
+    target (8,) f32, zeros where null/non-finite; target_mask (8,) bool, False there too.
+    """
+    front = np.asarray(ann["front_box"], dtype=np.float32)
+    top = ann.get("top_box")
+    top_mask = top is not None
+    top = np.asarray(top, dtype=np.float32) if top_mask else np.zeros(4, np.float32)
+    raw = ann.get("target")
+    t = np.full(8, np.nan) if raw is None else np.array([math.nan if v is None else v for v in raw], dtype=np.float64)
+    m = np.asarray(ann.get("target_mask") or [False] * 8, dtype=bool) & np.isfinite(t)
+    if front.shape != (4,) or top.shape != (4,) or t.shape != (8,) or m.shape != (8,):
+        raise ValueError(f"sample {ann.get('key')!r}: bad box/target shapes")
+    if top_mask and not np.isfinite(top).all():
+        top, top_mask = np.zeros(4, np.float32), False
+    return {
+        "front_box": front,
+        "top_box": top,
+        "top_mask": np.bool_(top_mask),
+        "target": np.where(m, t, 0.0).astype(np.float32),
+        "target_mask": m,
+    }
+
+
+def sample_to_tensors(image: np.ndarray, ann: dict) -> dict[str, torch.Tensor]:
+    """One decoded (optionally augmented) sample -> the tensors the model and losses use.
+
+    image (3,224,224) f32 normalised; front_box (4,); top_box (4,) (zeros where null);
+    top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool.
+    Default ``torch.utils.data.default_collate`` stacks these into a batch.
+    """
+    out = {k: torch.from_numpy(np.asarray(v)) for k, v in annotation_arrays(ann).items()}
+    return {"image": to_tensor(image), **out}

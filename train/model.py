@@ -1,0 +1,285 @@
+"""The paper's four-branch model (SPEC section 6) and its two stage losses.
+
+    image (B,3,224,224) --BR-1 ResNet, no FC, global avg pool--> feat (B,D)   D = 2048 (resnet50), 512 (resnet18/34)
+    front_box (B,4)     --BR-2 4 FC---------------------------> enc  (B,256)
+    concat(feat, enc)   --BR-3 8 FC, tanh---------------------> top  (B,4)    bird's-eye box u1 v1 u2 v2 in [-1,1]
+    br4_input(...)      --BR-4 8 FC, tanh---------------------> target (B,8)  X Y Z W L H sin cos (Eq. 1)
+
+Every FC layer but a head's output layer is followed by ReLU then Dropout(0.25).
+
+Training is staged (``MonoBEVNet.freeze``): stage 1 trains BR-2 and BR-3 on the top box
+(SAV, then KITTI) with BR-1 frozen; stage 2 trains BR-4 on the 8 targets (KITTI) with
+BR-1..BR-3 frozen. A frozen BR-1 never changes, so its features can be cached once
+(``train/features.py``) and the heads run from them: ``model(front_box=..., features=...)``.
+
+The batch contract of the losses (what ``augment.sample_to_tensors`` / ``features.FeatureDataset``
+give, collated): ``front_box`` (B,4) float, ``top_box`` (B,4) float (zeros where absent),
+``top_mask`` (B,) bool, ``target`` (B,8) float (zeros where absent), ``target_mask`` (B,8) bool.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torchvision
+
+# Feature width D of each supported BR-1 backbone (after global average pooling).
+BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048, "resnet152": 2048}
+
+# What BR-4 sees, by name. The paper only says BR-4 combines "the estimated bird's-eye view
+# map and the deep representation", so every reading is a named, switchable choice. Parts:
+#   feat: BR-1 feature (D)   enc: BR-2 front-box encoding (256)
+#   top:  BR-3 top-box estimate (4)   box: the raw normalised front box (4)
+BR4_INPUTS: dict[str, tuple[str, ...]] = {
+    "feat+top": ("feat", "enc", "top"),  # default: BR-3's own input plus BR-3's estimate
+    "feat": ("feat",),  # appearance only: BR-4 ignores both box branches
+    "feat+enc": ("feat", "enc"),  # BR-3's input, without its bird's-eye estimate
+    "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
+}
+
+RANDOM_INIT_WARNING = (
+    "WARNING: BR-1 (the ResNet backbone) is RANDOMLY INITIALISED. No local ImageNet weights "
+    "file was given, and nothing is downloaded on these machines. The paper's results need "
+    "ImageNet weights: pass a torchvision ResNet state dict saved with torch.save(model.state_dict(), path). "
+    "Results of this run say nothing about the paper's method."
+)
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and loss choices. Defaults follow the paper where it is specific."""
+
+    backbone: str = "resnet50"  # BR-1, a key of BACKBONES; resnet18 for CPU work and tests
+    box_hidden: int = 256  # BR-2 width: all 4 FC layers, so its encoding is 256-d (paper)
+    box_layers: int = 4  # BR-2 depth (paper: 4)
+    top_hidden: int = 1024  # BR-3 hidden width (paper: unstated; 512 halves the heads' size)
+    top_layers: int = 8  # BR-3 depth incl. the 4-d output layer (paper: 8)
+    target_hidden: int = 1024  # BR-4 hidden width (paper: unstated)
+    target_layers: int = 8  # BR-4 depth incl. the 8-d output layer (paper: 8)
+    dropout: float = 0.25  # after every FC layer but a head's output layer (paper)
+    br4_input: str = "feat+top"  # a key of BR4_INPUTS: what BR-4 sees
+    depth_loss_weight: float = 0.1  # weight of the depth-aware term in stage2_loss; 0 turns it off
+
+    def __post_init__(self):
+        if self.backbone not in BACKBONES:
+            raise ValueError(f"backbone {self.backbone!r} is not one of {sorted(BACKBONES)}")
+        if self.br4_input not in BR4_INPUTS:
+            raise ValueError(f"br4_input {self.br4_input!r} is not one of {sorted(BR4_INPUTS)}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.depth_loss_weight < 0:
+            raise ValueError(f"depth_loss_weight must be >= 0, got {self.depth_loss_weight}")
+        if min(self.box_layers, self.top_layers, self.target_layers) < 1:
+            raise ValueError("every branch needs at least one FC layer")
+
+    @property
+    def feature_dim(self) -> int:
+        """D, the BR-1 feature width."""
+        return BACKBONES[self.backbone]
+
+    @property
+    def br4_in_dim(self) -> int:
+        """Width of BR-4's input vector for ``br4_input``."""
+        width = {"feat": self.feature_dim, "enc": self.box_hidden, "top": 4, "box": 4}
+        return sum(width[p] for p in BR4_INPUTS[self.br4_input])
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int, layers: int, dropout: float, tanh: bool) -> nn.Sequential:
+    """``layers`` FC layers in -> hidden ... -> out. ReLU + Dropout after all but the last;
+    the last is followed by tanh when ``tanh`` (a head), else by ReLU + Dropout too (an encoder).
+    """
+    dims = [in_dim] + [hidden] * (layers - 1) + [out_dim]
+    mods: list[nn.Module] = []
+    for i in range(layers):
+        lin = nn.Linear(dims[i], dims[i + 1])
+        last = i == layers - 1
+        if last and tanh:
+            # small output weights (pre-activation ~0.1 x input rms) keep tanh in its
+            # linear range at the start of training
+            nn.init.normal_(lin.weight, std=0.1 / dims[i] ** 0.5)
+            nn.init.zeros_(lin.bias)
+            mods += [lin, nn.Tanh()]
+        else:
+            # He init: PyTorch's default shrinks the signal ~x0.6 per ReLU layer, which
+            # starves an 8-layer head of gradient under plain SGD
+            nn.init.kaiming_normal_(lin.weight, nonlinearity="relu")
+            nn.init.zeros_(lin.bias)
+            mods += [lin, nn.ReLU(inplace=True), nn.Dropout(dropout)]
+    return nn.Sequential(*mods)
+
+
+def build_backbone(name: str) -> nn.Module:
+    """torchvision ResNet ``name``, random init (weights=None: never downloads), FC removed.
+
+    ``module(images (B,3,H,W)) -> (B,D)``: torchvision's forward already global-average-pools
+    and flattens before ``fc``, so an Identity ``fc`` leaves the pooled feature.
+    """
+    net = getattr(torchvision.models, name)(weights=None)
+    net.fc = nn.Identity()
+    return net
+
+
+class MonoBEVNet(nn.Module):
+    """BR-1..BR-4. ``forward`` returns ``dict(top=(B,4), target=(B,8))``, both in [-1, 1]."""
+
+    def __init__(self, config: ModelConfig | None = None):
+        super().__init__()
+        self.config = c = config or ModelConfig()
+        self.br4_parts = BR4_INPUTS[c.br4_input]
+        self.backbone = build_backbone(c.backbone)  # BR-1
+        self.box_encoder = mlp(4, c.box_hidden, c.box_hidden, c.box_layers, c.dropout, tanh=False)  # BR-2
+        self.top_head = mlp(c.feature_dim + c.box_hidden, c.top_hidden, 4, c.top_layers, c.dropout, tanh=True)  # BR-3
+        self.target_head = mlp(c.br4_in_dim, c.target_hidden, 8, c.target_layers, c.dropout, tanh=True)  # BR-4
+        self.stage: int = 0
+        self._frozen: tuple[nn.Module, ...] = ()
+
+    @property
+    def branches(self) -> dict[str, nn.Module]:
+        """The four branches by their paper names."""
+        return {"BR-1": self.backbone, "BR-2": self.box_encoder, "BR-3": self.top_head, "BR-4": self.target_head}
+
+    def backbone_features(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B,3,H,W) float, ImageNet-normalised (``augment.to_tensor``) -> (B,D)."""
+        return self.backbone(images)
+
+    def forward(self, images: torch.Tensor | None = None, front_box: torch.Tensor | None = None,
+                features: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Give exactly one of ``images`` (B,3,H,W) or cached ``features`` (B,D), and
+        ``front_box`` (B,4) in [-1, 1]. Returns ``top`` (B,4) and ``target`` (B,8).
+        """
+        if front_box is None:
+            raise ValueError("front_box (B,4) is required")
+        if (images is None) == (features is None):
+            raise ValueError("give exactly one of images or features")
+        feat = self.backbone_features(images) if features is None else features
+        if feat.shape[-1] != self.config.feature_dim:
+            raise ValueError(f"features have width {feat.shape[-1]}, {self.config.backbone} gives {self.config.feature_dim}")
+        front_box = front_box.to(feat.dtype)
+        enc = self.box_encoder(front_box)
+        top = self.top_head(torch.cat([feat, enc], dim=1))
+        parts = {"feat": feat, "enc": enc, "top": top, "box": front_box}
+        target = self.target_head(torch.cat([parts[p] for p in self.br4_parts], dim=1))
+        return {"top": top, "target": target}
+
+    def freeze(self, stage: int) -> MonoBEVNet:
+        """Set which branches train.
+
+        stage 1: BR-1 frozen (and kept in eval mode: BatchNorm statistics stay fixed),
+                 BR-2 and BR-3 train; BR-4 is frozen too, as it has no stage-1 loss
+                 (DDP also rejects parameters that never receive a gradient).
+        stage 2: BR-1..BR-3 frozen and in eval mode (no dropout), BR-4 trains.
+        stage 0: everything trains (end-to-end fine-tuning; not the paper's recipe).
+        Frozen branches stay in eval mode through later ``train()`` calls.
+        """
+        frozen = {0: (), 1: ("BR-1", "BR-4"), 2: ("BR-1", "BR-2", "BR-3")}
+        if stage not in frozen:
+            raise ValueError(f"stage must be 0, 1 or 2, got {stage}")
+        self.stage = stage
+        self._frozen = tuple(self.branches[b] for b in frozen[stage])
+        for name, branch in self.branches.items():
+            for p in branch.parameters():
+                p.requires_grad_(name not in frozen[stage])
+        return self.train(self.training)
+
+    def train(self, mode: bool = True) -> MonoBEVNet:
+        super().train(mode)
+        for branch in self._frozen:
+            branch.eval()
+        return self
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """Parameters with requires_grad, for the optimiser (after ``freeze``)."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+
+def load_backbone_weights(model: nn.Module, path: str | os.PathLike) -> None:
+    """Load a torchvision ResNet state dict from the local file ``path`` into BR-1.
+
+    ``model`` is a ``MonoBEVNet`` (its ``backbone`` is filled) or a bare backbone. The file is
+    what ``torch.save(torchvision.models.resnet50().state_dict(), path)`` writes; it is
+    opened with ``weights_only=True`` (no pickle code runs). ``fc.*`` keys are ignored.
+    Raises FileNotFoundError if absent, ValueError naming the file for anything else wrong.
+    """
+    path = os.fspath(path)
+    backbone = getattr(model, "backbone", model)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"backbone weights file not found: {path}")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # corrupt file, or a pickle of something other than tensors
+        raise ValueError(f"{path}: not a weights-only torch state dict ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: expected a state dict (name -> tensor), got {type(state).__name__}")
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    own = backbone.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise ValueError(
+            f"{path}: does not match the {type(backbone).__name__} backbone: "
+            f"{len(missing)} missing keys {missing[:5]}, {len(unexpected)} unexpected keys {unexpected[:5]} "
+            "(is it a state dict of the same ResNet depth?)")
+    bad = [f"{k} {tuple(state[k].shape)} vs {tuple(v.shape)}" for k, v in own.items() if state[k].shape != v.shape]
+    if bad:
+        raise ValueError(f"{path}: shape mismatch for {len(bad)} tensors, e.g. {bad[:3]}")
+    backbone.load_state_dict(state, strict=True)
+
+
+# --- losses -------------------------------------------------------------------------
+
+
+def _masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of (pred - target)^2 over the entries where mask is True; 0 (with a graph) if none."""
+    mask = mask.to(pred.dtype)
+    se = (pred - target.to(pred.dtype)) ** 2 * mask
+    return se.sum() / mask.sum().clamp(min=1.0)
+
+
+def stage1_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    """MSE of BR-3's top box (B,4) against ``batch['top_box']`` over samples with ``top_mask``.
+
+    Mean over the 4 coordinates of every masked sample; a scalar.
+    """
+    mask = batch["top_mask"].reshape(-1, 1).expand_as(out["top"])
+    return _masked_mse(out["top"], batch["top_box"], mask)
+
+
+def bev_implied_xz(top: torch.Tensor) -> torch.Tensor:
+    """(B,4) KITTI top box (u1, v1, u2, v2) -> (B,2) the (X, Z) of Eq. 1 it implies.
+
+    The box centre (u_c, v_c) is the footprint centre (a rectangle's axis-aligned extent
+    shares its centre), and u = x/40, v = 1 - z/50 give x = 40 u_c, z = 50 (1 - v_c),
+    so X = x/40 = u_c and Z = (z - 50)/50 = -v_c.
+    """
+    u_c = (top[:, 0] + top[:, 2]) / 2
+    v_c = (top[:, 1] + top[:, 3]) / 2
+    return torch.stack([u_c, -v_c], dim=1)
+
+
+def stage2_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
+                      config: ModelConfig) -> dict[str, torch.Tensor]:
+    """The parts of :func:`stage2_loss`, for logging: ``mse``, ``depth``, ``total`` (scalars).
+
+    mse   = masked MSE of BR-4's 8 targets over the entries of ``target_mask``.
+    depth = mean over samples with X and Z labelled (KITTI: the only top-box frame that is
+            metric) of (X_hat - u_c)^2 + (Z_hat + v_c)^2, where (u_c, v_c) is the centre of
+            BR-3's *estimated* top box (``bev_implied_xz``), detached: it pulls BR-4 toward
+            the bird's-eye estimate, never BR-3 toward BR-4.
+    total = mse + config.depth_loss_weight * depth.
+    """
+    mse = _masked_mse(out["target"], batch["target"], batch["target_mask"])
+    xz_hat = out["target"][:, [0, 2]]
+    xz_bev = bev_implied_xz(out["top"].detach())
+    has_xz = batch["target_mask"][:, [0, 2]].all(dim=1, keepdim=True).expand_as(xz_hat)
+    depth = _masked_mse(xz_hat, xz_bev, has_xz) * 2  # x2: a sum over X and Z, mean over samples
+    total = mse + config.depth_loss_weight * depth if config.depth_loss_weight > 0 else mse
+    return {"mse": mse, "depth": depth, "total": total}
+
+
+def stage2_loss(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor], config: ModelConfig) -> torch.Tensor:
+    """Stage-2 loss, a scalar: masked 8-target MSE + ``depth_loss_weight`` x the depth-aware
+    term (see :func:`stage2_loss_terms` for the formula)."""
+    return stage2_loss_terms(out, batch, config)["total"]
