@@ -28,3 +28,7 @@ def _main(version: bool = typer.Option(False, "--version", callback=_version, is
 
 def main() -> None:
     app()
+
+
+if __name__ == "__main__":
+    main()

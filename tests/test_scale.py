@@ -1,0 +1,116 @@
+"""Scale-out: Ray executor, SIGKILL + resume, and resume's verification of kept shards."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from builders import sav_folder, sav_line
+from monobev_data.pipeline import convert as C
+from monobev_data.pipeline.cli import app
+
+runner = CliRunner()
+CLI = [sys.executable, "-m", "monobev_data.pipeline.cli"]
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def files(out: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if not p.name.startswith(".")}
+
+
+@pytest.fixture(scope="module")
+def src(tmp_path_factory):
+    d = tmp_path_factory.mktemp("scale")
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(40) for v in range(3)]
+    return sav_folder(d / "src", lines, size=(320, 180))
+
+
+@pytest.fixture(scope="module")
+def reference(src, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "out"
+    r = run("convert", "sav", src, out, "--shard-size", 9, "--workers", 1)
+    assert r.exit_code == 0, r.output
+    return files(out)
+
+
+def test_ray_executor_same_bytes(src, reference, tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "ray"
+    r = run("convert", "sav", src, out, "--shard-size", 9, "--workers", 2, "--executor", "ray")
+    assert r.exit_code == 0, r.output
+    assert files(out) == reference
+    assert run("verify", out).exit_code == 0
+
+
+def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference, tmp_path):
+    """Kill the whole process group (the parent and its pool) at growing delays, resuming
+    each time; the final shards equal an uninterrupted run's, none lost or duplicated."""
+    out = tmp_path / "killed"
+    cmd = CLI + ["convert", "sav", str(src), str(out), "--shard-size", "3", "--workers", "2", "--resume"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    ref = tmp_path / "ref3"
+    assert run("convert", "sav", src, ref, "--shard-size", 3, "--workers", 1).exit_code == 0
+    want = files(ref)
+    kills, delay = 0, 1.0
+    while kills < 30:
+        p = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        try:
+            p.wait(timeout=delay)
+            assert p.returncode == 0, p.stderr.read().decode()
+            break  # finished on its own
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+            kills += 1
+            delay += 0.5
+        if (out / "manifest.json").exists():
+            break  # killed after its commit point: the run had completed
+    assert kills >= 1
+    # a last resume after the kills converges on the uninterrupted run's bytes
+    assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
+    assert files(out) == want
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["samples"] == 120 and len(m["shards"]) == 40
+    assert run("verify", out).exit_code == 0
+    assert not [p.name for p in out.iterdir() if ".tmp-" in p.name]
+
+
+def test_resume_redoes_corrupt_or_foreign_shards(src, tmp_path):
+    out = tmp_path / "out"
+    opts = C.Options("sav", shard_size=9)
+    C.convert_sav(src, out, opts, workers=1, progress=False)
+    good = files(out)
+    (out / "train-000002.tar").write_bytes(b"garbage")  # corrupt: hash no longer matches its sidecar
+    (out / "train-000003.done.json").unlink()  # unfinished: no sidecar
+    stamp = (out / "train-000004.tar").stat().st_mtime_ns
+    time.sleep(0.01)
+    C.convert_sav(src, out, opts, workers=1, progress=False, resume=True)
+    assert files(out) == good
+    assert (out / "train-000004.tar").stat().st_mtime_ns == stamp  # kept, not rewritten
+    # different options: nothing is reused (fingerprints differ), output still right
+    C.convert_sav(src, out, C.Options("sav", shard_size=9, quality=80), workers=1, progress=False, resume=True)
+    assert (out / "train-000004.tar").read_bytes() != good["train-000004.tar"]
+
+
+def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
+    out = tmp_path / "out"
+    C.convert_sav(src, out, C.Options("sav", shard_size=50), workers=1, progress=False)
+    (out / "train-000099.tar").write_bytes(b"")
+    m = json.loads((out / "manifest.json").read_text())
+    m["shards"][0]["samples"] += 1
+    (out / "manifest.json").write_text(json.dumps(m))
+    r = run("verify", out)
+    assert r.exit_code == 1
+    # frames of 3 lines, shard size 50: the first shard closes at 51 samples
+    assert "extra: train-000099.tar" in r.output and "corrupt: train-000000.tar: 51 samples, manifest says 52" in r.output
+    r = run("verify", tmp_path / "nothing")
+    assert r.exit_code == 2 and "no manifest" in r.output
