@@ -116,7 +116,8 @@ def _run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: i
                 try:
                     done(refs[ref], ray.get(ref))
                 except ray.exceptions.RayTaskError as e:
-                    raise e.as_instanceof_cause() from None
+                    cause = getattr(e, "cause", None)  # the task's own exception (InputError, ...)
+                    raise (cause if isinstance(cause, BaseException) else e) from None
     except BaseException:
         for ref in pending:
             ray.cancel(ref, force=True)

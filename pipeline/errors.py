@@ -16,6 +16,9 @@ class InputError(ValueError):
         where = self.file if line is None else f"{self.file}:{line}"
         super().__init__(f"{where}: {reason}")
 
+    def __reduce__(self):  # crosses process boundaries (pool workers, Ray) intact
+        return (type(self), (self.file, self.line, self.reason))
+
     def to_reject(self) -> dict:
         """The JSON-able line written to ``rejects.jsonl``."""
         return {"file": self.file, "line": self.line, "reason": self.reason}

@@ -205,3 +205,10 @@ def test_convert_library_api_errors(tmp_path):
         C.Options("kitti", on_error="ignore")
     with pytest.raises(FileNotFoundError, match="training/label_2: no such folder"):
         C.convert_kitti(tmp_path, tmp_path / "o", C.Options("kitti"))
+
+
+def test_bad_input_in_a_worker_process_is_the_same_one_line_error(tmp_path):
+    src = _broken_tree(tmp_path, "non-numeric")
+    r = run("convert", "kitti", src, tmp_path / "out", "--workers", 2, "--shard-size", 1)
+    assert r.exit_code == 1 and "label_2/000001.txt:2: field 'x1' is not a number" in r.output
+    assert "Traceback" not in r.output and not (tmp_path / "out/manifest.json").exists()

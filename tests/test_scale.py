@@ -49,6 +49,15 @@ def test_ray_executor_same_bytes(src, reference, tmp_path):
     assert r.exit_code == 0, r.output
     assert files(out) == reference
     assert run("verify", out).exit_code == 0
+    # bad data inside a Ray task surfaces as the same one-line error, and no manifest
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "annotations.txt").write_text((src / "annotations.txt").read_text() + "000000.jpg, 1, 2\n")
+    for f in src.glob("*.jpg"):
+        (bad / f.name).symlink_to(f)
+    r = run("convert", "sav", bad, tmp_path / "ray_bad", "--shard-size", 9, "--executor", "ray")
+    assert r.exit_code == 1 and r.output.strip().splitlines()[-1].endswith("annotations.txt:121: expected 14 comma-separated fields, got 3")
+    assert not (tmp_path / "ray_bad/manifest.json").exists()
 
 
 def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference, tmp_path):
