@@ -1,0 +1,61 @@
+"""The schema files are the contract: the validator, the Arrow schema, stock readers."""
+
+import json
+
+import pyarrow as pa
+import pytest
+
+from builders import car, kitti_tree
+from monobev_data import schemas
+from monobev_data.pipeline import convert as C
+
+
+def test_every_field_documents_unit_or_type():
+    props = schemas.load(schemas.SAMPLE_SCHEMA)["properties"]
+    assert {"key", "dataset", "split", "frame", "object_index", "class", "image_size", "front_box_px", "front_box",
+            "top_box", "location", "dimensions_hwl", "rotation_y", "alpha", "truncated", "occluded", "difficulty",
+            "distance", "yaw_deg", "target", "target_mask", "P2"} <= set(props)
+    for name, p in props.items():
+        assert p["description"] and p["x-arrow"], name
+    assert props["rotation_y"]["x-unit"] == "rad" and props["location"]["x-unit"] == "m" and props["yaw_deg"]["x-unit"] == "deg"
+    assert props["target"]["x-shape"] == [8] and props["P2"]["x-shape"] == [12]
+
+
+def test_arrow_schema_is_derived_from_the_file():
+    s = schemas.arrow_schema()
+    assert s.names == sorted(schemas.load(schemas.SAMPLE_SCHEMA)["properties"]) + ["shard"]
+    assert s.field("target").type == pa.list_(pa.float64()) and s.field("object_index").type == pa.int64()
+    assert s.metadata[b"monobev.sample_schema"] == b"monobev-sample/1"
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda d: d.pop("key"), "missing field 'key'"),
+    (lambda d: d.update(extra=1), "unexpected field 'extra'"),
+    (lambda d: d.update(target=[0.0] * 7), r"\$.target: 7 items < 8"),
+    (lambda d: d.update(difficulty=3), r"\$.difficulty: 3 not in"),
+    (lambda d: d.update(key="a.b"), "does not match"),
+    (lambda d: d.update(object_index=True), "expected integer, got bool"),
+    (lambda d: d.update(top_box="x"), "expected array/null"),
+])
+def test_validator_rejects(mutate, message, tmp_path):
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
+    C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
+    import tarfile
+    with tarfile.open(tmp_path / "o/training-000000.tar") as tf:
+        sample = json.loads(tf.extractfile("kitti_000000_000.json").read())
+    schemas.validate(sample, schemas.SAMPLE_SCHEMA)
+    mutate(sample)
+    with pytest.raises(ValueError, match=message):
+        schemas.validate(sample, schemas.SAMPLE_SCHEMA)
+
+
+def test_hugging_face_datasets_reads_the_shards(tmp_path, monkeypatch):
+    datasets = pytest.importorskip("datasets")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "hf"))
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50), car(60, 10, 120, 60)]})
+    C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
+    ds = datasets.load_dataset("webdataset", data_files={"train": [str(tmp_path / "o/training-000000.tar")]}, split="train",
+                               cache_dir=str(tmp_path / "hf"))
+    assert ds.num_rows == 2 and ds[1]["__key__"] == "kitti_000000_001"
+    assert ds[0]["front.jpg"].size == (224, 224) and ds[0]["json"]["class"] == "Car"
