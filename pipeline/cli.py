@@ -2,17 +2,38 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
 from . import __version__
-from . import cli_convert, cli_eval, cli_shards
+from . import cli_convert, cli_eval, cli_shards, cli_synth, cli_viz
 
 app = typer.Typer(help="monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False)
 app.add_typer(cli_convert.app, name="convert")
+app.add_typer(cli_synth.app, name="synth")
 app.command("verify")(cli_shards.verify_cmd)
 app.command("head")(cli_shards.head_cmd)
 app.command("eval-kitti")(cli_eval.eval_kitti)
+app.command("show")(cli_viz.show_cmd)
+app.command("stats")(cli_viz.stats_cmd)
+
+
+@app.command("demo")
+def demo_cmd(
+    out: Annotated[Path, typer.Option(file_okay=False, help="Folder for the synthetic sets, shards and pictures.")] = Path("demo_out"),
+    kitti_frames: Annotated[int, typer.Option(min=2, help="Synthetic KITTI-format frames.")] = 80,
+    sav_frames: Annotated[int, typer.Option(min=1, help="Synthetic SAV-format frame pairs.")] = 40,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+):
+    """The main job on the embedded synthetic default: synthesize, convert, summarise, draw."""
+    from . import demo
+    from .clitools import fail
+
+    with fail():
+        demo.run(out, kitti_frames, sav_frames, workers, echo=typer.echo)
 
 
 def _version(value: bool):

@@ -1,0 +1,62 @@
+"""``monobev-data synth kitti|sav OUT``: write synthetic scenes in a native dataset layout."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(help="Synthetic, geometry-consistent scenes written in the native KITTI or SAV layout.",
+                  no_args_is_help=True, pretty_exceptions_enable=False)
+
+Out = Annotated[Path, typer.Argument(file_okay=False, help="Output folder (created).")]
+Frames = Annotated[int, typer.Option(help="Number of frames (SAV: frontal/bird's-eye pairs), at least 1.")]
+Seed = Annotated[int, typer.Option(help="Random seed: same seed, frames and size give the same bytes.")]
+Size = Annotated[Optional[str], typer.Option(help="Image size WxH (default: KITTI 1242x375, SAV 1920x1080).")]
+Workers = Annotated[int, typer.Option(help="Worker processes (the output does not depend on it).")]
+
+
+def _fail(msg: str):
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _size(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
+    if text is None:
+        return default
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        _fail(f"--size must look like WIDTHxHEIGHT (e.g. 1242x375), got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def _run(writer, out: Path, frames: int, seed: int, size, workers: int) -> None:
+    if frames < 1:
+        _fail(f"--frames must be at least 1, got {frames}")
+    if workers < 1:
+        _fail(f"--workers must be at least 1, got {workers}")
+    try:
+        s = writer(out, frames, seed, size=size, workers=workers)
+    except (ValueError, OSError) as e:
+        _fail(str(e))
+    counts = s.get("objects") or {"vehicles": s.get("vehicles", 0)}
+    typer.echo(f"{s['dataset']}: {s['frames']} frames {s['size'][0]}x{s['size'][1]} -> {out} "
+               f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {s['frames_per_second']} frames/s)")
+
+
+@app.command("kitti")
+def kitti_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = 1):
+    """KITTI object layout: training/{image_2,label_2,calib}, ImageSets/{train,val,trainval}.txt."""
+    from . import synth, synth_io
+
+    _run(synth_io.write_kitti, out, frames, seed, _size(size, synth.KITTI_SIZE), workers)
+
+
+@app.command("sav")
+def sav_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = 1):
+    """SAV layout: NNNNNN.jpg + NNNNNN_b.jpg + annotations.txt (part-KKKK/ folders from 5000 frames)."""
+    from . import synth, synth_io
+
+    _run(synth_io.write_sav, out, frames, seed, _size(size, synth.SAV_SIZE), workers)

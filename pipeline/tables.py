@@ -1,0 +1,58 @@
+"""Reading annotation rows back: from the Parquet tables a manifest lists, or straight from a
+native source folder (so pictures and statistics work on either)."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import crops, images, kitti, sav
+from . import shards as S
+from .samples import kitti_sample, sav_sample
+from .storage import Store
+
+
+def is_dataset(url: str) -> bool:
+    return Store(url).exists(S.MANIFEST)
+
+
+def read_table(url: str, split: str | None = None, columns: list[str] | None = None) -> pa.Table:
+    """Every listed shard's table, concatenated in manifest order (only what the manifest lists)."""
+    store = Store(url)
+    m = S.read_manifest(store)
+    parts = []
+    for s in m["shards"]:
+        if split is None or s["split"] == split:
+            with store.open(s["table"]["name"], "rb") as f:
+                parts.append(pq.read_table(f, columns=columns))
+    if not parts:
+        raise ValueError(f"{url}: no shards" + (f" in split {split!r}" if split else ""))
+    return pa.concat_tables(parts)
+
+
+def frame_rows_from_source(src: str, frame: str) -> tuple[list[dict], bytes]:
+    """(sample rows, frontal image bytes) of one frame of a KITTI root or an SAV folder."""
+    store = Store(src)
+    if store.isdir("training/label_2"):
+        names = kitti.frame_names(frame)
+        objs = [o for o in kitti.parse_label_file(store.read_bytes(names["label"]).decode(), store.display(names["label"])) if o.cls != "DontCare"]
+        P2 = kitti.parse_calib(store.read_bytes(names["calib"]).decode(), store.display(names["calib"]))["P2"]
+        data = store.read_bytes(names["image"])
+        h, w = images.decode_image(data, store.display(names["image"])).shape[:2]
+        rows = [kitti_sample(o, frame=frame, split="source", source=names["label"], image_size=(w, h), P2=P2,
+                             window=crops.kitti_window(o.bbox, w, h)) for o in objs]
+        return rows, data
+    from .plan import sav_source
+
+    root, files = sav_source(src)
+    for rel in files:
+        ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
+        lines = root.read_bytes(rel).decode("utf-8", "replace").splitlines()
+        objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(lines)
+                if (ann_dir + t.split(",", 1)[0].strip()) == frame]
+        if objs:
+            data = root.read_bytes(ann_dir + objs[0].frame)
+            h, w = images.decode_image(data, root.display(ann_dir + objs[0].frame)).shape[:2]
+            return [sav_sample(o, frame=frame, split="source", source=rel, image_size=(w, h),
+                               window=crops.sav_window(o.front_rel, w, h)) for o in objs], data
+    raise ValueError(f"{src}: no annotation names frame {frame!r}")
