@@ -69,10 +69,12 @@ MAX_LABEL_TRUNCATION = 0.85  # above: DontCare
 # SAV frontal camera and bird's-eye frame.
 SAV_CAM_HEIGHT = 1.5  # m (a GTA V bonnet camera)
 SAV_FOCAL_PX = 1100.0  # at 1920x1080: about 82 degrees horizontal field of view
-# Bird's-eye scale: metres per pixel at the reference height of 1080 px, so the frame spans
-# 1080 * 0.028 = 30.24 m ahead and +-26.9 m sideways; at another size the frame spans the
-# same metres (m/px = SAV_BEV_M_PER_PX * 1080 / H), see :func:`sav_bev_m_per_px`.
-SAV_BEV_M_PER_PX = 0.028
+# Bird's-eye scale: metres per pixel at the reference height of 1080 px. The real SAV
+# sample pair (004190: a car annotated at 20.367 m whose bird's-eye box centre lies 990 px
+# from the bottom-centre ego point) gives 0.0206 m/px, so the frame spans 1080 * 0.0206 =
+# 22.2 m ahead and +-19.8 m sideways; at another size the frame spans the same metres
+# (m/px = SAV_BEV_M_PER_PX * 1080 / H), see :func:`sav_bev_m_per_px`.
+SAV_BEV_M_PER_PX = 0.0206
 SAV_BEV_REF_HEIGHT = 1080
 SAV_MIN_VISIBLE = 0.75  # frontal visible share a vehicle needs to get an annotation line
 SAV_MODELS = (  # (model name, class, (h, w, l) m); hash = crc32 of the name (GTA's are 32-bit too)
