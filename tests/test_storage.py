@@ -1,0 +1,64 @@
+"""Stores: local and fsspec URLs behave alike; retries only for transient errors."""
+
+import pytest
+
+from monobev_data.pipeline import storage
+from monobev_data.pipeline.storage import Store, retry
+
+
+def test_retry_transient_then_success():
+    calls = []
+
+    def flaky():
+        calls.append(1)
+        if len(calls) < 3:
+            raise ConnectionError("reset by peer")
+        return "ok"
+
+    assert retry(flaky, backoff=0) == "ok" and len(calls) == 3
+
+
+def test_retry_gives_up_and_never_retries_missing_files():
+    calls = []
+
+    def missing():
+        calls.append(1)
+        raise FileNotFoundError("nope")
+
+    with pytest.raises(FileNotFoundError):
+        retry(missing, backoff=0)
+    assert len(calls) == 1
+
+    def down():
+        calls.append(1)
+        raise TimeoutError("slow")
+
+    with pytest.raises(TimeoutError):
+        retry(down, retries=2, backoff=0)
+    assert len(calls) == 1 + 3
+
+
+@pytest.mark.parametrize("kind", ["path", "file_url", "memory"])
+def test_store_round_trip(tmp_path, kind):
+    url = {"path": str(tmp_path / "s"), "file_url": f"file://{tmp_path}/s", "memory": f"memory://{tmp_path.name}/s"}[kind]
+    s = Store(url)
+    s.makedirs()
+    if kind == "memory":
+        s.fs.makedirs(s.root, exist_ok=True)
+    s.write_bytes("a.bin", b"hello world")
+    assert s.read_bytes("a.bin") == b"hello world" and s.read_range("a.bin", 6, 11) == b"world"
+    assert s.exists("a.bin") and not s.exists("b.bin") and s.size("a.bin") == 11
+    got = s.read_many(["a.bin", "b.bin"])
+    assert got["a.bin"] == b"hello world" and isinstance(got["b.bin"], Exception)
+    assert s.listdir() == ["a.bin"]
+    s.rm("a.bin")
+    s.rm("a.bin")  # removing what is gone is fine
+    assert not s.exists("a.bin")
+    if s.local:
+        assert not [p for p in (tmp_path / "s").iterdir()]  # no temporary files left behind
+
+
+def test_display_names_are_what_the_user_typed(tmp_path):
+    assert Store(str(tmp_path)).display("x/y.txt") == f"{tmp_path}/x/y.txt"
+    assert Store("memory://bucket/pre").display("a") == "memory://bucket/pre/a"
+    assert storage.is_url("s3://b/p") and not storage.is_url("/data/kitti")
