@@ -1,15 +1,19 @@
 # Two set-up commands that work on a fresh machine: `make demo` and `make test`.
+SHELL := /bin/bash
+.SHELLFLAGS := -eo pipefail -c
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# pip on these machines warns once per missing local index folder; keep real messages
+QUIET := sed -e '/WARNING: Location .* is ignored/d' 
 
 .PHONY: demo test bench clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --upgrade pip 2>&1 | $(QUIET)
+	$(PY) -m pip install -q -e '.[test]' 2>&1 | $(QUIET)
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -19,6 +23,7 @@ test: $(STAMP)
 	$(PY) -m pytest
 
 bench: $(STAMP)
+	$(PY) -m pip install -q -e '.[test,bench]' 2>&1 | $(QUIET)
 	$(PY) tools/bench/run_all.py --out bench_out
 
 clean:
