@@ -10,10 +10,9 @@ box in camera coordinates (x right, y down, z forward); angles in radians.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-from .errors import InputError
+from .errors import InputError, finite_floats
 
 CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
 LABELED_CLASSES = tuple(c for c in CLASSES if c != "DontCare")
@@ -43,19 +42,6 @@ class KittiObject:
         return self.bbox[3] - self.bbox[1]
 
 
-def _floats(fields: list[str], names: tuple[str, ...], path: str, lineno: int) -> list[float]:
-    out = []
-    for name, text in zip(names, fields):
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(path, lineno, f"field '{name}' is not a number: {text!r}") from None
-        if not math.isfinite(v):
-            raise InputError(path, lineno, f"field '{name}' is not finite: {text!r}")
-        out.append(v)
-    return out
-
-
 _NUMERIC = ("truncated", "occluded", "alpha", "x1", "y1", "x2", "y2", "h", "w", "l", "x", "y", "z", "rotation_y")
 
 
@@ -76,7 +62,7 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     if cls not in CLASSES:
         raise InputError(path, lineno, f"unknown class {cls!r} (allowed: {', '.join(CLASSES)})")
     names = _NUMERIC + (("score",) if len(fields) == 16 else ())
-    v = _floats(fields[1:], names, path, lineno)
+    v = finite_floats(fields[1:], names, path, lineno)
     trunc, occ, alpha, x1, y1, x2, y2, h, w, l, x, y, z, ry = v[:14]
     if x2 < x1 or y2 < y1:
         raise InputError(path, lineno, f"inverted box ({x1}, {y1}, {x2}, {y2}): need x1 <= x2 and y1 <= y2")
@@ -110,7 +96,7 @@ def parse_calib(text: str, path: str = "<calib>") -> dict[str, list[float]]:
         key, sep, rest = ln.partition(":")
         if not sep:
             raise InputError(path, i + 1, f"expected 'KEY: values', got {ln[:40]!r}")
-        out[key.strip()] = _floats(rest.split(), tuple(f"{key.strip()}[{j}]" for j in range(len(rest.split()))), path, i + 1)
+        out[key.strip()] = finite_floats(rest.split(), tuple(f"{key.strip()}[{j}]" for j in range(len(rest.split()))), path, i + 1)
     p2 = out.get("P2")
     if p2 is None:
         raise InputError(path, None, "no P2 line")

@@ -12,12 +12,11 @@ to their frame (0..1). Frame paths are relative to the annotation file's folder.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import PurePosixPath
 
-from .errors import InputError
+from .errors import InputError, finite_floats
 
 N_FIELDS = 14
 _BOX_NAMES = ("front_x_min", "front_y_min", "front_x_max", "front_y_max", "top_x_min", "top_y_min", "top_x_max", "top_y_max")
@@ -59,15 +58,7 @@ def parse_sav_line(line: str, path: str = "<annotations>", index: int = 0) -> Sa
         raise InputError(path, lineno, f"expected {N_FIELDS} comma-separated fields, got {len(fields)}")
     frame = _safe_relpath(fields[0], path, lineno, "frontal frame")
     birdseye = _safe_relpath(fields[1], path, lineno, "bird's-eye frame")
-    values = []
-    for name, text in zip(("distance", "yaw") + _BOX_NAMES, fields[4:]):
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(path, lineno, f"field '{name}' is not a number: {text!r}") from None
-        if not math.isfinite(v):
-            raise InputError(path, lineno, f"field '{name}' is not finite: {text!r}")
-        values.append(v)
+    values = finite_floats(fields[4:], ("distance", "yaw") + _BOX_NAMES, path, lineno)
     distance, yaw = values[:2]
     if distance < 0:
         raise InputError(path, lineno, f"distance must be >= 0 m, got {distance}")
