@@ -8,15 +8,18 @@ from typing import Annotated
 import typer
 
 from . import __version__
-from . import cli_convert, cli_eval, cli_shards, cli_synth, cli_viz
+from . import cli_convert, cli_eval, cli_shards, cli_synth, cli_train, cli_viz
 
 app = typer.Typer(help="monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
                   no_args_is_help=True, pretty_exceptions_enable=False)
 app.add_typer(cli_convert.app, name="convert")
 app.add_typer(cli_synth.app, name="synth")
+app.add_typer(cli_train.app, name="train")
+app.command("predict")(cli_train.predict_cmd)
 app.command("verify")(cli_shards.verify_cmd)
 app.command("head")(cli_shards.head_cmd)
 app.command("eval-kitti")(cli_eval.eval_kitti)
+app.command("eval")(cli_eval.eval_cmd)
 app.command("show")(cli_viz.show_cmd)
 app.command("stats")(cli_viz.stats_cmd)
 

@@ -10,7 +10,7 @@ import json
 import math
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -121,3 +121,29 @@ def eval_kitti(
     out.write_text(json.dumps({"rows": _json_safe(rows), "n_frames": len(frames)}, indent=1) + "\n")
     out.with_suffix(".md").write_text(table)
     sys.stdout.write(table)
+
+
+def eval_cmd(
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", exists=True, dir_okay=False, help="A trainer checkpoint (last.pt/best.pt).")],
+    data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to evaluate on (repeatable).")],
+    out: Annotated[Path, typer.Option("--out", file_okay=False, help="Folder for predictions and results.json / results.md.")],
+    split: Annotated[Optional[str], typer.Option(help="Only this split (e.g. val).")] = None,
+    kitti_gt: Annotated[Optional[Path], typer.Option(help="KITTI label_2 folder or root for the devkit metrics (with DontCare); default: labels rebuilt from the shards.")] = None,
+    iou: Annotated[str, typer.Option("--iou", help="IoU thresholds, comma-separated.")] = "0.5,0.75,0.9",
+    batch_size: Annotated[int, typer.Option(min=1)] = 64,
+    workers: Annotated[int, typer.Option(min=0, help="DataLoader workers.")] = 0,
+) -> None:
+    """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
+    from .evaluate import evaluate_run, markdown
+
+    try:
+        ious = _parse_list(iou, "--iou", float)
+        kitti_eval.validate_options(["Car"], ious)
+        result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, workers=workers, split=split)
+    except (InputError, ValueError, FileNotFoundError, OSError) as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    text = markdown(result)
+    (out / "results.json").write_text(json.dumps(result, indent=1, sort_keys=True) + "\n")
+    (out / "results.md").write_text(text)
+    sys.stdout.write(text)

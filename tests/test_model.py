@@ -203,3 +203,20 @@ def test_load_backbone_weights_errors(tmp_path):
         load_backbone_weights(net, not_dict)
     with pytest.raises(FileNotFoundError, match="nope.pth"):
         load_backbone_weights(net, tmp_path / "nope.pth")
+
+
+def test_br3_input_enc_ignores_backbone_features():
+    import torch
+
+    from monobev_data.train.model import ModelConfig, MonoBEVNet
+
+    torch.manual_seed(0)
+    m = MonoBEVNet(ModelConfig(backbone="resnet18", br3_input="enc", dropout=0.0)).eval()
+    box = torch.tensor([[-0.2, 0.1, 0.3, 0.4]])
+    a = m(front_box=box, features=torch.randn(1, 512))["top"]
+    b = m(front_box=box, features=torch.randn(1, 512))["top"]
+    assert torch.equal(a, b)
+    paper = MonoBEVNet(ModelConfig(backbone="resnet18", dropout=0.0)).eval()
+    assert not torch.equal(paper(front_box=box, features=torch.randn(1, 512))["top"], paper(front_box=box, features=torch.randn(1, 512))["top"])
+    with pytest.raises(ValueError, match="br3_input 'box' is not one of"):
+        ModelConfig(br3_input="box")

@@ -33,6 +33,7 @@ BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 20
 # map and the deep representation", so every reading is a named, switchable choice. Parts:
 #   feat: BR-1 feature (D)   enc: BR-2 front-box encoding (256)
 #   top:  BR-3 top-box estimate (4)   box: the raw normalised front box (4)
+BR3_INPUTS: dict[str, tuple[str, ...]] = {"feat+enc": ("feat", "enc"), "enc": ("enc",)}
 BR4_INPUTS: dict[str, tuple[str, ...]] = {
     "feat+top": ("feat", "enc", "top"),  # default: BR-3's own input plus BR-3's estimate
     "feat": ("feat",),  # appearance only: BR-4 ignores both box branches
@@ -60,12 +61,19 @@ class ModelConfig:
     target_hidden: int = 1024  # BR-4 hidden width (paper: unstated)
     target_layers: int = 8  # BR-4 depth incl. the 8-d output layer (paper: 8)
     dropout: float = 0.25  # after every FC layer but a head's output layer (paper)
+    # What BR-3 sees. "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding). "enc"
+    # (front box only) is for runs without ImageNet weights: a random-init BR-1 gives
+    # noise features the heads memorise (measured: 7-9% of held-out SAV top boxes at
+    # IoU > 0.5 with "feat+enc" vs ~90% with "enc"; README, Training).
+    br3_input: str = "feat+enc"
     br4_input: str = "feat+top"  # a key of BR4_INPUTS: what BR-4 sees
     depth_loss_weight: float = 0.1  # weight of the depth-aware term in stage2_loss; 0 turns it off
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
             raise ValueError(f"backbone {self.backbone!r} is not one of {sorted(BACKBONES)}")
+        if self.br3_input not in BR3_INPUTS:
+            raise ValueError(f"br3_input {self.br3_input!r} is not one of {list(BR3_INPUTS)}")
         if self.br4_input not in BR4_INPUTS:
             raise ValueError(f"br4_input {self.br4_input!r} is not one of {sorted(BR4_INPUTS)}")
         if not 0.0 <= self.dropout < 1.0:
@@ -79,6 +87,11 @@ class ModelConfig:
     def feature_dim(self) -> int:
         """D, the BR-1 feature width."""
         return BACKBONES[self.backbone]
+
+    @property
+    def br3_in_dim(self) -> int:
+        """Width of BR-3's input vector for ``br3_input``."""
+        return sum({"feat": self.feature_dim, "enc": self.box_hidden}[p] for p in BR3_INPUTS[self.br3_input])
 
     @property
     def br4_in_dim(self) -> int:
@@ -131,7 +144,8 @@ class MonoBEVNet(nn.Module):
         self.br4_parts = BR4_INPUTS[c.br4_input]
         self.backbone = build_backbone(c.backbone)  # BR-1
         self.box_encoder = mlp(4, c.box_hidden, c.box_hidden, c.box_layers, c.dropout, tanh=False)  # BR-2
-        self.top_head = mlp(c.feature_dim + c.box_hidden, c.top_hidden, 4, c.top_layers, c.dropout, tanh=True)  # BR-3
+        self.br3_parts = BR3_INPUTS[c.br3_input]
+        self.top_head = mlp(c.br3_in_dim, c.top_hidden, 4, c.top_layers, c.dropout, tanh=True)  # BR-3
         self.target_head = mlp(c.br4_in_dim, c.target_hidden, 8, c.target_layers, c.dropout, tanh=True)  # BR-4
         self.stage: int = 0
         self._frozen: tuple[nn.Module, ...] = ()
@@ -159,8 +173,8 @@ class MonoBEVNet(nn.Module):
             raise ValueError(f"features have width {feat.shape[-1]}, {self.config.backbone} gives {self.config.feature_dim}")
         front_box = front_box.to(feat.dtype)
         enc = self.box_encoder(front_box)
-        top = self.top_head(torch.cat([feat, enc], dim=1))
-        parts = {"feat": feat, "enc": enc, "top": top, "box": front_box}
+        parts = {"feat": feat, "enc": enc, "box": front_box}
+        top = parts["top"] = self.top_head(torch.cat([parts[p] for p in self.br3_parts], dim=1))
         target = self.target_head(torch.cat([parts[p] for p in self.br4_parts], dim=1))
         return {"top": top, "target": target}
 

@@ -1,0 +1,185 @@
+"""The trainer, predict and their CLI on tiny synthetic shards (resnet18, random init, CPU).
+
+One stage-1 run with cached features is shared by most tests; runs that need their own
+RUN_DIR copy its feature cache (a matching fingerprint is reused), so BR-1 runs over the
+crops only a few times in the whole module.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+from monobev_data.pipeline.kitti import parse_label_file
+from monobev_data.train.model import ModelConfig
+from monobev_data.train.predict import predict
+from monobev_data.train.trainer import TrainConfig, load_checkpoint, train
+
+synth_io = pytest.importorskip("monobev_data.pipeline.synth_io")
+
+SMALL = ModelConfig(backbone="resnet18", top_hidden=128, target_hidden=128, dropout=0.0)  # memorise fast
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> dict[str, str]:
+    root = tmp_path_factory.mktemp("shards")
+    synth_io.write_sav(root / "sav", 6, seed=1, size=(320, 180))
+    synth_io.write_kitti(root / "kitti", 3, seed=3)
+    convert_sav(root / "sav", root / "sav_sh", Options("sav", shard_size=8), progress=False)
+    convert_kitti(root / "kitti", root / "kitti_sh", Options("kitti", shard_size=8), progress=False)
+    return {"sav": str(root / "sav_sh"), "kitti": str(root / "kitti_sh"), "root": str(root)}
+
+
+def cfg(**kw) -> TrainConfig:
+    base = dict(backbone="resnet18", model=SMALL, batch_size=4, lr=0.003, augment=False, seed=0)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def stage1_run(shards, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("s1") / "run"
+    train(cfg(data=[shards["sav"]], val_data=[shards["sav"]], out=str(out), cache_features=True,
+              standardize_features=True, epochs=15))
+    return out
+
+
+def metrics(out: Path) -> list[dict]:
+    return [json.loads(ln) for ln in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_stage1_loss_falls_with_cached_features(stage1_run):
+    m = metrics(stage1_run)
+    assert [r["epoch"] for r in m] == list(range(15))
+    assert m[-1]["train_loss"] < 0.3 * m[0]["train_loss"], [r["train_loss"] for r in m]
+    assert all(r["stage"] == 1 and r["val_loss"] is not None and r["samples_per_s"] > 0 for r in m)
+
+
+def test_run_dir_files_and_weights_only_checkpoints(stage1_run):
+    assert (stage1_run / "loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    conf = json.loads((stage1_run / "config.json").read_text())
+    assert conf["stage"] == 1 and conf["model"]["backbone"] == "resnet18" and conf["cache_features"]
+    assert (stage1_run / "features" / "train.json").exists()
+    for name in ("last.pt", "best.pt"):
+        ck = torch.load(stage1_run / name, weights_only=True)
+        assert ck["config"] == conf
+        assert set(ck) >= {"model", "optimizer", "scheduler", "epoch", "step", "config", "resume", "feature_norm"}
+        assert ck["resume"]["version"] == 1 and ck["resume"]["step"] == ck["step"]
+        assert ck["feature_norm"]["mean"].shape == (512,)
+    last = torch.load(stage1_run / "last.pt", weights_only=True)
+    assert last["epoch"] == 15 and last["step"] == metrics(stage1_run)[-1]["steps"]
+
+
+def _copy_cache(src: Path, dst: Path) -> None:
+    dst.mkdir(parents=True)
+    shutil.copytree(src / "features", dst / "features")
+
+
+def test_resume_with_cache_matches_straight_run(stage1_run, shards, tmp_path):
+    """2 epochs straight vs stopped mid-epoch (max_steps) + resumed to 1 epoch + resumed to 2."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        _copy_cache(stage1_run, d)
+    common = dict(data=[shards["sav"]], cache_features=True, standardize_features=True, views=1)
+    train(cfg(out=str(a), epochs=2, **common))
+    train(cfg(out=str(b), epochs=2, max_steps=3, **common))
+    assert torch.load(b / "last.pt", weights_only=True)["resume"]["epoch_step"] == 3
+    train(cfg(out=str(b), epochs=1, resume=True, **common))
+    train(cfg(out=str(b), epochs=2, resume=True, **common))
+    ka, kb = (torch.load(d / "last.pt", weights_only=True) for d in (a, b))
+    assert ka["step"] == kb["step"] == metrics(a)[-1]["steps"]
+    assert [r["epoch"] for r in metrics(b)] == [0, 1]
+    assert metrics(a)[-1]["train_loss"] == pytest.approx(metrics(b)[-1]["train_loss"], rel=1e-6)
+    for k, v in ka["model"].items():
+        assert torch.equal(v, kb["model"][k]), k
+
+
+def test_resume_streaming_with_augmentation(shards, tmp_path):
+    """No cache: BR-1 runs each step, augmentation on, the stream resumed mid-epoch."""
+    sub = [shards["kitti"]]
+    common = dict(data=sub, augment=True, augment_p=0.5, batch_size=4, lr=0.001)
+    train(cfg(out=str(tmp_path / "a"), epochs=2, **common))
+    train(cfg(out=str(tmp_path / "b"), epochs=2, max_steps=1, **common))
+    st = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["resume"]
+    assert st["epoch_step"] == 1 and st["stream"]["consumed"]
+    train(cfg(out=str(tmp_path / "b"), epochs=2, resume=True, **common))
+    ka, kb = (torch.load(tmp_path / d / "last.pt", weights_only=True) for d in "ab")
+    assert ka["step"] == kb["step"] > 2
+    for k, v in ka["model"].items():
+        assert torch.equal(v, kb["model"][k]), k
+
+
+def test_stage2_trains_only_br4_then_predict(stage1_run, shards, tmp_path):
+    out = tmp_path / "s2"
+    train(cfg(stage=2, init=str(stage1_run / "best.pt"), data=[shards["kitti"]], out=str(out),
+              cache_features=True, epochs=2, model=ModelConfig()))
+    s1 = torch.load(stage1_run / "best.pt", weights_only=True)["model"]
+    s2 = torch.load(out / "last.pt", weights_only=True)
+    assert s2["config"]["stage"] == 2 and s2["config"]["model"]["top_hidden"] == 128  # architecture from --init
+    changed = {k.split(".")[0] for k, v in s2["model"].items() if not torch.equal(v, s1[k])}
+    assert changed == {"target_head"}
+    assert metrics(out)[-1]["stage"] == 2
+
+    pred = tmp_path / "pred"
+    summary = predict(out / "last.pt", [shards["kitti"]], pred, batch_size=8, kitti_frames=["999999"])
+    t = pq.read_table(pred / "predictions.parquet").to_pylist()
+    assert len(t) == summary["objects"] > 0
+    for r in t:
+        assert len(r["pred_top_box"]) == 4 and len(r["pred_target"]) == 8
+        assert r["top_box_frame"] == "kitti_bev_80x100m" and len(r["pred_top_box_m"]) == 4
+        assert (r["top_iou"] is None) == (r["gt_top_box"] is None)
+        assert -np.pi <= r["pred_alpha"] < np.pi and r["pred_location"][2] > 0
+    frames = {r["frame"] for r in t}
+    files = {p.stem: p for p in (pred / "kitti").glob("*.txt")}
+    assert set(files) == frames | {"999999"} and files["999999"].read_text() == ""
+    for f in frames:
+        text = files[f].read_text()
+        objs = parse_label_file(text, str(files[f]), result=True)
+        rows = sorted((r for r in t if r["frame"] == f), key=lambda r: r["object_index"])
+        assert [o.cls for o in objs] == [r["class"] for r in rows]
+        assert all(len(ln.split()) == 16 and o.score == 1.0 for ln, o in zip(text.splitlines(), objs))
+        assert objs[0].rotation_y == pytest.approx(rows[0]["pred_rotation_y"], abs=1e-4)
+
+
+def test_predict_stage1_has_no_3d_columns(stage1_run, shards, tmp_path):
+    s = predict(stage1_run / "best.pt", shards["sav"], tmp_path / "p", batch_size=16)
+    t = pq.read_table(tmp_path / "p" / "predictions.parquet")
+    assert "pred_location" not in t.column_names and s["kitti_dir"] is None
+    assert t.column("pred_top_box_m").null_count == len(t)  # the SAV frame has no metric mapping
+    assert t.column("top_iou").null_count == 0
+
+
+def test_cli(stage1_run, shards, tmp_path):
+    from typer.testing import CliRunner
+
+    from monobev_data.pipeline import cli_train
+
+    runner = CliRunner()
+    r = runner.invoke(cli_train.app, ["stage1", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
+    r = runner.invoke(cli_train.app, ["stage2", "--data", shards["kitti"], "--out", str(tmp_path / "o"),
+                                      "--init", str(tmp_path / "missing.pt")])
+    assert r.exit_code == 2 and "checkpoint not found" in r.output
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    import typer
+
+    app = typer.Typer()
+    app.command("predict")(cli_train.predict_cmd)
+    app.command("noop")(lambda: None)
+    r = runner.invoke(app, ["predict", "--checkpoint", str(bad), "--data", shards["sav"], "--out", str(tmp_path / "p")])
+    assert r.exit_code == 2 and r.output.startswith("error:") and "Traceback" not in r.output
+    # a real (cached) run through the command line
+    _copy_cache(stage1_run, tmp_path / "cli")
+    r = runner.invoke(cli_train.app, ["stage1", "--data", shards["sav"], "--out", str(tmp_path / "cli"),
+                                      "--backbone", "resnet18", "--cache-features", "--standardize-features",
+                                      "--epochs", "1", "--batch-size", "4", "--lr", "0.001", "--no-augment"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "cli" / "config.json").read_text())["lr"] == 0.001
+    assert "reusing" in r.output

@@ -1,0 +1,151 @@
+"""Predictions of a trained checkpoint on shard data: a Parquet table and KITTI result files.
+
+``OUT/predictions.parquet``, one row per object (crop): key, dataset, split, frame,
+object_index, class, top_box_frame, pred_top_box (4, normalised), pred_top_box_m (4,
+(xmin, zmin, xmax, zmax) metres; only for the metric KITTI top-box frame, else null),
+gt_top_box (null where unlabelled), top_iou (axis-aligned IoU of pred vs gt top box, null
+where gt is null), and for stage-2 checkpoints pred_target (8), pred_location (x, y, z m),
+pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
+
+``OUT/kitti/<frame>.txt`` for KITTI data (stage-2 checkpoints), the 16-field result format:
+``class -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score``. The model predicts no 2D box,
+so bbox is the ground-truth ``front_box_px`` of the crop, and truncation and occlusion are
+the ground truth's too (the devkit's -1 -1 for "unknown" is rejected by
+``pipeline.kitti.parse_label_line``, and the evaluation reads neither from results); the score is 1.0 for every object (the model has no confidence output, and every
+crop is a given detection). One line per object, sorted by object_index; every frame that
+has a sample in the data gets a file, and so does every frame listed in ``kitti_frames``
+(empty if it has no objects).
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader
+
+from monobev_data.pipeline.stream import open_dataset
+from monobev_data.pipeline.targets import alpha_from_rotation, decode_target, top_box_to_metres
+
+from .augment import annotation_arrays, to_tensor
+from .trainer import load_checkpoint, model_from_checkpoint, normalize_features
+
+META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
+        "truncated", "occluded")
+MIN_DIM_M = 0.01  # a saturated tanh decodes to a zero size; KITTI files need positive h w l
+KITTI_TOP_FRAME = "kitti_bev_80x100m"
+SCORE = 1.0
+
+
+def _transform(item: dict) -> dict:
+    ann = item["json"]
+    arr = annotation_arrays(ann)
+    return {"image": to_tensor(item["front"]), "front_box": torch.from_numpy(arr["front_box"]),
+            "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
+
+
+def _collate(items: list[dict]) -> dict:
+    return {"image": torch.stack([i["image"] for i in items]), "front_box": torch.stack([i["front_box"] for i in items]),
+            "meta": [i["meta"] for i in items], "gt_top_box": [i["gt_top_box"] for i in items]}
+
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Element-wise axis-aligned IoU of (N,4) x1 y1 x2 y2 boxes -> (N,)."""
+    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = iw * ih
+    area = lambda x: np.clip(x[:, 2] - x[:, 0], 0, None) * np.clip(x[:, 3] - x[:, 1], 0, None)  # noqa: E731
+    union = area(a) + area(b) - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hwl, xyz, ry: float,
+               score: float = SCORE) -> str:
+    """One 16-field KITTI result line (h w l floored at MIN_DIM_M)."""
+    hwl = [max(float(v), MIN_DIM_M) for v in hwl]
+    vals = [alpha, *bbox, *hwl, *xyz, ry, score]
+    return f"{cls} {truncated:.2f} {int(occluded)} " + " ".join(f"{v:.6g}" for v in vals)
+
+
+def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
+            device: str = "auto", kitti_frames=None) -> dict:
+    """Run ``checkpoint`` over every sample of ``data_urls``; write the files the module
+    docstring lists. Returns {objects, frames, stage, parquet, kitti_dir or None}."""
+    ck = load_checkpoint(checkpoint)
+    stage = int(ck["config"]["stage"])
+    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    model = model_from_checkpoint(ck).to(dev).eval()
+    norm = ck.get("feature_norm")
+    urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
+    if not urls:
+        raise ValueError("no data: give at least one --data URL")
+    ds = open_dataset(urls, split=split, transform=_transform)
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=_collate)
+    meta, gt, top, target = [], [], [], []
+    with torch.no_grad():
+        for b in loader:
+            feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)
+            o = model(front_box=b["front_box"].to(dev), features=feat)
+            top.append(o["top"].cpu().double().numpy())
+            target.append(o["target"].cpu().double().numpy())
+            meta += b["meta"]
+            gt += b["gt_top_box"]
+    n = len(meta)
+    top = np.concatenate(top) if n else np.zeros((0, 4))
+    target = np.concatenate(target) if n else np.zeros((0, 8))
+
+    has_gt = np.array([g is not None for g in gt], dtype=bool)
+    gt_arr = np.array([g if g is not None else [0.0] * 4 for g in gt], dtype=np.float64).reshape(-1, 4)
+    iou = box_iou(top, gt_arr)
+    cols = {k: [m[k] for m in meta] for k in META if k not in ("front_box_px", "truncated", "occluded")}
+    cols["pred_top_box"] = top.tolist()
+    cols["pred_top_box_m"] = [list(top_box_to_metres(t)) if m["top_box_frame"] == KITTI_TOP_FRAME else None
+                              for t, m in zip(top, meta)]
+    cols["gt_top_box"] = [list(map(float, g)) if g is not None else None for g in gt]
+    cols["top_iou"] = [float(v) if h else None for v, h in zip(iou, has_gt)]
+    decoded = []
+    if stage == 2:
+        for t in target:
+            (x, y, z), hwl, ry = decode_target(t)
+            decoded.append(((x, y, z), hwl, ry, alpha_from_rotation(ry, x, z)))
+        cols["pred_target"] = target.tolist()
+        cols["pred_location"] = [list(map(float, d[0])) for d in decoded]
+        cols["pred_dimensions_hwl"] = [list(map(float, d[1])) for d in decoded]
+        cols["pred_rotation_y"] = [float(d[2]) for d in decoded]
+        cols["pred_alpha"] = [float(d[3]) for d in decoded]
+    vec = lambda k: pa.list_(pa.float64(), k)  # noqa: E731
+    types = {"object_index": pa.int64(), "pred_top_box": vec(4), "pred_top_box_m": vec(4), "gt_top_box": vec(4),
+             "top_iou": pa.float64(), "pred_target": vec(8), "pred_location": vec(3), "pred_dimensions_hwl": vec(3),
+             "pred_rotation_y": pa.float64(), "pred_alpha": pa.float64()}
+    table = pa.table({k: pa.array(v, type=types.get(k, pa.string())) for k, v in cols.items()})
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / "predictions.parquet.tmp"
+    pq.write_table(table, tmp)
+    os.replace(tmp, out / "predictions.parquet")
+
+    kitti_dir = None
+    frames = {(m["dataset"], m["frame"]) for m in meta}
+    if stage == 2 and (any(m["dataset"] == "kitti" for m in meta) or kitti_frames):
+        kitti_dir = out / "kitti"
+        kitti_dir.mkdir(exist_ok=True)
+        lines: dict[str, list[tuple[int, str]]] = defaultdict(list)
+        for m, d in zip(meta, decoded):
+            if m["dataset"] != "kitti":
+                continue
+            xyz, hwl, ry, alpha = d
+            trunc, occ = m["truncated"] or 0.0, m["occluded"] or 0
+            lines[m["frame"]].append((m["object_index"],
+                                      kitti_line(m["class"], trunc, occ, alpha, m["front_box_px"], hwl, xyz, ry)))
+        for f in set(lines) | set(kitti_frames or ()):
+            text = "".join(ln + "\n" for _, ln in sorted(lines.get(f, [])))
+            (kitti_dir / f"{f}.txt.tmp").write_text(text)
+            os.replace(kitti_dir / f"{f}.txt.tmp", kitti_dir / f"{f}.txt")
+    return {"objects": n, "frames": len(frames), "stage": stage, "parquet": str(out / "predictions.parquet"),
+            "kitti_dir": str(kitti_dir) if kitti_dir else None,
+            "top_iou_over_0.5": float((iou[has_gt] > 0.5).mean()) if has_gt.any() else None}
