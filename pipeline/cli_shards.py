@@ -33,7 +33,7 @@ def head_cmd(url: Url, n: Annotated[int, typer.Option("-n", min=0, help="How man
     from .stream import open_dataset
 
     with fail():
-        ds = open_dataset(url, split=split, decode=False)
+        ds = open_dataset(url, split=split, decode=False, images=())
         for i, item in enumerate(ds):
             if i >= n:
                 break

@@ -19,7 +19,7 @@ def _canvas_from_crops(url: str, rows: list[dict]) -> np.ndarray:
     w, h = rows[0]["image_size"]
     img = np.full((h, w, 3), 96, np.uint8)
     want = {r["key"]: r for r in rows}
-    for item in open_dataset(url):
+    for item in open_dataset(url, images=("front",)):
         r = want.get(item["__key__"])
         if r:
             x1, y1, x2, y2 = r["crop_window"]

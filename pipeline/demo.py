@@ -59,7 +59,7 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
 
     crops, caps = [], []
     for url, n in ((kitti_shards, 24), (sav_shards, 16)):
-        for i, item in enumerate(open_dataset(str(url), shuffle=True, seed=0, buffer_size=64)):
+        for i, item in enumerate(open_dataset(str(url), shuffle=True, seed=0, buffer_size=64, images=("front",))):
             if i >= n:
                 break
             crops.append(item["front"])

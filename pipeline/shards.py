@@ -44,14 +44,6 @@ def dumps(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, allow_nan=False, separators=(",", ":"), ensure_ascii=False).encode()
 
 
-def sha256_file(path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
-
-
 def sha256_stream(f, chunk: int = 1 << 20) -> tuple[str, int]:
     """(sha256 hex, bytes) of a binary file object, read in chunks."""
     h, n = hashlib.sha256(), 0
@@ -61,15 +53,32 @@ def sha256_stream(f, chunk: int = 1 << 20) -> tuple[str, int]:
     return h.hexdigest(), n
 
 
+class _HashingWriter:
+    """A write-only file that hashes what passes through, so a shard is never re-read."""
+
+    def __init__(self, f):
+        self._f, self.sha, self.size = f, hashlib.sha256(), 0
+
+    def write(self, b) -> int:
+        self.sha.update(b)
+        self.size += len(b)
+        return self._f.write(b)
+
+    def tell(self) -> int:
+        return self.size
+
+
 class ShardWriter:
     """Writes one shard: ``<stem>.tar`` (samples) and ``<stem>.parquet`` (one row each).
 
     ``add(sample, files)``: ``sample`` is the schema dict, ``files`` maps extensions
     (``"front.jpg"``, ``"top.jpg"``) to bytes; ``<key>.json`` is added from the sample.
     ``close()`` commits both files and returns the manifest's shard record.
+    ``validate``: "first" checks the first sample of the shard against the schema (the
+    samples are built by one code path, tested against it in full), "all" every sample.
     """
 
-    def __init__(self, out: Store, split: str, index: int, *, validate: bool = True):
+    def __init__(self, out: Store, split: str, index: int, *, validate: str = "first"):
         self.out = out
         self.split, self.stem = split, shard_stem(split, index)
         self.tar_name, self.table_name = f"{self.stem}.tar", f"{self.stem}.parquet"
@@ -77,7 +86,8 @@ class ShardWriter:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.stem}.tar.tmp-", dir=stage)
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
-        self._tar = tarfile.open(fileobj=self._file, mode="w", format=tarfile.PAX_FORMAT)
+        self._hashed = _HashingWriter(self._file)
+        self._tar = tarfile.open(fileobj=self._hashed, mode="w", format=tarfile.PAX_FORMAT)
         self._rows: list[dict] = []
         self._keys: set[str] = set()
         self._validate = validate
@@ -92,7 +102,7 @@ class ShardWriter:
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
         key = sample["key"]
         assert key not in self._keys, f"duplicate key {key} in shard {self.stem}"
-        if self._validate:
+        if self._validate == "all" or (self._validate == "first" and not self._rows):
             schemas.validate(sample, schemas.SAMPLE_SCHEMA)
         self._keys.add(key)
         members = {f"{key}.{ext}": data for ext, data in files.items()}
@@ -111,7 +121,8 @@ class ShardWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._file.close()
-        tar_sha, tar_bytes = sha256_file(self._tmp), self._tmp.stat().st_size
+        tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
+        assert tar_bytes == self._tmp.stat().st_size, "tar bytes written and hashed disagree"
         table = pa.Table.from_pylist(self._rows, schema=schemas.arrow_schema())
         buf = pa.BufferOutputStream()
         pq.write_table(table, buf, compression="zstd")

@@ -73,7 +73,8 @@ class ShardStream(IterableDataset):
     collation) so that ``advance`` can count them."""
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
-                 buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True):
+                 buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
+                 images: tuple[str, ...] | None = None):
         self.shards: list[tuple[str, str, int]] = []  # (dataset url, shard name, samples)
         self.manifests = []
         for url in urls:
@@ -85,6 +86,8 @@ class ShardStream(IterableDataset):
             raise ValueError(f"split {split!r} not in {', '.join(urls)} (splits: {', '.join(have)})")
         self.shuffle, self.seed, self.buffer_size = shuffle, seed, max(1, buffer_size)
         self.transform, self.decode = transform, decode
+        # Which image members to read ("front", "top"); the others are never extracted or decoded.
+        self.images = None if images is None else tuple(images)
         self.epoch = 0
         self._start: dict[int, int] = {}  # stream -> samples already consumed this epoch
         self._consumed: dict[int, int] = {}
@@ -180,13 +183,19 @@ class ShardStream(IterableDataset):
                             else:
                                 yield key, members
                         key, members = k, {}
-                    if not skip:
+                    if not skip and self._wanted(m.name):
                         members[m.name] = tf.extractfile(m).read()
                 if key is not None:
                     if skip:
                         skip -= 1
                     else:
                         yield key, members
+
+    def _wanted(self, name: str) -> bool:
+        if self.images is None:
+            return True
+        ext = name.split(".", 1)[1]
+        return not ext.endswith(("jpg", "png")) or ext.split(".")[0] in self.images
 
     def _items(self, shard_ids: list[int], every: int, offset: int, first: int):
         """Stream items from position ``first``: raw sample j is position j // every when
@@ -238,10 +247,13 @@ def merge_states(states: list[dict]) -> dict:
 
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
-                 buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True) -> ShardStream:
+                 buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
+                 images: tuple[str, ...] | None = None) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
+    ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
-    return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform, decode=decode)
+    return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
+                       decode=decode, images=images)

@@ -59,3 +59,25 @@ def test_hugging_face_datasets_reads_the_shards(tmp_path, monkeypatch):
                                cache_dir=str(tmp_path / "hf"))
     assert ds.num_rows == 2 and ds[1]["__key__"] == "kitti_000000_001"
     assert ds[0]["front.jpg"].size == (224, 224) and ds[0]["json"]["class"] == "Car"
+
+
+def test_shard_writer_validates_per_its_setting(tmp_path):
+    from monobev_data.pipeline.shards import ShardWriter
+    from monobev_data.pipeline.storage import Store
+
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
+    C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
+    import tarfile
+    with tarfile.open(tmp_path / "o/training-000000.tar") as tf:
+        good = json.loads(tf.extractfile("kitti_000000_000.json").read())
+    bad = {**good, "key": "second", "difficulty": 7}
+    w = ShardWriter(Store(str(tmp_path)), "x", 0, validate="all")
+    w.add(good, {})
+    with pytest.raises(ValueError, match="difficulty"):
+        w.add(bad, {})
+    w.abort()
+    w = ShardWriter(Store(str(tmp_path)), "y", 0)  # "first": the first sample is checked
+    with pytest.raises(ValueError, match="difficulty"):
+        w.add({**bad, "key": "first"}, {})
+    w.abort()
+    assert not list(tmp_path.glob(".*tmp*"))

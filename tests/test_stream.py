@@ -106,3 +106,10 @@ def test_split_filter_and_errors(shards, tmp_path):
     with pytest.raises(FileNotFoundError, match="no manifest"):
         open_dataset(str(tmp_path))
     assert len(open_dataset([shards, shards])) == 180
+
+
+def test_images_selects_members(shards):
+    x = next(iter(open_dataset(shards, images=("front",))))
+    assert "front" in x and "top" not in x and x["json"]["key"] == x["__key__"]
+    raw = next(iter(open_dataset(shards, decode=False, images=())))
+    assert sorted(raw) == sorted([f"{raw['__key__']}.json", "__key__", "__stream__", "__streams__", "__workers__", "__pos__"])

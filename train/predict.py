@@ -84,7 +84,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
-    ds = open_dataset(urls, split=split, transform=_transform)
+    ds = open_dataset(urls, split=split, transform=_transform, images=("front",))
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=_collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad():

@@ -228,7 +228,7 @@ class StreamBatches:
         self.cfg, self.world, self.train = cfg, world, train
         self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
-                               transform=self.transform)
+                               transform=self.transform, images=("front",))
 
     def steps(self, epoch: int) -> int:
         self.ds.set_epoch(epoch)
@@ -354,7 +354,7 @@ def build_feature_cache(cfg: TrainConfig, model: MonoBEVNet, device: torch.devic
     barrier()
     t0 = time.time()
     tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True)
-    ds = open_dataset(urls, split=split, transform=tf)
+    ds = open_dataset(urls, split=split, transform=tf, images=("front",))
     n_rows = 0
     for view in range(views):
         # view 0 is the crop as stored; later views are augmented (seeded by view and key)

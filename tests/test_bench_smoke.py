@@ -1,0 +1,72 @@
+"""Smoke run of every benchmark (issue 7) at minimal sizes: structure only, never timings."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parent.parent / "tools" / "bench"
+
+
+def _load(name: str):
+    if str(BENCH) not in sys.path:
+        sys.path.insert(0, str(BENCH))
+    return importlib.import_module(name)
+
+
+def _positive(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x > 0
+
+
+@pytest.fixture(scope="module")
+def bench(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench_out")
+    return _load("run_all").main(["--quick", "--out", str(out)]), out
+
+
+def test_bench_json_written(bench):
+    result, out = bench
+    data = json.loads((out / "bench.json").read_text())
+    assert set(data["results"]) == {"convert", "stream", "train", "memory"}
+    for k in ("platform", "cpu_count", "python", "torch"):
+        assert k in data["machine"]
+    assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
+
+
+def test_convert_rows(bench):
+    rows = bench[0]["results"]["convert"]["rows"]
+    assert [r["dataset"] for r in rows] == ["kitti", "sav"]
+    for r in rows:
+        assert r["objects"] > 0 and r["decoded_frames"] > 0
+        assert _positive(r["ours_vs_floor"]) and _positive(r["naive_vs_ours"])
+
+
+def test_stream_rows(bench):
+    rows = {r["loader"]: r for r in bench[0]["results"]["stream"]["rows"]}
+    for name in ("ours", "ours_front_only", "floor", "naive"):
+        assert _positive(rows[name]["samples_per_s"]), name
+    for name in ("floor", "naive"):
+        assert _positive(rows[name]["ratio"])
+    for peer in ("mds", "litdata"):  # optional packages (.[bench]): a row either way
+        r = rows[peer]
+        if r.get("unavailable"):
+            assert isinstance(r["unavailable"], str)
+        else:
+            assert _positive(r["samples_per_s"]) and _positive(r["ratio"])
+
+
+def test_train_cache_row(bench):
+    t = bench[0]["results"]["train"]
+    assert _positive(t["ratio"])
+
+
+def test_memory_rows(bench):
+    m = bench[0]["results"]["memory"]
+    assert len(m["convert"]) == 2 and all(_positive(r["peak_rss_mb"]) for r in m["convert"])
+    assert len(m["stream"]) >= 2 and all(_positive(r["rss_mb"]) for r in m["stream"])
+    assert all(_positive(r["ratio"]) for r in m["rows"])

@@ -1,0 +1,130 @@
+"""Every benchmark of issue 7 in one run: one table of ratios next to their goals + bench.json.
+
+    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory]
+
+Sizes are each benchmark's flags; pass them through with e.g. ``--convert "--frames 400"``.
+Every ratio is measured against baselines measured in the same run, on this machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import platform
+import shlex
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from common import print_table  # noqa: E402
+
+ROOT = HERE.parent.parent
+QUICK = {  # minimal sizes (the smoke test)
+    "convert": "--frames 6 --repeats 1 --naive-objects 8 --shard-size 8 --workers 1",
+    "stream": "--frames 4 --repeat 2 --shard-size 16 --naive-samples 16 --workers 1 --repeats 1",
+    "train": "--samples 32 --cache-epochs 1 --workers 0",
+    "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
+}
+
+
+def _load(path: Path, name: str):
+    """Import ``path`` under its own module name (its folder on sys.path), so spawn pools
+    can pickle its functions by name."""
+    if str(path.parent) not in sys.path:
+        sys.path.insert(0, str(path.parent))
+    return importlib.import_module(path.stem)
+
+
+def machine() -> dict:
+    info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(), "python": platform.python_version()}
+    try:
+        import torch
+
+        info["torch"] = torch.__version__
+    except ImportError:
+        info["torch"] = None
+    try:
+        info["load_avg_at_start"] = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        pass
+    return info
+
+
+def _train_cache(argv: list[str]) -> dict:
+    """The other engineer's tools/bench_feature_cache.py when it offers main(argv) -> dict with
+    a ratio; otherwise tools/bench/train_cache.py."""
+    other = ROOT / "tools" / "bench_feature_cache.py"
+    if other.exists():
+        try:
+            mod = _load(other, "bench_feature_cache")
+            if hasattr(mod, "main"):
+                r = mod.main(argv)
+                if isinstance(r, dict) and isinstance(r.get("ratio"), (int, float)):
+                    return {**r, "source": "tools/bench_feature_cache.py"}
+        except SystemExit:
+            pass
+        except Exception as e:  # noqa: BLE001 - fall back to our own measurement
+            print(f"tools/bench_feature_cache.py failed ({type(e).__name__}: {e}); using tools/bench/train_cache.py")
+    return _load(HERE / "train_cache.py", "train_cache").main(argv)
+
+
+def summarize(results: dict) -> list[dict]:
+    """One row per ratio: benchmark, what it is, measured, goal, met."""
+    rows = []
+    for r in results.get("convert", {}).get("rows", []):
+        rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours time / decode floor",
+                     "measured": r["ours_vs_floor"], "goal": "<= 1.25", "met": r["ours_vs_floor"] <= 1.25})
+        rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours obj/s / naive obj/s",
+                     "measured": r["naive_vs_ours"], "goal": "(info)", "met": ""})
+    for r in results.get("stream", {}).get("rows", []):
+        if r.get("unavailable"):
+            rows.append({"benchmark": "stream", "ratio_is": f"ours / {r['loader']}", "measured": f"unavailable: {r['unavailable']}",
+                         "goal": ">= 1.0", "met": ""})
+        elif "ratio" in r:
+            rows.append({"benchmark": "stream", "ratio_is": r["ratio_is"] + " samples/s", "measured": r["ratio"],
+                         "goal": r.get("goal", "(info)"), "met": r.get("met", "")})
+    t = results.get("train")
+    if t:
+        rows.append({"benchmark": "train", "ratio_is": "epoch w/o cache / with cache", "measured": t["ratio"],
+                     "goal": ">= 20", "met": t["ratio"] >= 20})
+    for r in results.get("memory", {}).get("rows", []):
+        rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
+                     "goal": r["goal"], "met": r["met"]})
+    return rows
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, default=Path("bench_out"))
+    ap.add_argument("--only", default="convert,stream,train,memory")
+    ap.add_argument("--quick", action="store_true", help="minimal sizes (smoke run; ratios mean little)")
+    for name in QUICK:
+        ap.add_argument(f"--{name}", default="", help=f"extra flags for the {name} benchmark (quoted)")
+    a = ap.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py"}
+    results, seconds = {}, {}
+    info = machine()
+    for name in a.only.split(","):
+        args = shlex.split(QUICK[name] if a.quick else "") + shlex.split(getattr(a, name))
+        print(f"\n=== {name} {' '.join(args)}", flush=True)
+        t = time.perf_counter()
+        results[name] = _train_cache(args) if name == "train" else _load(HERE / mods[name], f"bench_{name}").main(args)
+        seconds[name] = round(time.perf_counter() - t, 1)
+    rows = summarize(results)
+    print(f"\nmachine: {info['platform']}, {info['cpu_count']} CPUs, python {info['python']}, torch {info['torch']}")
+    print_table(rows, ["benchmark", "ratio_is", "measured", "goal", "met"])
+    out = {"machine": info, "seconds": seconds, "table": rows, "results": results,
+           "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    (a.out / "bench.json").write_text(json.dumps(out, indent=2, default=str))
+    print(f"wrote {a.out / 'bench.json'}")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,357 @@
+"""Samples/s delivered to a training loop: our shards against four baselines (issue 7, item 2).
+
+    python tools/bench/stream_speed.py --frames 150 --repeat 6 --workers 2
+
+Source: ``--frames`` synthetic SAV frame pairs at the native 1920x1080, its annotation file
+repeated ``--repeat`` times (more samples without more rendering), converted to our shards.
+Every loader delivers the same thing to the loop: batches of 64 of ``sample_to_tensors``
+after ``make_augment`` (image (3,224,224) float32 + boxes/targets), through a torch
+DataLoader with ``--workers`` workers, default collate.
+
+* ours:   ``open_dataset(shards, transform=...)`` as the trainer uses it (decode=True).
+* ours_front_only (diagnostic, no goal): ``decode=False``, the transform decodes front.jpg only.
+* naive:  map-style Dataset over the Parquet rows; each item ``cv2.imread``s the source
+          frame, crops its window, resizes to 224 (the common research-code loader);
+          at most ``--naive-samples`` samples.
+* mds:    MosaicML Streaming: ``MDSWriter`` (columns front, top: bytes, json: str, no
+          compression) fed our shards' bytes, read by ``StreamingDataset(local=dir)``.
+* litdata: LitData ``BinaryWriter`` with the same items, read by ``litdata.StreamingDataset``.
+* floor:  the same front JPEG bytes and parsed annotations held in a Python list in memory;
+          items are decode + augment + tensors and nothing else.
+
+Each rate counts the samples after the first batch, timed from the first batch to the
+last (worker start-up excluded alike); the fast loaders run ``--repeats`` times round-robin
+and keep their best. Ratios: ours / naive (goal >= 10), ours / mds and
+ours / litdata (>= 1.0), floor / ours (goal <= 1.3). ``--profile`` cProfiles our reader in
+one process (workers 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import io
+import json
+import os
+import pstats
+import sys
+import tempfile
+import time
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import print_table  # noqa: E402
+
+BATCH = 64
+GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0}  # ours / baseline >= goal
+FLOOR_GOAL = 1.3  # floor / ours <= goal
+
+
+class Tensors:
+    """(RGB image, annotation) -> sample_to_tensors(augment(...)); augment seeded per process."""
+
+    def __init__(self, seed: int = 0):
+        self.seed, self._pid, self._aug = seed, None, None
+
+    def __call__(self, image: np.ndarray, ann: dict) -> dict:
+        from monobev_data.train.augment import make_augment, sample_to_tensors
+
+        if self._pid != os.getpid():
+            self._pid, self._aug = os.getpid(), make_augment(self.seed + os.getpid())
+        image, ann = self._aug(image, ann)
+        return sample_to_tensors(image, ann)
+
+
+def _rgb(data: bytes) -> np.ndarray:
+    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+
+# --- loaders -------------------------------------------------------------------------
+
+class OursItem:
+    def __init__(self):
+        self.t = Tensors()
+
+    def __call__(self, item):
+        return self.t(item["front"], item["json"])
+
+
+class OursFrontOnly:
+    def __init__(self):
+        self.t = Tensors()
+
+    def __call__(self, item):
+        front = next(v for k, v in item.items() if k.endswith(".front.jpg"))
+        ann = json.loads(next(v for k, v in item.items() if k.endswith(".json")))
+        return self.t(_rgb(front), ann)
+
+
+class NaiveDataset(Dataset):
+    """Per object: read and decode the full source frame, crop, resize (research-code style)."""
+
+    def __init__(self, src: Path, rows: list[dict]):
+        self.src, self.rows, self.t = src, rows, Tensors()
+
+    def __len__(self):
+        return len(self.rows)
+
+    def __getitem__(self, i):
+        r = self.rows[i]
+        img = cv2.imread(str(self.src / r["frame"]), cv2.IMREAD_COLOR)
+        x1, y1, x2, y2 = r["crop_window"]
+        crop = cv2.resize(img[y1:y2, x1:x2], (224, 224), interpolation=cv2.INTER_LINEAR)
+        return self.t(cv2.cvtColor(crop, cv2.COLOR_BGR2RGB), r["ann"])
+
+
+class FloorDataset(Dataset):
+    """The same JPEG bytes from memory: decode + augment + tensors, nothing else."""
+
+    def __init__(self, items: list[tuple[bytes, dict]]):
+        self.items, self.t = items, Tensors()
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        data, ann = self.items[i]
+        return self.t(_rgb(data), ann)
+
+
+def _rate(dataset, workers: int, limit: int | None = None) -> dict:
+    """samples/s after the first batch, and the total wall time (start-up included)."""
+    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False)
+    t0 = time.perf_counter()
+    t1, n, n_after = None, 0, 0
+    for batch in loader:
+        b = len(batch["image"])
+        assert batch["image"].shape[1:] == (3, 224, 224) and batch["image"].dtype == torch.float32
+        n += b
+        if t1 is None:
+            t1 = time.perf_counter()
+        else:
+            n_after += b
+        if limit and n >= limit:
+            break
+    t2 = time.perf_counter()
+    del loader
+    if not n_after:  # a single batch: fall back to the whole run
+        return {"samples": n, "samples_per_s": round(n / (t2 - t0), 1), "wall_s": round(t2 - t0, 2)}
+    return {"samples": n, "samples_per_s": round(n_after / (t2 - t1), 1), "wall_s": round(t2 - t0, 2)}
+
+
+# --- peers ---------------------------------------------------------------------------
+
+def _stub_transformers() -> None:
+    """mosaicml-streaming imports transformers at import time only for isinstance checks in
+    its own StreamingDataLoader (unused here); stand in for it when its install is broken."""
+    class _Batch(dict):
+        pass
+
+    mods = {"transformers": {}, "transformers.feature_extraction_utils": {"BatchFeature": _Batch},
+            "transformers.tokenization_utils_base": {"BatchEncoding": _Batch},
+            "transformers.models": {}, "transformers.models.auto": {},
+            "transformers.models.auto.tokenization_auto": {"AutoTokenizer": None}}
+    for name, attrs in mods.items():
+        m = types.ModuleType(name)
+        m.__path__ = []
+        m.__dict__.update(attrs)
+        sys.modules[name] = m
+
+
+def import_mds():
+    """(streaming module, note) or raises ImportError with the reason."""
+    try:
+        import streaming
+        return streaming, ""
+    except ImportError as e:
+        if "transformers" not in str(e) and "huggingface" not in str(e):
+            raise
+        first = str(e).splitlines()[0][:120]
+        for k in [k for k in sys.modules if k == "streaming" or k.startswith(("streaming.", "transformers"))]:
+            del sys.modules[k]
+        _stub_transformers()
+        import streaming
+        return streaming, f"transformers stubbed (its import fails: {first})"
+
+
+def _mds_dataset(streaming, local: Path, items):
+    from streaming import MDSWriter, StreamingDataset
+
+    with MDSWriter(out=str(local), columns={"front": "bytes", "top": "bytes", "json": "str"}, compression=None,
+                   size_limit=1 << 26) as w:
+        for front, top, js in items():
+            w.write({"front": front, "top": top, "json": js})
+    try:
+        from streaming.base.util import clean_stale_shared_memory
+
+        clean_stale_shared_memory()
+    except Exception:
+        pass
+
+    class MDSCrops(StreamingDataset):
+        def __init__(self, **kw):
+            super().__init__(**kw)
+            self.t = Tensors()
+
+        def __getitem__(self, i):
+            s = super().__getitem__(i)
+            return self.t(_rgb(s["front"]), json.loads(s["json"]))
+
+    return MDSCrops(local=str(local), shuffle=False, batch_size=BATCH)
+
+
+class _LitTransform:
+    def __init__(self):
+        self.t = Tensors()
+
+    def __call__(self, s):
+        return self.t(_rgb(s["front"]), json.loads(s["json"]))
+
+
+def _litdata_dataset(local: Path, items):
+    import litdata
+    from litdata.streaming.writer import BinaryWriter
+
+    w = BinaryWriter(str(local), chunk_bytes=1 << 26)
+    for i, (front, top, js) in enumerate(items()):
+        w.add_item(i, {"front": front, "top": top, "json": js})
+    w.done()
+    w.merge()
+    return litdata.StreamingDataset(str(local), shuffle=False, transform=_LitTransform())
+
+
+# --- the benchmark ---------------------------------------------------------------------
+
+def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int = 2) -> Path:
+    from monobev_data.pipeline import synth_io
+
+    src = tmp / "sav-src"
+    synth_io.write_sav(src, frames, seed, workers=max(1, workers))
+    ann = src / "annotations.txt"
+    ann.write_text(ann.read_text() * repeat)
+    return src
+
+
+def profile_ours(url: str, samples: int, top: int = 15) -> list[dict]:
+    from monobev_data.pipeline.stream import open_dataset
+
+    ds = open_dataset(url, transform=OursItem())
+    torch.set_num_threads(1)  # as in a DataLoader worker
+    prof = cProfile.Profile()
+    prof.enable()
+    for i, _ in enumerate(ds):
+        if i + 1 >= samples:
+            break
+    prof.disable()
+    st = pstats.Stats(prof, stream=io.StringIO())
+    total = sum(v[2] for v in st.stats.values())
+    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
+    return [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_s": round(v[2], 3), "cum_s": round(v[3], 3),
+             "share": round(v[2] / total, 3) if total else 0.0, "calls": v[1]} for k, v in rows]
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=150, help="synthetic SAV frame pairs (1920x1080)")
+    ap.add_argument("--repeat", type=int, default=6, help="times the annotation file is repeated")
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="DataLoader workers, every loader")
+    ap.add_argument("--shard-size", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=2, help="round-robin runs of every fast loader; best kept")
+    ap.add_argument("--naive-samples", type=int, default=640, help="samples the naive loader delivers (0: all)")
+    ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, ...)")
+    ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile our reader over N samples")
+    ap.add_argument("--json", type=Path, help="write the result here")
+    a = ap.parse_args(argv)
+    skip = set(filter(None, a.skip.split(",")))
+
+    from monobev_data.pipeline.convert import Options, convert_sav
+    from monobev_data.pipeline.stream import open_dataset
+    from monobev_data.pipeline.tables import read_table
+
+    rates: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        src = make_source(tmp, a.frames, a.repeat, workers=a.workers)
+        shards = tmp / "shards"
+        manifest = convert_sav(str(src), str(shards), Options("sav", shard_size=a.shard_size), workers=a.workers, progress=False)
+        url = str(shards)
+
+        def raw_items():
+            for it in open_dataset(url, decode=False):
+                get = lambda suffix: next(v for k, v in it.items() if k.endswith(suffix))  # noqa: E731
+                yield get(".front.jpg"), get(".top.jpg"), get(".json").decode()
+
+        floor_items = [(f, json.loads(j)) for f, _, j in raw_items()]
+        loaders = {
+            "ours": lambda: open_dataset(url, transform=OursItem()),
+            "ours_front_only": lambda: open_dataset(url, decode=False, transform=OursFrontOnly()),
+            "floor": lambda: FloorDataset(floor_items),
+        }
+        notes: dict[str, str] = {}
+        for peer, build in (("mds", lambda: _mds_dataset(import_mds()[0], tmp / "mds", raw_items)),
+                            ("litdata", lambda: _litdata_dataset(tmp / "litdata", raw_items))):
+            if peer in skip:
+                continue
+            try:  # write once; a peer that cannot install/import/write is reported, not fatal
+                if peer == "mds":
+                    notes[peer] = import_mds()[1]
+                ds = build()
+                loaders[peer] = (lambda d: (lambda: d))(ds)
+            except Exception as e:  # noqa: BLE001
+                rates[peer] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"}
+        # round-robin repeats, best of each: load on these shared machines drifts over minutes
+        for _ in range(max(1, a.repeats)):
+            for name, make in loaders.items():
+                try:
+                    r = _rate(make(), a.workers)
+                except Exception as e:  # noqa: BLE001 - only peers may fail
+                    if name in ("ours", "ours_front_only", "floor"):
+                        raise
+                    rates[name] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"}
+                    continue
+                if name not in rates or r["samples_per_s"] > rates[name].get("samples_per_s", 0):
+                    rates[name] = {**r, **({"note": notes[name]} if notes.get(name) else {})}
+
+        if "naive" not in skip:
+            rows = read_table(url, columns=["frame", "crop_window"]).to_pylist()
+            for r, (_, ann) in zip(rows, floor_items):  # same manifest order as the stream without shuffle
+                r["ann"] = ann
+            rates["naive"] = _rate(NaiveDataset(src, rows), a.workers, a.naive_samples or None)
+        prof = profile_ours(url, a.profile) if a.profile else []
+
+    ours = rates["ours"]["samples_per_s"]
+    rows = []
+    for name, r in rates.items():
+        row = {"loader": name, **r}
+        if "samples_per_s" in r and name != "ours":
+            if name == "floor":
+                row["ratio"] = round(r["samples_per_s"] / ours, 3)
+                row["ratio_is"], row["goal"] = "floor/ours", f"<= {FLOOR_GOAL}"
+                row["met"] = row["ratio"] <= FLOOR_GOAL
+            elif name in GOALS:
+                row["ratio"] = round(ours / r["samples_per_s"], 3)
+                row["ratio_is"], row["goal"] = f"ours/{name}", f">= {GOALS[name]}"
+                row["met"] = row["ratio"] >= GOALS[name]
+            else:
+                row["ratio"] = round(r["samples_per_s"] / ours, 3)
+                row["ratio_is"] = f"{name}/ours"
+        rows.append(row)
+    print(f"{manifest['samples']} samples in {len(manifest['shards'])} shards, batch {BATCH}, {a.workers} DataLoader workers")
+    print_table(rows, ["loader", "samples", "samples_per_s", "wall_s", "ratio_is", "ratio", "goal", "met", "unavailable", "note"])
+    for p in prof:
+        print(f"  [ours, 1 process] {p['share']:6.1%}  own {p['own_s']:7.3f}s  cum {p['cum_s']:7.3f}s  {p['function']}")
+    result = {"benchmark": "stream_speed", "samples": manifest["samples"], "shards": len(manifest["shards"]),
+              "workers": a.workers, "batch": BATCH, "rows": rows, "profile": prof}
+    if a.json:
+        a.json.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    main()
