@@ -48,7 +48,7 @@ def test_convert_rows(bench):
 
 def test_stream_rows(bench):
     rows = {r["loader"]: r for r in bench[0]["results"]["stream"]["rows"]}
-    for name in ("ours", "ours_front_only", "floor", "naive"):
+    for name in ("ours", "ours_all_images", "floor", "naive"):
         assert _positive(rows[name]["samples_per_s"]), name
     for name in ("floor", "naive"):
         assert _positive(rows[name]["ratio"])

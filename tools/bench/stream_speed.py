@@ -8,8 +8,8 @@ Every loader delivers the same thing to the loop: batches of 64 of ``sample_to_t
 after ``make_augment`` (image (3,224,224) float32 + boxes/targets), through a torch
 DataLoader with ``--workers`` workers, default collate.
 
-* ours:   ``open_dataset(shards, transform=...)`` as the trainer uses it (decode=True).
-* ours_front_only (diagnostic, no goal): ``decode=False``, the transform decodes front.jpg only.
+* ours:   ``open_dataset(shards, transform=..., images=("front",))`` as the trainer uses it.
+* ours_all_images (diagnostic, no goal): also extracts and decodes top.jpg.
 * naive:  map-style Dataset over the Parquet rows; each item ``cv2.imread``s the source
           frame, crops its window, resizes to 224 (the common research-code loader);
           at most ``--naive-samples`` samples.
@@ -80,16 +80,6 @@ class OursItem:
 
     def __call__(self, item):
         return self.t(item["front"], item["json"])
-
-
-class OursFrontOnly:
-    def __init__(self):
-        self.t = Tensors()
-
-    def __call__(self, item):
-        front = next(v for k, v in item.items() if k.endswith(".front.jpg"))
-        ann = json.loads(next(v for k, v in item.items() if k.endswith(".json")))
-        return self.t(_rgb(front), ann)
 
 
 class NaiveDataset(Dataset):
@@ -241,7 +231,7 @@ def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int
 def profile_ours(url: str, samples: int, top: int = 15) -> list[dict]:
     from monobev_data.pipeline.stream import open_dataset
 
-    ds = open_dataset(url, transform=OursItem())
+    ds = open_dataset(url, transform=OursItem(), images=("front",))
     torch.set_num_threads(1)  # as in a DataLoader worker
     prof = cProfile.Profile()
     prof.enable()
@@ -289,8 +279,8 @@ def main(argv=None) -> dict:
 
         floor_items = [(f, json.loads(j)) for f, _, j in raw_items()]
         loaders = {
-            "ours": lambda: open_dataset(url, transform=OursItem()),
-            "ours_front_only": lambda: open_dataset(url, decode=False, transform=OursFrontOnly()),
+            "ours": lambda: open_dataset(url, transform=OursItem(), images=("front",)),
+            "ours_all_images": lambda: open_dataset(url, transform=OursItem()),
             "floor": lambda: FloorDataset(floor_items),
         }
         notes: dict[str, str] = {}
@@ -311,7 +301,7 @@ def main(argv=None) -> dict:
                 try:
                     r = _rate(make(), a.workers)
                 except Exception as e:  # noqa: BLE001 - only peers may fail
-                    if name in ("ours", "ours_front_only", "floor"):
+                    if name in ("ours", "ours_all_images", "floor"):
                         raise
                     rates[name] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"}
                     continue
