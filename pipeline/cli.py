@@ -28,15 +28,17 @@ app.command("stats")(cli_viz.stats_cmd)
 def demo_cmd(
     out: Annotated[Path, typer.Option(file_okay=False, help="Folder for the synthetic sets, shards and pictures.")] = Path("demo_out"),
     kitti_frames: Annotated[int, typer.Option(min=2, help="Synthetic KITTI-format frames.")] = 80,
-    sav_frames: Annotated[int, typer.Option(min=1, help="Synthetic SAV-format frame pairs.")] = 40,
+    sav_frames: Annotated[int, typer.Option(min=1, help="Synthetic SAV-format frame pairs (and a quarter as many held out).")] = 60,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs of each training stage.")] = 60,
+    train: Annotated[bool, typer.Option(help="Also train both stages briefly and evaluate.")] = True,
 ):
     """The main job on the embedded synthetic default: synthesize, convert, summarise, draw."""
     from . import demo
     from .clitools import fail
 
     with fail():
-        demo.run(out, kitti_frames, sav_frames, workers, echo=typer.echo)
+        demo.run(out, kitti_frames, sav_frames, workers, epochs=epochs, train=train, echo=typer.echo)
 
 
 def _version(value: bool):

@@ -16,6 +16,8 @@ import numpy as np
 from . import plots, tables
 from .convert import convert_kitti, convert_sav
 from .plan import Options
+from .shards import read_manifest
+from .storage import Store
 from .stream import open_dataset
 from .synth_io import write_kitti, write_sav
 
@@ -72,21 +74,85 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
     return written
 
 
-def run(out: Path, kitti_frames: int = 80, sav_frames: int = 40, workers: int = 2, seed: int = 0, echo=print) -> dict:
+def train_and_evaluate(out: Path, epochs: int, echo=print) -> dict:
+    """Both stages briefly on the demo's shards (resnet18, cached features), then `eval`.
+
+    Stage 1 on SAV (held-out SAV frames give the top-view hit rate), stage 1 and stage 2
+    on KITTI train (its val split gives the KITTI metrics). No ImageNet weights exist on
+    these machines, so BR-1 is random and BR-3 sees the front box only (br3_input="enc").
+    """
+    import shutil
+
+    from monobev_data.train.model import ModelConfig
+    from monobev_data.train.trainer import TrainConfig, train
+
+    from .evaluate import evaluate_run, markdown
+
+    runs, pic = out / "runs", out / "pictures"
+    head = ModelConfig(backbone="resnet18", br3_input="enc", dropout=0.0, top_hidden=512, target_hidden=512)
+    common = dict(backbone="resnet18", cache_features=True, augment=False, grad_clip=1.0, lr_step=max(1, epochs * 3 // 4), model=head)
+    results = {}
+    jobs = [
+        ("sav_stage1", dict(stage=1, data=[str(out / "shards_sav")], val_data=[str(out / "shards_sav_val")])),
+        ("kitti_stage1", dict(stage=1, data=[str(out / "shards_kitti")], split="train", val_data=[str(out / "shards_kitti")], val_split="val")),
+        ("kitti_stage2", dict(stage=2, init=str(runs / "kitti_stage1" / "best.pt"), data=[str(out / "shards_kitti")], split="train",
+                              val_data=[str(out / "shards_kitti")], val_split="val")),
+    ]
+    for name, kw in jobs:
+        echo(f"training {name} ({epochs} epochs) ...")
+        m = read_manifest(Store(kw["data"][0]))
+        n = m["splits"][kw["split"]]["samples"] if kw.get("split") else m["samples"]
+        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=max(1, min(16, n)), **common, **kw))
+        shutil.copy(runs / name / "loss.png", pic / f"loss_{name}.png")
+    for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
+        res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
+        (out / "eval" / name / "results.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
+        (out / "eval" / name / "results.md").write_text(markdown(res))
+        results[name] = res
+        echo(f"\nevaluation, {name} held-out ({ck}):")
+        short = [r for r in res["rows"] if (r["metric"] == "top" and r["class"] == "all" and r["difficulty"] in ("all", "moderate"))
+                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] in (0.5, 0.7))]
+        echo(markdown({**res, "rows": short}) + f"(all rows: {out / 'eval' / name / 'results.md'})")
+    return results
+
+
+def show_predictions(out: Path, kitti_src: Path) -> Path:
+    """A KITTI val frame beside its bird's-eye map: ground truth red, stage-2 predictions blue."""
+    import pyarrow.parquet as pq
+
+    preds = {r["key"]: r["pred_top_box"] for r in pq.read_table(out / "eval/kitti/predictions.parquet", columns=["key", "pred_top_box"]).to_pylist()}
+    rows = [r for r in tables.read_table(str(out / "shards_kitti"), "val").to_pylist() if r["key"] in preds]
+    frame = max(sorted({r["frame"] for r in rows}), key=lambda f: sum(r["frame"] == f for r in rows))
+    mine = sorted((r for r in rows if r["frame"] == frame), key=lambda r: r["object_index"])
+    fig = plots.frame_and_bev(_rgb(kitti_src / "training/image_2" / f"{frame}.png"), mine, preds, title=f"KITTI-format val frame {frame}")
+    path = out / "pictures" / "kitti_val_predictions_bev.png"
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 2, seed: int = 0, epochs: int = 60,
+        train: bool = True, echo=print) -> dict:
     out = Path(out)
-    ks, ss = out / "synth_kitti", out / "synth_sav"
-    echo(f"synthesizing {kitti_frames} KITTI-format frames and {sav_frames} SAV-format pairs ...")
+    ks, ss, sv = out / "synth_kitti", out / "synth_sav", out / "synth_sav_val"
+    echo(f"synthesizing {kitti_frames} KITTI-format frames and {sav_frames} (+{max(1, sav_frames // 4)} held-out) SAV-format pairs ...")
     write_kitti(ks, kitti_frames, seed, workers=workers)
     write_sav(ss, sav_frames, seed + 1, workers=workers)
+    write_sav(sv, max(1, sav_frames // 4), seed + 2, workers=workers)
     summary = {}
-    for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {})):
-        m = fn(src, out / f"shards_{name}", Options(name), workers=workers, progress=False, **kw)
+    for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {}),
+                              ("sav_val", convert_sav, sv, {"split": "val"})):
+        m = fn(src, out / f"shards_{name}", Options(name.split("_")[0]), workers=workers, progress=False, **kw)
         summary[name] = {"samples": m["samples"], "shards": len(m["shards"]), "splits": {k: v["samples"] for k, v in m["splits"].items()},
                          "rejected": m["rejected"], "out_of_range": m["out_of_range"]["samples"]}
         echo(f"{name:5}: {m['samples']:5d} samples in {len(m['shards'])} shards "
              f"({', '.join(f'{k} {v}' for k, v in summary[name]['splits'].items())}), "
              f"rejected {m['rejected']}, out of range {m['out_of_range']['samples']}")
     pics = pictures(out, ks, out / "shards_kitti", ss, out / "shards_sav")
+    if train:
+        ev = train_and_evaluate(out, epochs, echo)
+        summary["eval"] = {k: [r for r in v["rows"] if r["metric"] == "top" and r["class"] == "all"] for k, v in ev.items()}
+        pics += sorted((out / "pictures").glob("loss_*.png"))
+        pics.append(show_predictions(out, ks))
     echo("pictures:")
     for p in pics:
         echo(f"  {p}")

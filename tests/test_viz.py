@@ -57,10 +57,15 @@ def test_range_report_counts_only_known_values():
 
 
 def test_demo_end_to_end(tmp_path):
-    r = run("demo", "--out", tmp_path / "d", "--kitti-frames", 6, "--sav-frames", 3, "--workers", 1)
+    r = run("demo", "--out", tmp_path / "d", "--kitti-frames", 6, "--sav-frames", 4, "--workers", 1, "--epochs", 2)
     assert r.exit_code == 0, r.output
-    assert "rejected 0" in r.output
+    assert r.output.count("rejected 0") == 3
+    assert "evaluation, sav held-out" in r.output and "evaluation, kitti held-out" in r.output
     pics = sorted(p.name for p in (tmp_path / "d/pictures").iterdir())
-    assert pics == ["crops_contact_sheet.png", "kitti_frame_and_bev.png", "kitti_frames_2d_boxes.png", "kitti_histograms.png", "sav_front_and_birdseye.png"]
+    assert pics == ["crops_contact_sheet.png", "kitti_frame_and_bev.png", "kitti_frames_2d_boxes.png", "kitti_histograms.png",
+                    "kitti_val_predictions_bev.png", "loss_kitti_stage1.png", "loss_kitti_stage2.png", "loss_sav_stage1.png",
+                    "sav_front_and_birdseye.png"]
+    res = __import__("json").loads((tmp_path / "d/eval/kitti/results.json").read_text())
+    assert res["stage"] == 2 and {"top", "bev", "3d"} <= {r["metric"] for r in res["rows"]}
     for p in (tmp_path / "d/pictures").iterdir():
         assert cv2.imread(str(p)) is not None

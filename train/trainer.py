@@ -132,6 +132,9 @@ def setup_distributed(device: str) -> tuple[int, int, torch.device]:
             local = int(os.environ.get("LOCAL_RANK", 0))
             torch.cuda.set_device(local)
             return rank, world, torch.device("cuda", local)
+        # CPU ranks on one node share its cores: more threads than cores makes OpenMP spin
+        # (measured here: 9 ms vs 530 ms per head step with two 2-thread processes on 2 cores).
+        torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world))))
         return rank, world, torch.device("cpu")
     return 0, 1, torch.device("cuda" if use_cuda and device == "auto" else (device if device != "auto" else "cpu"))
 
@@ -647,7 +650,9 @@ def train(cfg: TrainConfig) -> dict:
             metrics.append(rec)
             with open(metrics_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
-            plot_losses(metrics, out / "loss.png")
+            last = epoch + 1 == cfg.epochs or bool(cfg.max_steps and step >= cfg.max_steps)
+            if last or (epoch + 1) % max(1, cfg.epochs // 20) == 0:  # a plot costs ~0.5 s: ~20 per run
+                plot_losses(metrics, out / "loss.png")
             vl = f"{val_loss:.5f}" if val_loss is not None else "-"
             print(f"stage {cfg.stage} epoch {epoch + 1}/{cfg.epochs} step {step} train {train_loss:.5f} val {vl} "
                   f"lr {lr:.2g} {rec['samples_per_s']} samples/s", flush=True)
