@@ -70,3 +70,19 @@ def test_memory_rows(bench):
     assert len(m["convert"]) == 2 and all(_positive(r["peak_rss_mb"]) for r in m["convert"])
     assert len(m["stream"]) >= 2 and all(_positive(r["rss_mb"]) for r in m["stream"])
     assert all(_positive(r["ratio"]) for r in m["rows"])
+
+
+def test_synth_speed_smoke(capsys):
+    import runpy
+    import sys
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "bench" / "synth_speed.py"
+    mod = runpy.run_path(str(path), run_name="bench")
+    argv = sys.argv
+    try:
+        assert mod["main"](["--frames", "2", "--kitti-size", "160x60", "--sav-size", "160x90", "--workers", "1"]) in (0, None)
+    finally:
+        sys.argv = argv
+    rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
+    assert [r[0] for r in rows] == ["kitti", "sav"] and all(float(r[5]) > 0 for r in rows)  # frames/s column

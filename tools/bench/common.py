@@ -67,3 +67,15 @@ def print_table(rows: list[dict], cols: list[str]) -> None:
 
 def self_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def profile_rows(prof, top: int = 15) -> list[dict]:
+    """The ``top`` functions of a finished cProfile.Profile by own time, as table rows."""
+    import io
+    import pstats
+
+    st = pstats.Stats(prof, stream=io.StringIO())
+    total = sum(v[2] for v in st.stats.values())
+    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
+    return [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_s": round(v[2], 3), "cum_s": round(v[3], 3),
+             "share": round(v[2] / total, 3) if total else 0.0, "calls": v[1]} for k, v in rows]

@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import io
 import json
 import multiprocessing as mp
 import os
-import pstats
 import sys
 import tempfile
 import time
@@ -35,7 +33,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import print_table  # noqa: E402
+from common import print_table, profile_rows  # noqa: E402
 
 GOAL_VS_FLOOR = 1.25
 
@@ -132,11 +130,7 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
     prof.enable()
     conv(str(src), str(out), Options(dataset, shard_size=shard_size), workers=1, progress=False)
     prof.disable()
-    st = pstats.Stats(prof, stream=io.StringIO())
-    total = sum(v[2] for v in st.stats.values())
-    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
-    return [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_s": round(v[2], 3), "cum_s": round(v[3], 3),
-             "share": round(v[2] / total, 3) if total else 0.0, "calls": v[1]} for k, v in rows]
+    return profile_rows(prof, top)
 
 
 def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,

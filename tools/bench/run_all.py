@@ -56,20 +56,6 @@ def machine() -> dict:
 
 
 def _train_cache(argv: list[str]) -> dict:
-    """The other engineer's tools/bench_feature_cache.py when it offers main(argv) -> dict with
-    a ratio; otherwise tools/bench/train_cache.py."""
-    other = ROOT / "tools" / "bench_feature_cache.py"
-    if other.exists():
-        try:
-            mod = _load(other, "bench_feature_cache")
-            if hasattr(mod, "main"):
-                r = mod.main(argv)
-                if isinstance(r, dict) and isinstance(r.get("ratio"), (int, float)):
-                    return {**r, "source": "tools/bench_feature_cache.py"}
-        except SystemExit:
-            pass
-        except Exception as e:  # noqa: BLE001 - fall back to our own measurement
-            print(f"tools/bench_feature_cache.py failed ({type(e).__name__}: {e}); using tools/bench/train_cache.py")
     return _load(HERE / "train_cache.py", "train_cache").main(argv)
 
 

@@ -30,10 +30,8 @@ from __future__ import annotations
 
 import argparse
 import cProfile
-import io
 import json
 import os
-import pstats
 import sys
 import tempfile
 import time
@@ -46,7 +44,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import print_table  # noqa: E402
+from common import print_table, profile_rows  # noqa: E402
 
 BATCH = 64
 GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0}  # ours / baseline >= goal
@@ -239,11 +237,7 @@ def profile_ours(url: str, samples: int, top: int = 15) -> list[dict]:
         if i + 1 >= samples:
             break
     prof.disable()
-    st = pstats.Stats(prof, stream=io.StringIO())
-    total = sum(v[2] for v in st.stats.values())
-    rows = sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:top]
-    return [{"function": f"{Path(k[0]).name}:{k[1]}({k[2]})", "own_s": round(v[2], 3), "cum_s": round(v[3], 3),
-             "share": round(v[2] / total, 3) if total else 0.0, "calls": v[1]} for k, v in rows]
+    return profile_rows(prof, top)
 
 
 def main(argv=None) -> dict:

@@ -2,9 +2,7 @@
 
     python tools/bench/train_cache.py --samples 256 --workers 2
 
-If ``tools/bench_feature_cache.py`` exposes ``main(argv) -> dict`` with a ``ratio``, run_all
-uses that; this module is the stand-alone measurement, built on ``train.model`` and
-``train.features`` directly. Both paths run one stage-1 epoch (``MonoBEVNet(ModelConfig(
+Built on ``train.model`` and ``train.features`` directly. Both paths run one stage-1 epoch (``MonoBEVNet(ModelConfig(
 backbone=...)).freeze(1)``, ``stage1_loss``, Adam on the trainable parameters, batch 64, CPU):
 
 * without cache: batches streamed from our shards (decode, ``make_augment``,

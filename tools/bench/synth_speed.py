@@ -1,7 +1,7 @@
 """Benchmark of the synthetic generator: frames per second, KITTI and SAV, workers 1 and 2.
 
-    python tools/bench_synth.py                      # small sizes, 40 frames each (< 1 min)
-    python tools/bench_synth.py --frames 200 --kitti-size 1242x375 --sav-size 1920x1080
+    python tools/bench/synth_speed.py                      # small sizes, 40 frames each (< 1 min)
+    python tools/bench/synth_speed.py --frames 200 --kitti-size 1242x375 --sav-size 1920x1080
 
 A benchmark, not a test: numbers depend on the machine (and on what else runs on it).
 The worker pool's start-up (spawned processes importing numpy/cv2) is included; the CPU
