@@ -51,6 +51,9 @@ def wrap_angle(a):
 
     Values already in range come back unchanged (no rounding noise on labeled angles).
     """
+    if isinstance(a, (int, float)):  # the per-object path: plain math, no array round trip
+        a = float(a)
+        return a if -math.pi <= a < math.pi else (a + math.pi) % (2 * math.pi) - math.pi
     a = np.asarray(a, dtype=np.float64)
     w = np.where((a >= -math.pi) & (a < math.pi), a, np.mod(a + math.pi, 2 * math.pi) - math.pi)
     return float(w) if np.ndim(w) == 0 else w
