@@ -85,6 +85,18 @@ def box2d_iou(boxes: np.ndarray, query: np.ndarray) -> np.ndarray:
     return box2d_overlap(boxes, query, -1)
 
 
+def box2d_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of matching rows, ``(N, 4)`` x ``(N, 4)`` -> ``(N,)`` (0 where the union is empty);
+    for per-object predictions against their own ground truth (top boxes)."""
+    a, b = _check(a, 4, "a"), _check(b, 4, "b")
+    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
+    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
+    inter = iw * ih
+    area = lambda x: np.clip(x[:, 2] - x[:, 0], 0, None) * np.clip(x[:, 3] - x[:, 1], 0, None)  # noqa: E731
+    union = area(a) + area(b) - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
 # ----------------------------------------------------------------------- bird's-eye boxes
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
     """Corners ``(N, 4, 2)`` (x, z) of bird's-eye boxes ``(N, 5)`` = x z l w ry.

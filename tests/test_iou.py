@@ -145,3 +145,14 @@ def test_iou3d_rotated_uses_bev_intersection():
     inter = 8 * (math.sqrt(2) - 1)
     assert iou.iou3d(a, b)[0, 0] == pytest.approx(inter / (8 - inter))
     np.testing.assert_allclose(iou.boxes3d_to_bev(a), [[1.0, 5.0, 2.0, 2.0, 0.0]])
+
+
+def test_box2d_iou_pairs_matches_the_matrix_diagonal():
+    import numpy as np
+
+    from monobev_data.pipeline.iou import box2d_iou, box2d_iou_pairs
+
+    a = np.array([[0, 0, 2, 2], [0, 0, 1, 1], [0, 0, 1, 1], [-1, -1, 0.5, 0.5]], float)
+    b = np.array([[1, 0, 3, 2], [0, 0, 1, 1], [2, 2, 3, 3], [-1, -1, 0.5, 0.5]], float)
+    np.testing.assert_allclose(box2d_iou_pairs(a, b), [2 / 6, 1.0, 0.0, 1.0])
+    np.testing.assert_allclose(box2d_iou_pairs(a, b), np.diag(box2d_iou(a, b)))

@@ -29,6 +29,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader
 
+from monobev_data.pipeline.iou import box2d_iou_pairs
 from monobev_data.pipeline.stream import open_dataset
 from monobev_data.pipeline.targets import alpha_from_rotation, decode_target, top_box_to_metres
 
@@ -52,16 +53,6 @@ def _transform(item: dict) -> dict:
 def _collate(items: list[dict]) -> dict:
     return {"image": torch.stack([i["image"] for i in items]), "front_box": torch.stack([i["front_box"] for i in items]),
             "meta": [i["meta"] for i in items], "gt_top_box": [i["gt_top_box"] for i in items]}
-
-
-def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Element-wise axis-aligned IoU of (N,4) x1 y1 x2 y2 boxes -> (N,)."""
-    iw = np.clip(np.minimum(a[:, 2], b[:, 2]) - np.maximum(a[:, 0], b[:, 0]), 0, None)
-    ih = np.clip(np.minimum(a[:, 3], b[:, 3]) - np.maximum(a[:, 1], b[:, 1]), 0, None)
-    inter = iw * ih
-    area = lambda x: np.clip(x[:, 2] - x[:, 0], 0, None) * np.clip(x[:, 3] - x[:, 1], 0, None)  # noqa: E731
-    union = area(a) + area(b) - inter
-    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
 def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hwl, xyz, ry: float,
@@ -101,7 +92,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
 
     has_gt = np.array([g is not None for g in gt], dtype=bool)
     gt_arr = np.array([g if g is not None else [0.0] * 4 for g in gt], dtype=np.float64).reshape(-1, 4)
-    iou = box_iou(top, gt_arr)
+    iou = box2d_iou_pairs(top, gt_arr)
     cols = {k: [m[k] for m in meta] for k in META if k not in ("front_box_px", "truncated", "occluded")}
     cols["pred_top_box"] = top.tolist()
     cols["pred_top_box_m"] = [list(top_box_to_metres(t)) if m["top_box_frame"] == KITTI_TOP_FRAME else None
