@@ -3,11 +3,12 @@
 
 from __future__ import annotations
 
-import contextlib
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+
+from .clitools import fail
 
 app = typer.Typer(help="Train the paper's model on shards (stage 1: top boxes; stage 2: 3D targets).",
                   no_args_is_help=True, pretty_exceptions_enable=False)
@@ -35,20 +36,10 @@ MaxSteps = Annotated[int, typer.Option(help="Stop after this many steps (0: no l
 Device = Annotated[str, typer.Option(help="auto|cpu|cuda.")]
 
 
-@contextlib.contextmanager
-def _fail():
-    """Expected failures end as one ``error: ...`` line on stderr and exit status 2."""
-    try:
-        yield
-    except (FileNotFoundError, NotADirectoryError, ValueError, KeyError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from None
-
-
 def _run(**kw) -> None:
     from monobev_data.train import trainer
 
-    with _fail():
+    with fail():
         try:
             cfg = trainer.TrainConfig(**kw)
             trainer.train(cfg)
@@ -69,7 +60,7 @@ def stage1(data: Data, out: Out, epochs: Epochs = None, batch_size: BatchSize = 
     """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
     from monobev_data.train.model import ModelConfig
 
-    with _fail():
+    with fail():
         model = ModelConfig(br3_input=br3_input, dropout=dropout)
     _run(stage=1, model=model, grad_clip=grad_clip, data=data, out=str(out), epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step,
          momentum=momentum, backbone=backbone, backbone_weights=str(backbone_weights) if backbone_weights else None,
@@ -90,7 +81,7 @@ def stage2(data: Data, out: Out,
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. The backbone comes from --init."""
     from monobev_data.train.model import ModelConfig
 
-    with _fail():
+    with fail():
         model = ModelConfig(br4_input=br4_input, depth_loss_weight=depth_loss_weight)
     _run(stage=2, data=data, out=str(out), init=str(init), epochs=epochs, batch_size=batch_size, lr=lr,
          lr_step=lr_step, momentum=momentum, val_data=val_data or [], cache_features=cache_features, views=views,
@@ -105,6 +96,6 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
 
-    with _fail():
+    with fail():
         summary = predict(checkpoint, data, out, batch_size=batch_size, workers=workers, split=split)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")
