@@ -14,7 +14,8 @@ from .errors import InputError
 def fail():
     """Turn expected failures into ``error: <one line>`` and ``typer.Exit``.
 
-    Bad data (InputError) exits 1; bad arguments (FileNotFoundError, ValueError) exit 2.
+    Bad data (InputError) exits 1; bad arguments (FileNotFoundError, ValueError) exit 2;
+    other I/O failures (permissions, a full disk, an unreachable bucket) exit 1.
     """
     try:
         yield
@@ -24,6 +25,9 @@ def fail():
     except (FileNotFoundError, NotADirectoryError, ValueError) as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+    except OSError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(1) from None
 
 
 def report(out: Path, manifest: dict) -> None:

@@ -111,6 +111,8 @@ class Store:
     # writes --------------------------------------------------------------------------
     def makedirs(self) -> None:
         if self.local:
+            if os.path.exists(self.root) and not os.path.isdir(self.root):
+                raise NotADirectoryError(f"{self.root}: exists and is not a folder")
             os.makedirs(self.root, exist_ok=True)
 
     def put_file(self, local: Path, name: str) -> None:

@@ -212,3 +212,18 @@ def test_bad_input_in_a_worker_process_is_the_same_one_line_error(tmp_path):
     r = run("convert", "kitti", src, tmp_path / "out", "--workers", 2, "--shard-size", 1)
     assert r.exit_code == 1 and "label_2/000001.txt:2: field 'x1' is not a number" in r.output
     assert "Traceback" not in r.output and not (tmp_path / "out/manifest.json").exists()
+
+
+def test_output_that_is_a_file_or_unwritable_is_one_line(tmp_path, kitti_root, monkeypatch):
+    f = tmp_path / "afile"
+    f.write_text("")
+    r = run("convert", "kitti", kitti_root, f, "--workers", 1)
+    assert r.exit_code == 2 and r.output.strip().endswith("afile: exists and is not a folder") and "Traceback" not in r.output
+
+    def full(self, name, data):
+        raise OSError(28, "No space left on device", self.path(name))
+
+    monkeypatch.setattr("monobev_data.pipeline.storage.Store.write_bytes", full)
+    r = run("convert", "kitti", kitti_root, tmp_path / "out", "--workers", 1)
+    assert r.exit_code == 1 and "No space left on device" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "out/manifest.json").exists()
