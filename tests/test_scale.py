@@ -69,7 +69,7 @@ def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference,
     ref = tmp_path / "ref3"
     assert run("convert", "sav", src, ref, "--shard-size", 3, "--workers", 1).exit_code == 0
     want = files(ref)
-    kills, delay = 0, 1.0
+    kills, delay = 0, 0.5
     while kills < 30:
         p = subprocess.Popen(cmd, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         try:
