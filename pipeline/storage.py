@@ -65,10 +65,6 @@ class Store:
         base = self.url.rstrip("/") if not self.local or is_url(self.url) else self.root
         return f"{base}/{name}" if name else base
 
-    def local_path(self, name: str = "") -> Path:
-        assert self.local, "local_path() on a remote store"
-        return Path(self.path(name))
-
     # reads ---------------------------------------------------------------------------
     def exists(self, name: str) -> bool:
         return retry(self.fs.exists, self.path(name))

@@ -94,11 +94,6 @@ _ARROW = {
 }
 
 
-def sample_fields() -> list[str]:
-    """Sample field names in a fixed (sorted) order."""
-    return sorted(load(SAMPLE_SCHEMA)["properties"])
-
-
 @lru_cache(maxsize=None)
 def arrow_schema() -> pa.Schema:
     """The Parquet table schema: every sample field (sorted) plus ``shard``, from ``x-arrow``."""
