@@ -165,6 +165,11 @@ def import_mds():
             del sys.modules[k]
         _stub_transformers()
         import streaming
+        # The stand-ins stay reachable from streaming's modules but leave sys.modules, so
+        # nothing imported later in this process (datasets checks sys.modules) mistakes them
+        # for the real package.
+        for k in [k for k in sys.modules if k.startswith("transformers")]:
+            del sys.modules[k]
         return streaming, f"transformers stubbed (its import fails: {first})"
 
 
