@@ -7,7 +7,6 @@ I/O only: read the label and result files, call :func:`.kitti_eval.evaluate`, wr
 from __future__ import annotations
 
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -16,21 +15,9 @@ import typer
 
 from . import kitti_eval
 from .errors import InputError
-from .kitti import parse_label_file
+from .kitti_files import json_safe, load_frames, markdown_table
 
 app = typer.Typer(add_completion=False, help="Evaluate KITTI-format detections (AP R11/R40, AOS).")
-
-
-def _label_dir(gt_dir: Path) -> Path:
-    """GT_DIR itself, or GT_DIR/training/label_2 when GT_DIR is a KITTI root."""
-    if not gt_dir.exists():
-        raise FileNotFoundError(f"GT_DIR {gt_dir}: no such folder")
-    nested = gt_dir / "training" / "label_2"
-    if nested.is_dir():
-        return nested
-    if not gt_dir.is_dir():
-        raise FileNotFoundError(f"GT_DIR {gt_dir}: not a folder")
-    return gt_dir
 
 
 def _parse_list(text: str, what: str, conv):
@@ -41,54 +28,6 @@ def _parse_list(text: str, what: str, conv):
         return [conv(t) for t in items]
     except ValueError:
         raise ValueError(f"{what} {text!r} is not a comma-separated list of numbers") from None
-
-
-def load_frames(gt_dir: Path, pred_dir: Path):
-    """(frame ids, GT annos, prediction annos, prediction files without a label)."""
-    labels = _label_dir(Path(gt_dir))
-    if not Path(pred_dir).is_dir():
-        raise FileNotFoundError(f"PRED_DIR {pred_dir}: no such folder")
-    paths = sorted(p for p in labels.iterdir() if p.suffix == ".txt" and p.is_file())
-    if not paths:
-        raise FileNotFoundError(f"{labels}: no label files (*.txt)")
-    frames, gts, dts = [], [], []
-    for p in paths:
-        frames.append(p.stem)
-        gts.append(kitti_eval.Annos.from_objects(parse_label_file(p.read_text(), str(p))))
-        q = Path(pred_dir) / p.name
-        objs = parse_label_file(q.read_text(), str(q), result=True) if q.is_file() else []
-        dts.append(kitti_eval.Annos.from_objects(objs))
-    stray = sorted(set(q.stem for q in Path(pred_dir).glob("*.txt")) - set(frames))
-    return frames, gts, dts, stray
-
-
-def _fmt(v) -> str:
-    return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
-
-
-def markdown_table(rows: list[dict]) -> str:
-    """One line per (metric, class, IoU): AP R11 and R40 per difficulty, then GT counts."""
-    groups: dict = {}
-    for r in rows:
-        groups.setdefault((r["metric"], r["class"], r["iou"]), {})[r["difficulty"]] = r
-    diffs = kitti_eval.DIFFICULTIES
-    head = ["metric", "class", "IoU"] + [f"R11 {d}" for d in diffs] + [f"R40 {d}" for d in diffs]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for (m, c, t), by in groups.items():
-        cells = [m, c, f"{t:g}"] + [_fmt(by[d]["ap_r11"]) for d in diffs] + [_fmt(by[d]["ap_r40"]) for d in diffs]
-        lines.append("| " + " | ".join(cells) + " |")
-    counts: dict = {}
-    for r in rows:
-        counts.setdefault(r["class"], {})[r["difficulty"]] = r["n_gt"]
-    lines += ["", "| class | " + " | ".join(f"GT {d}" for d in diffs) + " |", "|---|" + "---|" * len(diffs)]
-    for c, by in counts.items():
-        lines.append(f"| {c} | " + " | ".join(str(by[d]) for d in diffs) + " |")
-    return "\n".join(lines) + "\n"
-
-
-def _json_safe(rows: list[dict]) -> list[dict]:
-    # the devkit's 0/0 gives NaN, which strict JSON cannot hold: write null
-    return [{k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in r.items()} for r in rows]
 
 
 @app.command("eval-kitti")
@@ -118,7 +57,7 @@ def eval_kitti(
     table = markdown_table(rows)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": _json_safe(rows), "n_frames": len(frames)}, indent=1) + "\n")
+    out.write_text(json.dumps({"rows": json_safe(rows), "n_frames": len(frames)}, indent=1) + "\n")
     out.with_suffix(".md").write_text(table)
     sys.stdout.write(table)
 

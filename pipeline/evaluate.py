@@ -10,12 +10,11 @@ points. Difficulty rows are cumulative like the devkit's (moderate includes easy
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from . import kitti_eval
 from .kitti import KittiObject
+from .kitti_files import json_safe, load_frames, markdown_table, read_annos
 from .targets import wrap_angle
 
 R11 = np.linspace(0, 1, 11)
@@ -88,16 +87,6 @@ def kitti_objects_from_rows(rows: list[dict]) -> list[KittiObject]:
             for r in sorted(rows, key=lambda r: r["object_index"])]
 
 
-def json_safe(v):
-    if isinstance(v, float) and math.isnan(v):
-        return None
-    if isinstance(v, dict):
-        return {k: json_safe(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [json_safe(x) for x in v]
-    return v
-
-
 def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, ious=TOP_IOUS, batch_size: int = 64,
                  workers: int = 0, split: str | None = None) -> dict:
     """Predict with ``checkpoint`` over ``data_urls`` into ``out_dir``, then measure.
@@ -112,7 +101,6 @@ def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, io
     from monobev_data.train.predict import predict
 
     from . import tables
-    from .kitti import parse_label_file
 
     out = Path(out_dir)
     info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split)
@@ -123,18 +111,15 @@ def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, io
     kitti_rows = [r for r in rows if r["dataset"] == "kitti"]
     if kitti_rows and info["stage"] >= 2 and info.get("kitti_dir"):
         frames = sorted({r["frame"] for r in kitti_rows})
+        kd = Path(info["kitti_dir"])
         if kitti_gt:
-            from .cli_eval import _label_dir
-
-            label_dir = _label_dir(Path(kitti_gt))
-            gts = [kitti_eval.Annos.from_objects(parse_label_file((label_dir / f"{f}.txt").read_text(), str(label_dir / f"{f}.txt"))) for f in frames]
+            _, gts, dts, _ = load_frames(Path(kitti_gt), kd, frames)
         else:
             by_frame: dict = {}
             for r in kitti_rows:
                 by_frame.setdefault(r["frame"], []).append(r)
             gts = [kitti_eval.Annos.from_objects(kitti_objects_from_rows(by_frame[f])) for f in frames]
-        kd = Path(info["kitti_dir"])
-        dts = [kitti_eval.Annos.from_objects(parse_label_file((kd / f"{f}.txt").read_text(), str(kd / f"{f}.txt"), result=True)) for f in frames]
+            dts = [read_annos(kd / f"{f}.txt", result=True) for f in frames]
         classes = [c for c in ("Car", "Pedestrian", "Cyclist") if any(r["class"] == c for r in kitti_rows)]
         if classes:
             result["rows"] += kitti_eval.evaluate(gts, dts, classes, ious)
@@ -144,8 +129,6 @@ def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, io
 
 def markdown(result: dict) -> str:
     """The top-view table, then the KITTI table (eval-kitti's layout) and the errors."""
-    from .cli_eval import markdown_table
-
     top = [r for r in result["rows"] if r["metric"] == "top"]
     lines = ["| metric | class | IoU | difficulty | hit rate | AP R11 | AP R40 | n |", "|---|---|---|---|---|---|---|---|"]
     for r in top:

@@ -21,8 +21,8 @@ def safe_key(*parts: str) -> str:
 
 
 def _out_of_range(target: list[float], mask: list[bool], top_box) -> list[str]:
-    names = [n for n, v, m in zip(T.TARGET_NAMES[:6], target[:6], mask[:6]) if m and not -1.0 <= v <= 1.0]
-    if top_box is not None and not all(-1.0 <= v <= 1.0 for v in top_box):
+    names = [n for n, v, m in zip(T.TARGET_NAMES[:6], target[:6], mask[:6]) if m and T.out_of_range(v)]
+    if top_box is not None and any(T.out_of_range(v) for v in top_box):
         names.append("top_box")
     return names
 

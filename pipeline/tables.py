@@ -47,9 +47,9 @@ def frame_rows_from_source(src: str, frame: str) -> tuple[list[dict], bytes]:
     root, files = sav_source(src)
     for rel in files:
         ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
-        lines = root.read_bytes(rel).decode("utf-8", "replace").splitlines()
-        objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(lines)
-                if (ann_dir + t.split(",", 1)[0].strip()) == frame]
+        with root.open(rel, "rb") as f:  # streamed: annotation files can hold a million lines
+            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(f)
+                    if (ann_dir + t.split(",", 1)[0].strip()) == frame]
         if objs:
             data = root.read_bytes(ann_dir + objs[0].frame)
             h, w = images.decode_image(data, root.display(ann_dir + objs[0].frame)).shape[:2]

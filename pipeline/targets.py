@@ -160,6 +160,8 @@ def flip_target(target) -> np.ndarray:
 
 
 def out_of_range(values) -> np.ndarray:
-    """Boolean mask of entries outside [-1, 1] (NaN never counts as in range)."""
+    """Boolean mask of entries outside [-1, 1] (NaN never counts as in range); a bool for a float."""
+    if isinstance(values, (int, float)):  # the per-object path: no array round trip
+        return not -1.0 <= values <= 1.0
     v = np.asarray(values, dtype=np.float64)
     return ~((v >= -1.0) & (v <= 1.0))

@@ -192,8 +192,9 @@ def test_bad_input_skip_converts_the_rest(tmp_path, what, message):
     m = json.loads((out / "manifest.json").read_text())
     rejects = [json.loads(ln) for ln in (out / "rejects.jsonl").read_text().splitlines()]
     assert m["rejected"] == len(rejects) >= 1
-    assert message.split(": ", 1)[1].split(" (")[0] in rejects[0]["reason"] or message in f"{rejects[0]['file']}:{rejects[0]['line']}: {rejects[0]['reason']}"
-    assert rejects[0]["file"].endswith(message.split(":")[0])
+    r0 = rejects[0]
+    where = f"{r0['file']}:{r0['line']}" if r0["line"] else r0["file"]
+    assert message in f"{where}: {r0['reason']}"  # the same one line --on-error fail prints
     keys = [row["key"] for row in table(out)]
     assert "kitti_000000_000" in keys and "kitti_000002_000" in keys
     frame_level = what.startswith(("missing", "truncated", "not an"))

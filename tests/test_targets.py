@@ -115,4 +115,6 @@ def test_flip_angle_involution(a):
 
 
 def test_out_of_range_counts_nan_and_limits():
-    np.testing.assert_array_equal(T.out_of_range([-1.0, 1.0, 1.0001, float("nan"), -2]), [False, False, True, True, True])
+    values = [-1.0, 1.0, 1.0001, float("nan"), -2]
+    np.testing.assert_array_equal(T.out_of_range(values), [False, False, True, True, True])
+    assert [T.out_of_range(v) for v in values] == [False, False, True, True, True]  # the scalar path agrees

@@ -47,6 +47,12 @@ def test_show_from_shards_and_from_source(shards, tmp_path):
     assert r.exit_code == 2 and "no samples of frame '999999'" in r.output
 
 
+def test_show_from_an_sav_source(tmp_path, sav_root):
+    r = run("show", sav_root, "--frame", "004190.jpg", "--out", tmp_path / "s.png")
+    assert r.exit_code == 0 and "(1 objects)" in r.output, r.output
+    assert cv2.imread(str(tmp_path / "s.png")) is not None
+
+
 def test_range_report_counts_only_known_values():
     rows = [{"target": [2.0] * 8, "target_mask": [False] * 8, "top_box": None},
             {"target": [0.5, 0, 1.5, 0, 0, 0, 0, 1], "target_mask": [True] * 8, "top_box": [-1.2, 0, 0, 0]}]
