@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
-
 class InputError(ValueError):
     """Malformed input data: names the file, the 1-based line (or None) and the reason.
 
@@ -24,18 +21,3 @@ class InputError(ValueError):
     def to_reject(self) -> dict:
         """The JSON-able line written to ``rejects.jsonl``."""
         return {"file": self.file, "line": self.line, "reason": self.reason}
-
-
-
-def finite_floats(fields, names, path: str, lineno: int) -> list[float]:
-    """Parse text fields as finite floats; the error names the field, its text and the line."""
-    out = []
-    for name, text in zip(names, fields):
-        try:
-            v = float(text)
-        except ValueError:
-            raise InputError(path, lineno, f"field '{name}' is not a number: {text!r}") from None
-        if not math.isfinite(v):
-            raise InputError(path, lineno, f"field '{name}' is not finite: {text!r}")
-        out.append(v)
-    return out

@@ -11,7 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monobev_data.pipeline.targets import encode_target, wrap_angle
+from monobev_data.pipeline.geometry.targets import encode_target, wrap_angle
 from monobev_data.train.augment import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, hflip_annotation, hflip_sample,
                                         make_augment, sample_to_tensors, to_tensor)
 

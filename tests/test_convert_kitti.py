@@ -127,7 +127,7 @@ def test_splits_and_classes(kitti_root, tmp_path):
     assert {r["class"] for r in rows} == {"Car", "Pedestrian"}  # 000002's Misc is filtered, not rejected
     assert m["rejected"] == 0
     r = run("convert", "kitti", src, tmp_path / "o2", "--split", "nope")
-    assert r.exit_code == 2 and "ImageSets/nope.txt: no such split list" in r.output
+    assert r.exit_code == 1 and "ImageSets/nope.txt: no such split list" in r.output
     r = run("convert", "kitti", src, tmp_path / "o3", "--classes", "Car,Bus")
     assert r.exit_code == 2 and "unknown class 'Bus'" in r.output
 
@@ -219,12 +219,12 @@ def test_output_that_is_a_file_or_unwritable_is_one_line(tmp_path, kitti_root, m
     f = tmp_path / "afile"
     f.write_text("")
     r = run("convert", "kitti", kitti_root, f, "--workers", 1)
-    assert r.exit_code == 2 and r.output.strip().endswith("afile: exists and is not a folder") and "Traceback" not in r.output
+    assert r.exit_code == 1 and r.output.strip().endswith("afile: exists and is not a folder") and "Traceback" not in r.output
 
     def full(self, name, data):
         raise OSError(28, "No space left on device", self.path(name))
 
-    monkeypatch.setattr("monobev_data.pipeline.storage.Store.write_bytes", full)
+    monkeypatch.setattr("monobev_data.pipeline.storage.store.Store.write_bytes", full)
     r = run("convert", "kitti", kitti_root, tmp_path / "out", "--workers", 1)
     assert r.exit_code == 1 and "No space left on device" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "out/manifest.json").exists()

@@ -12,6 +12,8 @@ from typer.testing import CliRunner
 from builders import sav_folder, sav_line
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
+from monobev_data.pipeline.convert.plan import plan_sav
+from monobev_data.pipeline.sources.discover import sav_source
 from monobev_data.pipeline.cli import app
 
 runner = CliRunner()
@@ -56,8 +58,8 @@ def _tree(tmp_path):
 
 def test_recursive_folder_plan_and_determinism(tmp_path):
     src = _tree(tmp_path)
-    root, files = C.sav_source(str(src))
-    tasks = C.plan_sav(root, files, "train", C.Options("sav", shard_size=5))
+    root, files = sav_source(str(src))
+    tasks = plan_sav(root, files, "train", C.Options("sav", shard_size=5))
     # frames never split: run_a's 3-line frames give shards of 6; run_b's 2-line frames follow
     assert [t.planned for t in tasks] == [6, 6, 6]
     assert [[u[0] for u in t.units] for t in tasks] == [["run_a/annotations.txt"]] * 2 + [["run_b/annotations.txt"]]
@@ -111,9 +113,9 @@ def test_plan_streams_large_annotation_file_in_bounded_units(tmp_path):
     with open(ann, "w") as f:
         for i in range(50_000):
             f.write(sav_line(f"{i // 5:06d}.jpg", f"{i // 5:06d}_b.jpg", vid=i) + "\n")
-    root, files = C.sav_source(str(ann))
+    root, files = sav_source(str(ann))
     assert files == ["big.txt"] and root.root == str(tmp_path)
-    tasks = C.plan_sav(root, files, "train", C.Options("sav", shard_size=4096))
+    tasks = plan_sav(root, files, "train", C.Options("sav", shard_size=4096))
     assert sum(t.planned for t in tasks) == 50_000 and len(tasks) == 13
     assert all(len(t.units) == 1 for t in tasks)
     # ranges tile the file exactly, cut at frame boundaries (multiples of 5 lines)

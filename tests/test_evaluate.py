@@ -6,7 +6,7 @@ import math
 import pytest
 from typer.testing import CliRunner
 
-from monobev_data.pipeline import evaluate as E
+from monobev_data.pipeline.eval import top_view as E
 from monobev_data.pipeline.cli import app
 
 

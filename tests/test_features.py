@@ -1,15 +1,16 @@
-"""Feature cache: shard round trip, no pickle, atomic writes, the dataset over shards."""
+"""Feature cache: shard round trip, no pickle, atomic writes, the cached batches the trainer uses."""
 
 from __future__ import annotations
 
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from monobev_data.train.augment import sample_to_tensors
-from monobev_data.train.features import (FeatureDataset, extract_features, feature_paths, read_feature_meta,
+from monobev_data.train.features import (CachedBatches, feature_paths, model_features, read_feature_meta,
                                          read_feature_shard, write_feature_shard)
 from monobev_data.train.model import ModelConfig, MonoBEVNet
 
@@ -86,39 +87,45 @@ def test_writer_validates(tmp_path):
     assert not os.listdir(tmp_path)
 
 
-def test_dataset_over_shards(tmp_path):
+def _cfg(views: int = 1, batch_size: int = 4):
+    return SimpleNamespace(views=views, seed=0, batch_size=batch_size)  # the TrainConfig fields CachedBatches reads
+
+
+def test_cached_batches_over_shards_views_and_ranks(tmp_path):
     anns = _anns(10)
     feats = np.arange(10 * 8, dtype=np.float32).reshape(10, 8)
+    views = [0, 1, 0, 1, 0]
     for s in range(2):
         rows = slice(5 * s, 5 * s + 5)
         write_feature_shard(tmp_path / f"s{s}", [a["key"] for a in anns[rows]], feats[rows], anns[rows],
-                            views=[0, 1, 0, 1, 0], dtype="float32")
-    ds = FeatureDataset([tmp_path / "s0", tmp_path / "s1"])
-    assert len(ds) == 10
-    item = ds[7]
-    assert set(item) == {"features", "front_box", "top_box", "top_mask", "target", "target_mask"}
-    torch.testing.assert_close(item["features"], torch.from_numpy(feats[7]))
-    assert ds.key(7) == anns[7]["key"]
-    batch = torch.utils.data.default_collate([ds[i] for i in range(4)])
+                            views=views, dtype="float32")
+    prefixes = [str(tmp_path / "s0"), str(tmp_path / "s1")]
+    data = CachedBatches(prefixes, _cfg(views=2), 0, 1, True, None)
+    view_of = {a["key"]: views[i % 5] for i, a in enumerate(anns)}
+    for epoch in (0, 1):  # epoch e trains on view e % K, every row of it once
+        keys = [data.keys[i] for i in data.rows(epoch)]
+        assert sorted(keys) == sorted(k for k, v in view_of.items() if v == epoch % 2)
+    batch = next(data.batches(0, 0))
     assert batch["features"].shape == (4, 8) and batch["top_mask"].dtype == torch.bool
-    only0 = FeatureDataset([tmp_path / "s0", tmp_path / "s1"], views=[0])
-    assert len(only0) == 6 and [only0.key(i) for i in range(6)] == [anns[i]["key"] for i in (0, 2, 4, 5, 7, 9)]
+    row = int(data.rows(0)[0])
+    torch.testing.assert_close(batch["features"][0], torch.from_numpy(feats[[a["key"] for a in anns].index(data.keys[row])]))
+    # two ranks take disjoint halves of the same permutation
+    r0, r1 = (CachedBatches(prefixes, _cfg(views=2), r, 2, True, None).rows(0) for r in (0, 1))
+    assert not set(r0) & set(r1) and len(r0) + len(r1) == len(data.rows(0))
 
 
-def test_extract_features_and_heads_from_cache(tmp_path):
+def test_model_features_and_heads_from_cache(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(backbone="resnet18", top_hidden=64, target_hidden=64)
-    net = MonoBEVNet(cfg).freeze(1).train()
+    net = MonoBEVNet(cfg).freeze(1).eval()
     images = torch.randn(2, 3, 64, 64)
-    f = extract_features(net, images)
+    f = model_features(net, images)
     assert f.shape == (2, 512) and f.dtype == torch.float32 and not f.requires_grad
-    assert net.training  # the caller's mode is restored
     anns = _anns(2)
     write_feature_shard(tmp_path / "c", [a["key"] for a in anns], f, anns, dtype="float32")
-    ds = FeatureDataset([tmp_path / "c"])
-    batch = torch.utils.data.default_collate([ds[0], ds[1]])
-    net.eval()
+    batch = next(CachedBatches([str(tmp_path / "c")], _cfg(batch_size=2), 0, 1, False, None).batches(0, 0))
+    order = [anns.index(next(a for a in anns if a["key"] == k)) for k in ["kitti_000000", "sav_000001"]]
     with torch.no_grad():
-        a = net(images, batch["front_box"])
+        a = net(images[order], torch.stack([torch.tensor(anns[i]["front_box"]) for i in order]))
         b = net(front_box=batch["front_box"], features=batch["features"])
     torch.testing.assert_close(a["target"], b["target"])

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from monobev_data.pipeline import iou
+from monobev_data.pipeline.geometry import iou
 
 
 def test_box2d_identical_disjoint_contained_half():
@@ -150,7 +150,7 @@ def test_iou3d_rotated_uses_bev_intersection():
 def test_box2d_iou_pairs_matches_the_matrix_diagonal():
     import numpy as np
 
-    from monobev_data.pipeline.iou import box2d_iou, box2d_iou_pairs
+    from monobev_data.pipeline.geometry.iou import box2d_iou, box2d_iou_pairs
 
     a = np.array([[0, 0, 2, 2], [0, 0, 1, 1], [0, 0, 1, 1], [-1, -1, 0.5, 0.5]], float)
     b = np.array([[1, 0, 3, 2], [0, 0, 1, 1], [2, 2, 3, 3], [-1, -1, 0.5, 0.5]], float)

@@ -1,6 +1,6 @@
 import pytest
 
-from monobev_data.pipeline import kitti
+from monobev_data.pipeline.sources import kitti
 from monobev_data.pipeline.errors import InputError
 
 LINE = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from monobev_data.pipeline import kitti_eval as ke
-from monobev_data.pipeline.cli_eval import app
-from monobev_data.pipeline.kitti import KittiObject, parse_label_file
+from monobev_data.pipeline.eval import kitti_eval as ke
+from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.sources.kitti import KittiObject, parse_label_file
 
 SAMPLE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_sample" / "training" / "label_2"
 
@@ -364,7 +364,7 @@ def _write_case(tmp_path, n=41):
 def test_cli_end_to_end(tmp_path):
     gt, pred = _write_case(tmp_path)
     out = tmp_path / "res" / "results.json"
-    r = CliRunner().invoke(app, [str(gt), str(pred), "--out", str(out), "--iou", "0.5", "--classes", "Car"])
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(out), "--iou", "0.5", "--classes", "Car"])
     assert r.exit_code == 0, r.output
     rows = json.loads(out.read_text())["rows"]
     assert {tuple(sorted(x)) for x in rows} == {("ap_r11", "ap_r40", "class", "difficulty", "iou", "metric", "n_gt")}
@@ -381,7 +381,7 @@ def test_cli_accepts_a_kitti_root(tmp_path):
     root.mkdir(parents=True)
     gt, pred = _write_case(tmp_path, n=3)
     gt.rename(root / "label_2")
-    r = CliRunner().invoke(app, [str(tmp_path / "kitti"), str(pred), "--out", str(tmp_path / "r.json")])
+    r = CliRunner().invoke(app, ["eval-kitti", str(tmp_path / "kitti"), str(pred), "--out", str(tmp_path / "r.json")])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "r.json").read_text())["n_frames"] == 3
 
@@ -389,17 +389,17 @@ def test_cli_accepts_a_kitti_root(tmp_path):
 def test_cli_bad_input_is_one_line_error(tmp_path):
     gt, pred = _write_case(tmp_path, n=2)
     (pred / "000001.txt").write_text("Car 0 0 0 1 2 3 4 1.5 1.6 3.9 0 1.6 10 0 notascore\n")
-    r = CliRunner().invoke(app, [str(gt), str(pred), "--out", str(tmp_path / "r.json")])
-    assert r.exit_code == 2
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 1
     assert "Traceback" not in r.output
     assert f"error: {pred / '000001.txt'}:1: field 'score' is not a number" in r.output
     (pred / "000001.txt").write_text(_line(obj(), 0.5) + "\n")
     (gt / "000000.txt").write_text("Car 0 0 0 1 2 3\n")
-    r = CliRunner().invoke(app, [str(gt), str(pred), "--out", str(tmp_path / "r.json")])
-    assert r.exit_code == 2 and f"{gt / '000000.txt'}:1: expected 15 or 16 fields" in r.output
-    r = CliRunner().invoke(app, [str(tmp_path / "nope"), str(pred), "--out", str(tmp_path / "r.json")])
-    assert r.exit_code == 2 and "GT_DIR" in r.output and "no such folder" in r.output
-    r = CliRunner().invoke(app, [str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--classes", "Bus"])
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 1 and f"{gt / '000000.txt'}:1: expected 15 or 16 fields" in r.output
+    r = CliRunner().invoke(app, ["eval-kitti", str(tmp_path / "nope"), str(pred), "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 1 and "GT_DIR" in r.output and "no such folder" in r.output
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--classes", "Bus"])
     assert r.exit_code == 2 and "Bus" in r.output
-    r = CliRunner().invoke(app, [str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--iou", "0.5,x"])
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--iou", "0.5,x"])
     assert r.exit_code == 2 and "--iou" in r.output

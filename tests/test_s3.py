@@ -9,7 +9,7 @@ from typer.testing import CliRunner
 
 from builders import car, kitti_tree, sav_folder, sav_line
 from monobev_data.pipeline.cli import app
-from monobev_data.pipeline.stream import open_dataset, register_webdataset_fsspec
+from monobev_data.pipeline.format.stream import open_dataset, register_webdataset_fsspec
 
 runner = CliRunner()
 
@@ -56,7 +56,7 @@ def test_convert_from_s3_source(tmp_path, s3_bucket):
     r = run("convert", "sav", f"{s3_bucket}/sav-src/annotations.txt", tmp_path / "out2", "--workers", 1)
     assert r.exit_code == 0 and (tmp_path / "out2/train-000000.tar").read_bytes() == (ref / "train-000000.tar").read_bytes()
     r = run("convert", "sav", f"{s3_bucket}/no-such-prefix", tmp_path / "out3")
-    assert r.exit_code == 2 and "no such annotation file or folder" in r.output
+    assert r.exit_code == 1 and "no such annotation file or folder" in r.output
 
 
 def test_stream_and_stock_webdataset_from_s3(kitti_src, s3_bucket):

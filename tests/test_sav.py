@@ -1,6 +1,6 @@
 import pytest
 
-from monobev_data.pipeline import sav
+from monobev_data.pipeline.sources import sav
 from monobev_data.pipeline.errors import InputError
 
 LINE = "004190.jpg, 004190_b.jpg, 000694048, 004067225593, 20.367, 229.760, 0.535, 0.503, 0.618, 0.544, 0.549, 0.021, 0.679, 0.190"

@@ -16,7 +16,7 @@ from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
 
 runner = CliRunner()
-CLI = [sys.executable, "-m", "monobev_data.pipeline.cli"]
+CLI = [sys.executable, "-m", "monobev_data"]
 
 
 def run(*args):
@@ -122,4 +122,4 @@ def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
     # frames of 3 lines, shard size 50: the first shard closes at 51 samples
     assert "extra: train-000099.tar" in r.output and "corrupt: train-000000.tar: 51 samples, manifest says 52" in r.output
     r = run("verify", tmp_path / "nothing")
-    assert r.exit_code == 2 and "no manifest" in r.output
+    assert r.exit_code == 1 and "no manifest" in r.output

@@ -62,8 +62,8 @@ def test_hugging_face_datasets_reads_the_shards(tmp_path, monkeypatch):
 
 
 def test_shard_writer_validates_per_its_setting(tmp_path):
-    from monobev_data.pipeline.shards import ShardWriter
-    from monobev_data.pipeline.storage import Store
+    from monobev_data.pipeline.format.shards import ShardWriter
+    from monobev_data.pipeline.storage.store import Store
 
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
     C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)

@@ -2,8 +2,8 @@
 
 import pytest
 
-from monobev_data.pipeline import storage
-from monobev_data.pipeline.storage import Store, retry
+from monobev_data.pipeline.storage import store as storage
+from monobev_data.pipeline.storage.store import Store, retry
 
 
 def test_retry_transient_then_success():

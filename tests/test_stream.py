@@ -6,7 +6,7 @@ from torch.utils.data import DataLoader
 
 from builders import sav_folder, sav_line
 from monobev_data.pipeline import convert as C
-from monobev_data.pipeline.stream import merge_states, open_dataset
+from monobev_data.pipeline.format.stream import merge_states, open_dataset
 
 FIELDS = ("__stream__", "__streams__", "__workers__")
 
@@ -58,9 +58,9 @@ def test_ranks_and_workers_partition_the_epoch(shards, world, workers, monkeypat
     ds = open_dataset(shards, shuffle=True, seed=5, buffer_size=4, transform=keep)
     seen = []
     for rank in range(world):
-        monkeypatch.setattr("monobev_data.pipeline.stream._dist", lambda r=rank: (r, world))
+        monkeypatch.setattr("monobev_data.pipeline.format.stream._dist", lambda r=rank: (r, world))
         for w in range(workers):
-            monkeypatch.setattr("monobev_data.pipeline.stream.get_worker_info",
+            monkeypatch.setattr("monobev_data.pipeline.format.stream.get_worker_info",
                                 lambda w=w: type("I", (), {"id": w, "num_workers": workers})())
             keys = [x["key"] for x in ds]
             assert len(keys) == ds.stream_length(rank * workers + w, world * workers)

@@ -3,7 +3,7 @@
 import json
 
 from monobev_data.pipeline import convert as C
-from monobev_data.pipeline.synth_io import write_kitti, write_sav
+from monobev_data.pipeline.synth.writers import write_kitti, write_sav
 
 
 def test_synthetic_sets_convert_with_zero_rejects(tmp_path):

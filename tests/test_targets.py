@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from monobev_data.pipeline import targets as T
+from monobev_data.pipeline.geometry import targets as T
 
 ang = st.floats(-10, 10, allow_nan=False)
 loc = st.tuples(st.floats(-60, 60), st.floats(-3, 5), st.floats(0.5, 150))

@@ -15,7 +15,7 @@ import torch
 
 from monobev_data.pipeline.convert import Options, convert_sav
 
-synth_io = pytest.importorskip("monobev_data.pipeline.synth_io")
+synth_io = pytest.importorskip("monobev_data.pipeline.synth.writers")
 
 
 def _torchrun() -> str | None:
@@ -36,7 +36,7 @@ def test_torchrun_two_ranks(tmp_path):
         sock.bind(("127.0.0.1", 0))
         port = sock.getsockname()[1]
     cmd = [torchrun, "--nproc_per_node", "2", "--master_addr", "127.0.0.1", "--master_port", str(port), "--no-python", sys.executable, "-m",
-           "monobev_data.train.trainer", "stage1", "--data", str(tmp_path / "sh"), "--val-data", str(tmp_path / "sh"),
+           "monobev_data", "train", "stage1", "--data", str(tmp_path / "sh"), "--val-data", str(tmp_path / "sh"),
            "--out", str(out), "--backbone", "resnet18", "--cache-features", "--standardize-features",
            "--epochs", "2", "--batch-size", "2", "--lr", "0.003", "--device", "cpu"]
     r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=150)

@@ -17,12 +17,12 @@ import pytest
 import torch
 
 from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
-from monobev_data.pipeline.kitti import parse_label_file
+from monobev_data.pipeline.sources.kitti import parse_label_file
 from monobev_data.train.model import ModelConfig
 from monobev_data.train.predict import predict
-from monobev_data.train.trainer import TrainConfig, load_checkpoint, train
+from monobev_data.train.trainer import TrainConfig, train
 
-synth_io = pytest.importorskip("monobev_data.pipeline.synth_io")
+synth_io = pytest.importorskip("monobev_data.pipeline.synth.writers")
 
 SMALL = ModelConfig(backbone="resnet18", top_hidden=128, target_hidden=128, dropout=0.0)  # memorise fast
 
@@ -158,26 +158,21 @@ def test_predict_stage1_has_no_3d_columns(stage1_run, shards, tmp_path):
 def test_cli(stage1_run, shards, tmp_path):
     from typer.testing import CliRunner
 
-    from monobev_data.pipeline import cli_train
+    from monobev_data.pipeline.cli import app
 
     runner = CliRunner()
-    r = runner.invoke(cli_train.app, ["stage1", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
-    assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
-    r = runner.invoke(cli_train.app, ["stage2", "--data", shards["kitti"], "--out", str(tmp_path / "o"),
-                                      "--init", str(tmp_path / "missing.pt")])
-    assert r.exit_code == 2 and "checkpoint not found" in r.output
+    r = runner.invoke(app, ["train", "stage1", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1 and "error:" in r.output and "Traceback" not in r.output
+    r = runner.invoke(app, ["train", "stage2", "--data", shards["kitti"], "--out", str(tmp_path / "o"),
+                            "--init", str(tmp_path / "missing.pt")])
+    assert r.exit_code == 1 and "checkpoint not found" in r.output
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"not a checkpoint")
-    import typer
-
-    app = typer.Typer()
-    app.command("predict")(cli_train.predict_cmd)
-    app.command("noop")(lambda: None)
     r = runner.invoke(app, ["predict", "--checkpoint", str(bad), "--data", shards["sav"], "--out", str(tmp_path / "p")])
-    assert r.exit_code == 2 and r.output.startswith("error:") and "Traceback" not in r.output
+    assert r.exit_code == 1 and r.output.startswith("error:") and "Traceback" not in r.output
     # a real (cached) run through the command line
     _copy_cache(stage1_run, tmp_path / "cli")
-    r = runner.invoke(cli_train.app, ["stage1", "--data", shards["sav"], "--out", str(tmp_path / "cli"),
+    r = runner.invoke(app, ["train", "stage1", "--data", shards["sav"], "--out", str(tmp_path / "cli"),
                                       "--backbone", "resnet18", "--cache-features", "--standardize-features",
                                       "--epochs", "1", "--batch-size", "4", "--lr", "0.001", "--no-augment"])
     assert r.exit_code == 0, r.output

@@ -5,7 +5,7 @@ import pytest
 from typer.testing import CliRunner
 
 from builders import car, kitti_tree
-from monobev_data.pipeline import plots
+from monobev_data.pipeline.viz import plots
 from monobev_data.pipeline.cli import app
 
 runner = CliRunner()
@@ -44,7 +44,7 @@ def test_show_from_shards_and_from_source(shards, tmp_path):
         assert r.exit_code == 0 and "(2 objects)" in r.output, r.output
         assert cv2.imread(str(png)).shape[0] > 300
     r = run("show", out, "--frame", "999999", "--out", tmp_path / "x.png")
-    assert r.exit_code == 2 and "no samples of frame '999999'" in r.output
+    assert r.exit_code == 1 and "no samples of frame '999999'" in r.output
 
 
 def test_show_from_an_sav_source(tmp_path, sav_root):

@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import torch
 
-from monobev_data.pipeline.targets import flip_angle, flip_box, flip_box_px, flip_target
+from monobev_data.pipeline.geometry.targets import flip_angle, flip_box, flip_box_px, flip_target
 
 # ImageNet statistics of torchvision's ResNet weights (RGB, on [0, 1] pixels).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -2,8 +2,9 @@
 
 With BR-1 frozen (both stages of the paper) its output for a given crop never changes,
 so the 2048-d vector (resnet50) can be stored and the heads trained at MLP speed. For
-augmentation the caller extracts K views per crop (K augment seeds) and tags each row
-with its ``view``.
+augmentation :func:`build_feature_cache` extracts K views per crop (K augment seeds) and
+tags each row with its ``view``; :class:`CachedBatches` serves them, epoch e using view
+e % K.
 
 A feature shard is two files, neither of them pickle:
 
@@ -21,72 +22,39 @@ reader never pairs an index with features from another run.
 
 from __future__ import annotations
 
-import hashlib
+import glob
 import json
+import math
 import os
-import tempfile
+import time
+import zlib
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader
+
+from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_document, sha256_file
 
 from .augment import annotation_arrays
+from .batches import SampleTransform, collate
+from .distributed import all_sum, barrier
+from .model import MonoBEVNet
 
 FORMAT = "monobev-features"
 VERSION = 1
+CACHE_VERSION = 1  # of the cache's fingerprint: a cache made by another version is rebuilt
 _META_KEY = b"monobev.features"
-
-
-def extract_features(model: torch.nn.Module, images: torch.Tensor) -> torch.Tensor:
-    """BR-1 features of a batch: images (B,3,H,W), ImageNet-normalised -> (B,D) float32 on CPU.
-
-    ``model`` is a ``MonoBEVNet`` (or a bare backbone). Runs under inference_mode with the
-    backbone in eval mode (BatchNorm running statistics, as when frozen), then restores
-    the backbone's mode.
-    """
-    backbone = getattr(model, "backbone", model)
-    device = next(backbone.parameters()).device
-    was_training = backbone.training
-    backbone.eval()
-    try:
-        with torch.inference_mode():
-            feats = backbone(images.to(device, non_blocking=True))
-    finally:
-        backbone.train(was_training)
-    return feats.float().cpu()
 
 
 def feature_paths(path_prefix: str | os.PathLike) -> tuple[str, str]:
     """(features .npy path, index .parquet path) of a shard prefix."""
     p = os.fspath(path_prefix)
     return p + ".features.npy", p + ".index.parquet"
-
-
-def _atomic_write(path: str, write) -> None:
-    """Call ``write(file)`` on a temp file beside ``path``, fsync, then rename onto ``path``."""
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=os.path.basename(path) + ".tmp-")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def write_feature_shard(path_prefix: str | os.PathLike, keys: Sequence[str], features, anns: Sequence[dict],
@@ -124,9 +92,9 @@ def write_feature_shard(path_prefix: str | os.PathLike, keys: Sequence[str], fea
         return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), type=typ), x.shape[1])
 
     npy_path, index_path = feature_paths(path_prefix)
-    _atomic_write(npy_path, lambda f: np.save(f, feats, allow_pickle=False))
+    atomic_write(npy_path, write=lambda f: np.save(f, feats, allow_pickle=False))
     info = {"format": FORMAT, "version": VERSION, "rows": n, "dim": int(feats.shape[1]), "dtype": dtype,
-            "features_file": os.path.basename(npy_path), "features_sha256": _sha256(npy_path), "meta": meta or {}}
+            "features_file": os.path.basename(npy_path), "features_sha256": sha256_file(npy_path), "meta": meta or {}}
     table = pa.table({
         "row": pa.array(np.arange(n, dtype=np.int64)),
         "key": pa.array([str(k) for k in keys], type=pa.string()),
@@ -139,7 +107,7 @@ def write_feature_shard(path_prefix: str | os.PathLike, keys: Sequence[str], fea
         "target": fixed_list(stack["target"], pa.float32()),
         "target_mask": fixed_list(stack["target_mask"], pa.bool_()),
     }).replace_schema_metadata({_META_KEY: json.dumps(info, sort_keys=True).encode()})
-    _atomic_write(index_path, lambda f: pq.write_table(table, f))
+    atomic_write(index_path, write=lambda f: pq.write_table(table, f))
     return npy_path, index_path
 
 
@@ -154,10 +122,7 @@ def read_feature_meta(path_prefix: str | os.PathLike) -> dict:
     md = pq.read_schema(index_path).metadata or {}
     if _META_KEY not in md:
         raise ValueError(f"{index_path}: not a {FORMAT} index (no {_META_KEY.decode()} metadata)")
-    info = json.loads(md[_META_KEY])
-    if info.get("format") != FORMAT or info.get("version") != VERSION:
-        raise ValueError(f"{index_path}: format {info.get('format')} v{info.get('version')}, expected {FORMAT} v{VERSION}")
-    return info
+    return read_document(md[_META_KEY], index_path, format=FORMAT, versions=(VERSION,))
 
 
 def read_feature_shard(path_prefix: str | os.PathLike, mmap: bool = False,
@@ -172,7 +137,7 @@ def read_feature_shard(path_prefix: str | os.PathLike, mmap: bool = False,
     """
     npy_path, index_path = feature_paths(path_prefix)
     info = read_feature_meta(path_prefix)
-    if verify and _sha256(npy_path) != info["features_sha256"]:
+    if verify and sha256_file(npy_path) != info["features_sha256"]:
         raise ValueError(f"{npy_path}: sha256 does not match {index_path} (torn or mixed write)")
     feats = np.load(npy_path, allow_pickle=False, mmap_mode="r" if mmap else None)
     if feats.shape != (info["rows"], info["dim"]):
@@ -190,48 +155,156 @@ def read_feature_shard(path_prefix: str | os.PathLike, mmap: bool = False,
     return feats, table
 
 
-class FeatureDataset(Dataset):
-    """Map-style dataset over feature shards: item i -> the ``sample_to_tensors`` dict with
-    ``features`` (D,) float32 in place of ``image``.
+# --- the cache of one run ------------------------------------------------------------
 
-    prefixes: shard path prefixes (as given to ``write_feature_shard``); views: keep only
-    rows of these view ids (e.g. ``{epoch % K}`` for one augmented view per epoch).
-    Features are memory-mapped, so memory grows with the index only, not with N x D.
+def feature_stats(features: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per-dimension mean and std (D,) of (N, D) features; std floored so constant dims stay finite."""
+    f = features.double()
+    mean, std = f.mean(0), f.std(0, unbiased=False)
+    return {"mean": mean.float(), "std": std.clamp_min(1e-6 + 1e-3 * float(std.mean())).float()}
+
+
+def normalize_features(feat: torch.Tensor, norm: dict | None) -> torch.Tensor:
+    """(B, D) -> (B, D) standardised with ``norm`` (mean/std (D,)); unchanged when None."""
+    if norm is None:
+        return feat
+    return (feat - norm["mean"].to(feat.device)) / norm["std"].to(feat.device)
+
+
+# --- the feature cache --------------------------------------------------------------------
+
+def backbone_fingerprint(model: MonoBEVNet) -> str:
+    """crc32 of BR-1's weights: a cache made with other weights is never reused."""
+    crc = 0
+    for k, v in sorted(model.backbone.state_dict().items()):
+        crc = zlib.crc32(k.encode(), crc)
+        crc = zlib.crc32(v.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes(), crc)
+    return f"{crc:08x}"
+
+
+def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list[str],
+                        split: str | None, name: str, views: int, rank: int, world: int,
+                        rows_per_shard: int = 4096) -> list[str]:
+    """Extract BR-1 features of every crop (``views`` views each) into RUN_DIR/features/NAME-*.
+
+    Each rank extracts the share of shards its stream owns; rank 0 then writes
+    ``NAME.json`` (the commit point: fingerprint and shard list). An existing cache with the
+    same fingerprint is reused. Returns the feature shard prefixes (of all ranks).
+    """
+    folder = Path(cfg.out) / "features"
+    marker = folder / f"{name}.json"
+    fingerprint = {"version": CACHE_VERSION, "backbone": cfg.model.backbone, "weights": backbone_fingerprint(model),
+                   "data": list(urls), "split": split, "views": views, "seed": cfg.seed,
+                   "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p}
+    if marker.exists():
+        try:
+            done = read_document(marker.read_bytes(), str(marker), versions=(CACHE_VERSION,))
+        except ValueError:
+            done = {}  # torn or foreign: rebuilt below
+        prefixes = [str(folder / p) for p in done.get("prefixes", [])]
+        if done.get("fingerprint") == fingerprint and all(os.path.exists(p + ".index.parquet") for p in prefixes):
+            if rank == 0:
+                print(f"feature cache {name}: reusing {done['rows']} rows in {folder}", flush=True)
+            return prefixes
+    barrier()  # every rank has decided before rank 0 removes anything
+    if rank == 0:
+        folder.mkdir(parents=True, exist_ok=True)
+        marker.unlink(missing_ok=True)
+        for old in glob.glob(str(folder / f"{name}-r*")):
+            os.remove(old)
+    barrier()
+    t0 = time.time()
+    tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True)
+    ds = open_dataset(urls, split=split, transform=tf, images=("front",))
+    n_rows = 0
+    for view in range(views):
+        # view 0 is the crop as stored; later views are augmented (seeded by view and key)
+        tf.augment, tf.view, tf.epoch = cfg.augment and view > 0, view, 0
+        loader = DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate)
+        buf: dict[str, list] = {"keys": [], "feats": [], "anns": []}
+        part = 0
+
+        def flush():
+            nonlocal part
+            if not buf["keys"]:
+                return
+            feats = torch.cat(buf["feats"])
+            dtype = "float16" if float(feats.abs().max()) < 6e4 else "float32"  # random-init features can be huge
+            write_feature_shard(folder / f"{name}-r{rank:03d}-v{view:02d}-{part:05d}", buf["keys"], feats,
+                                buf["anns"], views=[view] * len(buf["keys"]), dtype=dtype, meta=fingerprint)
+            part += 1
+            for v in buf.values():
+                v.clear()
+
+        for batch in loader:
+            buf["feats"].append(model_features(model, batch["image"].to(device)))
+            buf["keys"] += batch["__key__"]
+            buf["anns"] += batch["ann"]
+            n_rows += len(batch["__key__"])
+            if len(buf["keys"]) >= rows_per_shard:
+                flush()
+        flush()
+    barrier()
+    prefixes = sorted(p[: -len(".index.parquet")] for p in glob.glob(str(folder / f"{name}-r*.index.parquet")))
+    total = all_sum([n_rows])[0]
+    if rank == 0:
+        atomic_write(marker, pretty_json({"version": CACHE_VERSION, "fingerprint": fingerprint, "rows": int(total),
+                                          "prefixes": [os.path.basename(p) for p in prefixes],
+                                          "seconds": round(time.time() - t0, 2)}))
+        print(f"feature cache {name}: {int(total)} rows ({views} view(s)) in {time.time() - t0:.1f}s -> {folder}",
+              flush=True)
+    barrier()
+    return prefixes
+
+
+def model_features(model: MonoBEVNet, images: torch.Tensor) -> torch.Tensor:
+    """BR-1 features (B, D) of images (B,3,224,224); no graph (BR-1 is frozen in both stages)."""
+    with torch.no_grad():
+        return model.backbone_features(images).float()
+
+
+class CachedBatches:
+    """Batches of cached BR-1 features (all views in memory; epoch e uses view e % K).
+
+    Every rank holds the whole cache and takes rows ``perm[rank::world]`` of the epoch's
+    permutation, so every rank has the same number of steps by construction.
     """
 
-    def __init__(self, prefixes: Sequence[str | os.PathLike], views: Sequence[int] | None = None,
-                 verify: bool = False):
-        self.prefixes = [os.fspath(p) for p in prefixes]
-        self._feats: list[np.ndarray] = []
-        self._tables: list[dict[str, np.ndarray]] = []
-        rows: list[np.ndarray] = []
-        dims = set()
-        for s, prefix in enumerate(self.prefixes):
-            feats, table = read_feature_shard(prefix, mmap=True, verify=verify)
-            self._feats.append(feats)
-            self._tables.append(table)
-            dims.add(feats.shape[1])
-            keep = np.arange(len(table["key"])) if views is None else np.flatnonzero(np.isin(table["view"], list(views)))
-            rows.append(np.stack([np.full(len(keep), s), keep], axis=1))
-        if len(dims) > 1:
-            raise ValueError(f"feature shards of different widths {sorted(dims)}: mixed backbones?")
-        self._index = np.concatenate(rows) if rows else np.zeros((0, 2), np.int64)
+    def __init__(self, prefixes: list[str], cfg, rank: int, world: int, train: bool,
+                 norm: dict | None):
+        self.cfg, self.rank, self.world, self.train, self.norm = cfg, rank, world, train, norm
+        feats, tables = zip(*(read_feature_shard(p) for p in prefixes)) if prefixes else ((), ())
+        if not feats:
+            raise ValueError("the feature cache is empty: no samples in the data?")
+        table = {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
+        feats = np.concatenate(feats)
+        # order rows by (view, key): independent of the rank/worker layout that extracted them
+        order = np.lexsort((table["key"].astype(str), table["view"]))
+        self.features = torch.from_numpy(np.ascontiguousarray(feats[order]))
+        self.arrays = {k: torch.from_numpy(np.ascontiguousarray(table[k][order]))
+                       for k in ("front_box", "top_box", "top_mask", "target", "target_mask")}
+        self.view = table["view"][order]
+        self.keys = table["key"][order]
 
-    def __len__(self) -> int:
-        return len(self._index)
+    def rows(self, epoch: int) -> np.ndarray:
+        rows = np.flatnonzero(self.view == (epoch % self.cfg.views if self.train else 0))
+        if not self.train:
+            return rows[self.rank::self.world]
+        perm = np.random.default_rng([self.cfg.seed, epoch]).permutation(len(rows))
+        return rows[perm[self.rank::self.world]]
 
-    def key(self, i: int) -> str:
-        s, r = self._index[i]
-        return self._tables[s]["key"][r]
+    def steps(self, epoch: int) -> int:
+        n = int((self.view == epoch % self.cfg.views).sum())
+        return (n // self.world) // self.cfg.batch_size
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        s, r = self._index[i]
-        t = self._tables[s]
-        return {
-            "features": torch.from_numpy(np.array(self._feats[s][r], dtype=np.float32)),
-            "front_box": torch.from_numpy(t["front_box"][r].copy()),
-            "top_box": torch.from_numpy(t["top_box"][r].copy()),
-            "top_mask": torch.tensor(bool(t["top_mask"][r])),
-            "target": torch.from_numpy(t["target"][r].copy()),
-            "target_mask": torch.from_numpy(t["target_mask"][r].copy()),
-        }
+    def batches(self, epoch: int, start: int, stream_state: dict | None = None):
+        rows, bs = self.rows(epoch), self.cfg.batch_size
+        n = self.steps(epoch) if self.train else math.ceil(len(rows) / bs)
+        for i in range(start, n):
+            idx = torch.from_numpy(rows[i * bs:(i + 1) * bs])
+            batch = {k: v[idx] for k, v in self.arrays.items()}
+            batch["features"] = self.features[idx].float()
+            yield batch
+
+    def state(self) -> None:
+        return None

@@ -11,7 +11,8 @@ pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 ``class -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score``. The model predicts no 2D box,
 so bbox is the ground-truth ``front_box_px`` of the crop, and truncation and occlusion are
 the ground truth's too (the devkit's -1 -1 for "unknown" is rejected by
-``pipeline.kitti.parse_label_line``, and the evaluation reads neither from results); the score is 1.0 for every object (the model has no confidence output, and every
+``pipeline.sources.kitti.parse_label_line``, and the evaluation reads neither from results);
+the score is 1.0 for every object (the model has no confidence output, and every
 crop is a given detection). One line per object, sorted by object_index; every frame that
 has a sample in the data gets a file, and so does every frame listed in ``kitti_frames``
 (empty if it has no objects).
@@ -29,17 +30,20 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader
 
-from monobev_data.pipeline.iou import box2d_iou_pairs
-from monobev_data.pipeline.stream import open_dataset
-from monobev_data.pipeline.targets import alpha_from_rotation, decode_target, top_box_to_metres
+from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
+from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, alpha_from_rotation, decode_target, top_box_to_metres
+from monobev_data.pipeline.storage.files import atomic_write
 
 from .augment import annotation_arrays, to_tensor
-from .trainer import load_checkpoint, model_from_checkpoint, normalize_features
+from .batches import collate
+from .checkpoint import load_checkpoint, model_from_checkpoint
+from .distributed import resolve_device
+from .features import normalize_features
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
         "truncated", "occluded")
 MIN_DIM_M = 0.01  # a saturated tanh decodes to a zero size; KITTI files need positive h w l
-KITTI_TOP_FRAME = "kitti_bev_80x100m"
 SCORE = 1.0
 
 
@@ -48,11 +52,6 @@ def _transform(item: dict) -> dict:
     arr = annotation_arrays(ann)
     return {"image": to_tensor(item["front"]), "front_box": torch.from_numpy(arr["front_box"]),
             "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
-
-
-def _collate(items: list[dict]) -> dict:
-    return {"image": torch.stack([i["image"] for i in items]), "front_box": torch.stack([i["front_box"] for i in items]),
-            "meta": [i["meta"] for i in items], "gt_top_box": [i["gt_top_box"] for i in items]}
 
 
 def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hwl, xyz, ry: float,
@@ -69,14 +68,14 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     docstring lists. Returns {objects, frames, stage, parquet, kitti_dir or None}."""
     ck = load_checkpoint(checkpoint)
     stage = int(ck["config"]["stage"])
-    dev = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else ("cpu" if device == "auto" else device))
+    dev = resolve_device(device)
     model = model_from_checkpoint(ck).to(dev).eval()
     norm = ck.get("feature_norm")
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
     ds = open_dataset(urls, split=split, transform=_transform, images=("front",))
-    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=_collate)
+    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad():
         for b in loader:
@@ -116,9 +115,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     table = pa.table({k: pa.array(v, type=types.get(k, pa.string())) for k, v in cols.items()})
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "predictions.parquet.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, out / "predictions.parquet")
+    atomic_write(out / "predictions.parquet", write=lambda f: pq.write_table(table, f))
 
     kitti_dir = None
     frames = {(m["dataset"], m["frame"]) for m in meta}
@@ -135,8 +132,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
                                       kitti_line(m["class"], trunc, occ, alpha, m["front_box_px"], hwl, xyz, ry)))
         for f in set(lines) | set(kitti_frames or ()):
             text = "".join(ln + "\n" for _, ln in sorted(lines.get(f, [])))
-            (kitti_dir / f"{f}.txt.tmp").write_text(text)
-            os.replace(kitti_dir / f"{f}.txt.tmp", kitti_dir / f"{f}.txt")
+            atomic_write(kitti_dir / f"{f}.txt", text.encode())
     return {"objects": n, "frames": len(frames), "stage": stage, "parquet": str(out / "predictions.parquet"),
             "kitti_dir": str(kitti_dir) if kitti_dir else None,
             "top_iou_over_0.5": float((iou[has_gt] > 0.5).mean()) if has_gt.any() else None}

@@ -49,7 +49,7 @@ def run_child(cmd: list[str], env: dict | None = None) -> tuple[float, float]:
 
 
 def cli() -> list[str]:
-    return [sys.executable, "-m", "monobev_data.pipeline.cli"]
+    return [sys.executable, "-m", "monobev_data"]
 
 
 def timed(fn, *args, **kw) -> tuple[float, object]:

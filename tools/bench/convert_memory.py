@@ -35,7 +35,7 @@ def main(argv=None) -> list[dict]:
             wall, rss = run_child(cli() + ["convert", "sav", str(src), str(Path(tmp) / f"out{n}"), "--workers", str(a.workers),
                                            "--shard-size", str(a.shard_size)])
             rows.append({"lines": n, "wall_s": round(wall, 1), "lines_per_s": round(n / wall), "peak_rss_mb": round(rss)})
-        from monobev_data.pipeline import plan
+        from monobev_data.pipeline.convert import plan
 
         src = plan.Store(str(write_sav_lines(Path(tmp) / "plan", a.plan_lines, frames=2)))
         t, tasks = timed(plan.plan_sav, src, ["annotations.txt"], "train", plan.Options("sav", shard_size=a.shard_size))

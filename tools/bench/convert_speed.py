@@ -90,7 +90,7 @@ def _pool_map(fn, items: list, workers: int) -> tuple[float, int]:
 # --- sources and their work lists --------------------------------------------------------
 
 def _kitti_work(src: Path, out: Path) -> tuple[list[str], list[tuple]]:
-    from monobev_data.pipeline.tables import read_table
+    from monobev_data.pipeline.format.tables import read_table
 
     t = read_table(str(out), columns=["frame", "crop_window"]).to_pylist()
     frames = sorted({r["frame"] for r in t})
@@ -101,7 +101,7 @@ def _kitti_work(src: Path, out: Path) -> tuple[list[str], list[tuple]]:
 def _sav_work(src: Path) -> tuple[list[str], list[tuple]]:
     import cv2
 
-    from monobev_data.pipeline import crops, sav
+    from monobev_data.pipeline.sources import crops, sav
 
     lines = (src / "annotations.txt").read_text().splitlines()
     objs = [sav.parse_sav_line(t, "annotations.txt", i) for i, t in sav.iter_lines(lines)]
@@ -135,7 +135,7 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
 
 def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
               profile: bool, repeats: int = 2, seed: int = 0) -> dict:
-    from monobev_data.pipeline import synth_io
+    from monobev_data.pipeline.synth import writers as synth_io
     from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
 
     src, out = tmp / f"{dataset}-src", tmp / f"{dataset}-out"

@@ -37,7 +37,7 @@ def _vm_rss_mb() -> float:
 
 def stream_child(url: str, samples: int, every: int) -> list[dict]:
     """Run in the child: iterate the reader, return [(samples seen, RSS MB)]."""
-    from monobev_data.pipeline.stream import open_dataset
+    from monobev_data.pipeline.format.stream import open_dataset
 
     ds = open_dataset(url)
     out, n, epoch = [], 0, 0

@@ -222,7 +222,7 @@ def _litdata_dataset(local: Path, items):
 # --- the benchmark ---------------------------------------------------------------------
 
 def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int = 2) -> Path:
-    from monobev_data.pipeline import synth_io
+    from monobev_data.pipeline.synth import writers as synth_io
 
     src = tmp / "sav-src"
     synth_io.write_sav(src, frames, seed, workers=max(1, workers))
@@ -232,7 +232,7 @@ def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int
 
 
 def profile_ours(url: str, samples: int, top: int = 15) -> list[dict]:
-    from monobev_data.pipeline.stream import open_dataset
+    from monobev_data.pipeline.format.stream import open_dataset
 
     ds = open_dataset(url, transform=OursItem(), images=("front",))
     torch.set_num_threads(1)  # as in a DataLoader worker
@@ -260,8 +260,8 @@ def main(argv=None) -> dict:
     skip = set(filter(None, a.skip.split(",")))
 
     from monobev_data.pipeline.convert import Options, convert_sav
-    from monobev_data.pipeline.stream import open_dataset
-    from monobev_data.pipeline.tables import read_table
+    from monobev_data.pipeline.format.stream import open_dataset
+    from monobev_data.pipeline.format.tables import read_table
 
     rates: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:

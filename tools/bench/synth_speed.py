@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from monobev_data.pipeline import synth_io
+from monobev_data.pipeline.synth import writers as synth_io
 
 
 def _size(text: str) -> tuple[int, int]:

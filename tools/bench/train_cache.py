@@ -1,17 +1,15 @@
-"""Head training per epoch with and without the BR-1 feature cache (issue 7, item 3; goal >= 20x).
+"""Stage-1 epochs with and without the BR-1 feature cache (goal >= 20x), through the trainer.
 
     python tools/bench/train_cache.py --samples 256 --workers 2
 
-Built on ``train.model`` and ``train.features`` directly. Both paths run one stage-1 epoch (``MonoBEVNet(ModelConfig(
-backbone=...)).freeze(1)``, ``stage1_loss``, Adam on the trainable parameters, batch 64, CPU):
+Both runs are ``train.trainer.train`` as ``monobev-data train stage1`` runs it (batch 64, CPU),
+timed by the trainer's own per-epoch ``seconds`` in ``metrics.jsonl``:
 
-* without cache: batches streamed from our shards (decode, ``make_augment``,
-  ``sample_to_tensors``, DataLoader with ``--workers``), BR-1 forward every step;
-* with cache: BR-1 features extracted once (``extract_features`` -> ``write_feature_shard``,
-  timed separately as ``cache_build_s``), then epochs over ``FeatureDataset``; the mean of
-  ``--cache-epochs`` epochs.
+* without the cache: crops streamed from the shards, augmented, BR-1 forward every step;
+* with ``--cache-features``: BR-1 features extracted once (``cache_build_s``, from the
+  cache's commit file), then ``--cache-epochs`` epochs of the heads over the cache.
 
-Ratio = epoch time without / epoch time with the cache.
+Ratio = epoch time without / mean epoch time with the cache.
 """
 
 from __future__ import annotations
@@ -21,46 +19,13 @@ import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
-
-import torch
-from torch.utils.data import DataLoader
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import print_table, write_sav_lines  # noqa: E402
 
 BATCH = 64
 GOAL = 20.0
-
-
-class _Item:
-    def __init__(self, augment: bool):
-        self.augment, self._pid, self._aug = augment, None, None
-
-    def __call__(self, item):
-        from monobev_data.train.augment import make_augment, sample_to_tensors
-
-        image, ann = item["front"], item["json"]
-        if self.augment:
-            if self._pid != os.getpid():
-                self._pid, self._aug = os.getpid(), make_augment(os.getpid())
-            image, ann = self._aug(image, ann)
-        out = sample_to_tensors(image, ann)
-        out["key"] = item["__key__"]
-        out["ann"] = json.dumps(ann)
-        return out
-
-
-def _step(model, opt, batch: dict, **inputs) -> float:
-    from monobev_data.train.model import stage1_loss
-
-    out = model(front_box=batch["front_box"], **inputs)
-    loss = stage1_loss(out, batch)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    return float(loss.detach())
 
 
 def main(argv=None) -> dict:
@@ -73,13 +38,11 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
 
     from monobev_data.pipeline.convert import Options, convert_sav
-    from monobev_data.pipeline.stream import open_dataset
-    from monobev_data.train.features import FeatureDataset, extract_features, write_feature_shard
-    from monobev_data.train.model import ModelConfig, MonoBEVNet
+    from monobev_data.train.trainer import TrainConfig, train
 
-    torch.manual_seed(0)
-    model = MonoBEVNet(ModelConfig(backbone=a.backbone)).freeze(1)
-    opt = torch.optim.Adam(model.trainable_parameters(), lr=1e-4)
+    def epochs(run: Path) -> list[dict]:
+        return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         src = write_sav_lines(tmp / "src", a.samples, frames=max(1, a.samples // 5))
@@ -87,43 +50,17 @@ def main(argv=None) -> dict:
         convert_sav(str(src), url, Options("sav", shard_size=max(BATCH, a.samples // 4)), workers=min(2, a.workers or 1),
                     progress=False)
 
-        # without the cache: stream, augment, BR-1 forward every step
-        model.train()
-        loader = DataLoader(open_dataset(url, transform=_Item(augment=True)), batch_size=BATCH, num_workers=a.workers)
-        t = time.perf_counter()
-        steps = 0
-        for batch in loader:
-            _step(model, opt, batch, images=batch["image"])
-            steps += 1
-        stream_epoch = time.perf_counter() - t
-
-        # build the cache once (view 0, no augmentation)
-        t = time.perf_counter()
-        keys, feats, anns = [], [], []
-        for batch in DataLoader(open_dataset(url, transform=_Item(augment=False)), batch_size=BATCH, num_workers=a.workers):
-            feats.append(extract_features(model, batch["image"]))
-            keys += list(batch["key"])
-            anns += [json.loads(s) for s in batch["ann"]]
-        prefix = tmp / "cache" / "part-000"
-        prefix.parent.mkdir()
-        write_feature_shard(prefix, keys, torch.cat(feats), anns, dtype="float16")
-        build_s = time.perf_counter() - t
-
-        # with the cache: heads only
-        ds = FeatureDataset([prefix])
-        times = []
-        model.train()
-        for epoch in range(max(1, a.cache_epochs)):
-            g = torch.Generator().manual_seed(epoch)
-            t = time.perf_counter()
-            for batch in DataLoader(ds, batch_size=BATCH, shuffle=True, generator=g, num_workers=0):
-                _step(model, opt, batch, features=batch["features"])
-            times.append(time.perf_counter() - t)
-        cache_epoch = sum(times) / len(times)
-        del ds
+        batch = min(BATCH, a.samples)  # the smoke run's few samples still make one batch
+        common = dict(stage=1, data=[url], backbone=a.backbone, batch_size=batch, workers=a.workers, augment=True, lr=1e-3)
+        train(TrainConfig(out=str(tmp / "stream"), epochs=1, **common))
+        stream = epochs(tmp / "stream")
+        steps, stream_epoch = stream[0]["epoch_steps"], stream[0]["seconds"]
+        train(TrainConfig(out=str(tmp / "cache"), epochs=max(1, a.cache_epochs), cache_features=True, **common))
+        cache_epoch = sum(r["seconds"] for r in epochs(tmp / "cache")) / max(1, a.cache_epochs)
+        build_s = json.loads((tmp / "cache" / "features" / "train.json").read_text())["seconds"]
 
     ratio = stream_epoch / cache_epoch
-    row = {"samples": a.samples, "backbone": a.backbone, "batch": BATCH, "workers": a.workers, "steps": steps,
+    row = {"samples": a.samples, "backbone": a.backbone, "batch": batch, "workers": a.workers, "steps": steps,
            "epoch_stream_s": round(stream_epoch, 3), "epoch_cached_s": round(cache_epoch, 4),
            "cache_build_s": round(build_s, 3), "ratio": round(ratio, 1), "goal": f">= {GOAL}", "met": ratio >= GOAL}
     print_table([row], list(row))

@@ -1,0 +1,44 @@
+"""What every command shares: one error idiom and the conversion summary.
+
+Errors, one idiom for every command:
+
+* usage errors (an option's value, a missing argument) are Typer's: exit 2 with its
+  message; commands raise :class:`typer.BadParameter` for values they check themselves;
+* everything a command meets at run time - bad input data (:class:`InputError`, naming
+  file and line), a missing file, a refused format or setting (``ValueError``), an I/O
+  failure (a full disk, an unreachable bucket) - ends as ``error: <one line>`` on stderr
+  and exit 1, never a traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import typer
+
+EXIT_FAILED = 1
+
+
+def one_line(e: BaseException) -> str:
+    """An exception as one line (multi-line library messages keep their first line)."""
+    text = str(e).strip() or type(e).__name__
+    return text.splitlines()[0]
+
+
+@contextlib.contextmanager
+def fail():
+    """Turn expected failures into ``error: <one line>`` on stderr and ``typer.Exit(1)``."""
+    try:
+        yield
+    except (ValueError, OSError) as e:  # InputError is a ValueError; FileNotFoundError an OSError
+        typer.echo(f"error: {one_line(e)}", err=True)
+        raise typer.Exit(EXIT_FAILED) from None
+
+
+def report(out: str, manifest: dict) -> None:
+    """The short summary printed after a conversion."""
+    splits = ", ".join(f"{k}: {v['samples']} samples in {v['shards']} shards" for k, v in sorted(manifest["splits"].items()))
+    oor = manifest["out_of_range"]
+    typer.echo(f"{manifest['dataset']}: {manifest['samples']} samples ({splits}) -> {out}")
+    typer.echo(f"rejected: {manifest['rejected']}  out of range: {oor['samples']} samples "
+               f"({', '.join(f'{k} {v}' for k, v in oor.items() if k != 'samples' and v)})")

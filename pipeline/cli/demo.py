@@ -1,0 +1,176 @@
+"""The main job on the embedded synthetic default: synthesize, convert, summarise, draw.
+
+``monobev-data demo --out demo_out`` (and ``make demo``) needs no data on the machine:
+it renders a small KITTI-format set and a small SAV-format set, converts both into
+shards, prints a summary and writes pictures into ``OUT/pictures``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import typer
+
+from ..convert import Options, convert_kitti, convert_sav
+from ..format import tables
+from ..format.manifest import read_manifest
+from ..storage.store import Store
+from ..synth.writers import write_kitti, write_sav
+from ..eval import top_view
+from ..sources import kitti
+from ..sources.images import decode_rgb
+from ..storage.files import atomic_write, pretty_json
+from ..viz import plots
+from .common import fail
+
+
+def _rgb(path: Path) -> np.ndarray:
+    return decode_rgb(path.read_bytes(), str(path))
+
+
+def _save(path: Path, rgb: np.ndarray) -> None:
+    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_shards: Path) -> list[Path]:
+    """Frames with 2D boxes, a bird's-eye scene with its top boxes, a contact sheet, Figs. 4 and 6."""
+    pic = out / "pictures"
+    pic.mkdir(parents=True, exist_ok=True)
+    written = []
+    krows = tables.read_table(str(kitti_shards)).to_pylist()
+    frames = sorted({r["frame"] for r in krows})
+    by_frame = {f: [r for r in krows if r["frame"] == f] for f in frames}
+    busiest = sorted(frames, key=lambda f: (-len(by_frame[f]), f))[:3]
+    strips = [plots.draw_boxes(_rgb(kitti_src / kitti.frame_names(f)["image"]), [r["front_box_px"] for r in by_frame[f]],
+                               [r["class"] for r in by_frame[f]]) for f in busiest]
+    _save(pic / "kitti_frames_2d_boxes.png", np.concatenate(strips, axis=0))
+    written.append(pic / "kitti_frames_2d_boxes.png")
+
+    fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(busiest[0])["image"]), by_frame[busiest[0]], title=f"KITTI-format frame {busiest[0]}")
+    fig.savefig(pic / "kitti_frame_and_bev.png", dpi=100)
+    written.append(pic / "kitti_frame_and_bev.png")
+
+    srows = tables.read_table(str(sav_shards)).to_pylist()
+    sframe = max(sorted({r["frame"] for r in srows}), key=lambda f: sum(r["frame"] == f for r in srows))
+    rows = [r for r in srows if r["frame"] == sframe]
+    bev = _rgb(sav_src / (sframe.rsplit(".", 1)[0] + "_b.jpg"))  # the generator's naming: NNNNNN_b.jpg
+    h, w = bev.shape[:2]
+    boxes = [[(u + 1) / 2 * w, (v + 1) / 2 * h, (u2 + 1) / 2 * w, (v2 + 1) / 2 * h] for u, v, u2, v2 in (r["top_box"] for r in rows)]
+    bev_drawn = plots.draw_boxes(bev, boxes, [str(r["object_index"]) for r in rows])
+    front = plots.draw_boxes(_rgb(sav_src / sframe), [r["front_box_px"] for r in rows], [str(r["object_index"]) for r in rows])
+    _save(pic / "sav_front_and_birdseye.png", np.concatenate([front, bev_drawn], axis=1))
+    written.append(pic / "sav_front_and_birdseye.png")
+
+    crops, caps = [], []
+    from ..format.stream import open_dataset  # torch
+
+    for url, n in ((kitti_shards, 24), (sav_shards, 16)):
+        for i, item in enumerate(open_dataset(str(url), shuffle=True, seed=0, buffer_size=64, images=("front",))):
+            if i >= n:
+                break
+            crops.append(item["front"])
+            caps.append(item["json"]["class"])
+    _save(pic / "crops_contact_sheet.png", plots.contact_sheet(crops, cols=8, captions=caps))
+    written.append(pic / "crops_contact_sheet.png")
+
+    plots.histograms(krows).savefig(pic / "kitti_histograms.png", dpi=90)
+    written.append(pic / "kitti_histograms.png")
+    return written
+
+
+def train_and_evaluate(out: Path, epochs: int, echo=print) -> dict:
+    """Both stages briefly on the demo's shards (resnet18, cached features), then `eval`.
+
+    Stage 1 on SAV (held-out SAV frames give the top-view hit rate), stage 1 and stage 2
+    on KITTI train (its val split gives the KITTI metrics). No ImageNet weights exist on
+    these machines, so BR-1 is random and BR-3 sees the front box only (br3_input="enc").
+    """
+    from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when the demo trains
+    from monobev_data.train.model import ModelConfig
+    from monobev_data.train.trainer import TrainConfig, train
+
+    runs, pic = out / "runs", out / "pictures"
+    head = ModelConfig(backbone="resnet18", br3_input="enc", dropout=0.0, top_hidden=512, target_hidden=512)
+    common = dict(backbone="resnet18", cache_features=True, augment=False, grad_clip=1.0, lr_step=max(1, epochs * 3 // 4), model=head)
+    results = {}
+    jobs = [
+        ("sav_stage1", dict(stage=1, data=[str(out / "shards_sav")], val_data=[str(out / "shards_sav_val")])),
+        ("kitti_stage1", dict(stage=1, data=[str(out / "shards_kitti")], split="train", val_data=[str(out / "shards_kitti")], val_split="val")),
+        ("kitti_stage2", dict(stage=2, init=str(runs / "kitti_stage1" / "best.pt"), data=[str(out / "shards_kitti")], split="train",
+                              val_data=[str(out / "shards_kitti")], val_split="val")),
+    ]
+    for name, kw in jobs:
+        echo(f"training {name} ({epochs} epochs) ...")
+        m = read_manifest(Store(kw["data"][0]))
+        n = m["splits"][kw["split"]]["samples"] if kw.get("split") else m["samples"]
+        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=max(1, min(16, n)), **common, **kw))
+        atomic_write(pic / f"loss_{name}.png", (runs / name / "loss.png").read_bytes())
+    for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
+        res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
+        atomic_write(out / "eval" / name / "results.json", pretty_json(res))
+        atomic_write(out / "eval" / name / "results.md", top_view.markdown(res).encode())
+        results[name] = res
+        echo(f"\nevaluation, {name} held-out ({ck}):")
+        short = [r for r in res["rows"] if (r["metric"] == "top" and r["class"] == "all" and r["difficulty"] in ("all", "moderate"))
+                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] in (0.5, 0.7))]
+        echo(top_view.markdown({**res, "rows": short}) + f"(all rows: {out / 'eval' / name / 'results.md'})")
+    return results
+
+
+def show_predictions(out: Path, kitti_src: Path) -> Path:
+    """A KITTI val frame beside its bird's-eye map: ground truth red, stage-2 predictions blue."""
+    preds = {r["key"]: r["pred_top_box"] for r in pq.read_table(out / "eval/kitti/predictions.parquet", columns=["key", "pred_top_box"]).to_pylist()}
+    rows = [r for r in tables.read_table(str(out / "shards_kitti"), "val").to_pylist() if r["key"] in preds]
+    frame = max(sorted({r["frame"] for r in rows}), key=lambda f: sum(r["frame"] == f for r in rows))
+    mine = sorted((r for r in rows if r["frame"] == frame), key=lambda r: r["object_index"])
+    fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(frame)["image"]), mine, preds, title=f"KITTI-format val frame {frame}")
+    path = out / "pictures" / "kitti_val_predictions_bev.png"
+    fig.savefig(path, dpi=100)
+    return path
+
+
+def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 2, seed: int = 0, epochs: int = 60,
+        train: bool = True, echo=print) -> dict:
+    out = Path(out)
+    ks, ss, sv = out / "synth_kitti", out / "synth_sav", out / "synth_sav_val"
+    echo(f"synthesizing {kitti_frames} KITTI-format frames and {sav_frames} (+{max(1, sav_frames // 4)} held-out) SAV-format pairs ...")
+    write_kitti(ks, kitti_frames, seed, workers=workers)
+    write_sav(ss, sav_frames, seed + 1, workers=workers)
+    write_sav(sv, max(1, sav_frames // 4), seed + 2, workers=workers)
+    summary = {}
+    for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {}),
+                              ("sav_val", convert_sav, sv, {"split": "val"})):
+        m = fn(src, out / f"shards_{name}", Options(name.split("_")[0]), workers=workers, progress=False, **kw)
+        summary[name] = {"samples": m["samples"], "shards": len(m["shards"]), "splits": {k: v["samples"] for k, v in m["splits"].items()},
+                         "rejected": m["rejected"], "out_of_range": m["out_of_range"]["samples"]}
+        echo(f"{name:5}: {m['samples']:5d} samples in {len(m['shards'])} shards "
+             f"({', '.join(f'{k} {v}' for k, v in summary[name]['splits'].items())}), "
+             f"rejected {m['rejected']}, out of range {m['out_of_range']['samples']}")
+    pics = pictures(out, ks, out / "shards_kitti", ss, out / "shards_sav")
+    if train:
+        ev = train_and_evaluate(out, epochs, echo)
+        summary["eval"] = {k: [r for r in v["rows"] if r["metric"] == "top" and r["class"] == "all"] for k, v in ev.items()}
+        pics += sorted((out / "pictures").glob("loss_*.png"))
+        pics.append(show_predictions(out, ks))
+    echo("pictures:")
+    for p in pics:
+        echo(f"  {p}")
+    atomic_write(out / "summary.json", pretty_json(summary))
+    return summary
+
+
+def demo_cmd(
+    out: Annotated[Path, typer.Option(file_okay=False, help="Folder for the synthetic sets, shards and pictures.")] = Path("demo_out"),
+    kitti_frames: Annotated[int, typer.Option(min=2, help="Synthetic KITTI-format frames.")] = 80,
+    sav_frames: Annotated[int, typer.Option(min=1, help="Synthetic SAV-format frame pairs (and a quarter as many held out).")] = 60,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
+    epochs: Annotated[int, typer.Option(min=1, help="Epochs of each training stage.")] = 60,
+    train: Annotated[bool, typer.Option(help="Also train both stages briefly and evaluate.")] = True,
+):
+    """The main job on the embedded synthetic default: synthesize, convert, summarise, draw."""
+    with fail():
+        run(out, kitti_frames, sav_frames, workers, epochs=epochs, train=train, echo=typer.echo)

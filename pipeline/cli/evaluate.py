@@ -1,0 +1,86 @@
+"""``monobev-data eval-kitti`` (KITTI result files against labels, devkit semantics) and
+``monobev-data eval`` (a checkpoint on shards: predict, then the paper's metrics).
+
+I/O only: read the folders, call the metrics, write ``results.json`` and ``results.md``
+beside each other, print the table.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ..eval import kitti_eval, top_view
+from ..eval.kitti_files import json_safe, load_frames, markdown_table
+from ..storage.files import atomic_write, pretty_json
+from .common import fail
+
+
+def _list(text: str, what: str, conv) -> list:
+    items = [t.strip() for t in text.split(",") if t.strip()]
+    try:
+        if not items:
+            raise ValueError
+        return [conv(t) for t in items]
+    except ValueError:
+        raise typer.BadParameter(f"{text!r} is not a comma-separated list{' of numbers' if conv is float else ''}",
+                                 param_hint=f"'{what}'") from None
+
+
+def _checked(classes: list[str], ious: list[float], what: str) -> None:
+    try:  # before reading thousands of files
+        kitti_eval.validate_options(classes, ious)
+    except ValueError as e:
+        raise typer.BadParameter(str(e), param_hint=f"'{what}'") from None
+
+
+def eval_kitti(
+    gt_dir: Annotated[Path, typer.Argument(help="KITTI label_2 folder, or a KITTI root with training/label_2")],
+    pred_dir: Annotated[Path, typer.Argument(help="Folder of <frame>.txt result files (16 fields, trailing score)")],
+    out: Annotated[Path, typer.Option("--out", dir_okay=False, help="results JSON; results.md is written beside it")] = Path("results.json"),
+    iou: Annotated[str, typer.Option("--iou", help="extra IoU thresholds, comma-separated (the official ones are always included)")] = "0.5,0.75,0.9",
+    classes: Annotated[str, typer.Option("--classes", help="classes, comma-separated")] = "Car,Pedestrian,Cyclist",
+) -> None:
+    """Evaluate KITTI result files with the official devkit's semantics (bbox, bev, 3d, aos)."""
+    ious, cls = _list(iou, "--iou", float), _list(classes, "--classes", str)
+    _checked(cls, ious, "--classes/--iou")
+    with fail():
+        frames, gts, dts, stray = load_frames(gt_dir, pred_dir)
+        rows = kitti_eval.evaluate(gts, dts, cls, ious)
+        table = markdown_table(rows)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(out, pretty_json({"rows": json_safe(rows), "n_frames": len(frames)}))
+        atomic_write(out.with_suffix(".md"), table.encode())
+    if stray:
+        typer.echo(f"note: {len(stray)} prediction file(s) have no label and were ignored (e.g. {stray[0]}.txt)", err=True)
+    missing = sum(1 for f in frames if not (Path(pred_dir) / f"{f}.txt").is_file())
+    if missing:
+        typer.echo(f"note: {missing} of {len(frames)} frames have no prediction file (no detections)", err=True)
+    sys.stdout.write(table)
+
+
+def eval_cmd(
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", exists=True, dir_okay=False, help="A trainer checkpoint (last.pt/best.pt).")],
+    data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to evaluate on (repeatable).")],
+    out: Annotated[Path, typer.Option("--out", file_okay=False, help="Folder for predictions and results.json / results.md.")],
+    split: Annotated[Optional[str], typer.Option(help="Only this split (e.g. val).")] = None,
+    kitti_gt: Annotated[Optional[Path], typer.Option(help="KITTI label_2 folder or root for the devkit metrics (with DontCare); default: labels rebuilt from the shards.")] = None,
+    iou: Annotated[str, typer.Option("--iou", help="IoU thresholds, comma-separated.")] = "0.5,0.75,0.9",
+    batch_size: Annotated[int, typer.Option(min=1)] = 64,
+    workers: Annotated[int, typer.Option(min=0, help="DataLoader workers.")] = 0,
+) -> None:
+    """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
+    from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when this command runs
+
+    ious = _list(iou, "--iou", float)
+    _checked(["Car"], ious, "--iou")
+    with fail():
+        result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, workers=workers, split=split)
+        text = top_view.markdown(result)
+        atomic_write(out / "results.json", pretty_json(result))
+        atomic_write(out / "results.md", text.encode())
+    sys.stdout.write(text)

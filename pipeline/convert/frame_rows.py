@@ -1,0 +1,35 @@
+"""One frame's sample rows straight from a native source folder, without converting it
+(for pictures of a source tree: ``monobev-data show SRC``)."""
+
+from __future__ import annotations
+
+from ..sources import crops, images, kitti, sav
+from ..sources.discover import sav_source
+from ..storage.store import Store
+from .samples import kitti_sample, sav_sample
+
+
+def frame_rows_from_source(src: str, frame: str) -> tuple[list[dict], bytes]:
+    """(sample rows, frontal image bytes) of one frame of a KITTI root or an SAV folder."""
+    store = Store(src)
+    if store.isdir(kitti.LABEL_DIR):
+        names = kitti.frame_names(frame)
+        objs = [o for o in kitti.parse_label_file(store.read_bytes(names["label"]).decode(), store.display(names["label"])) if o.cls != "DontCare"]
+        P2 = kitti.parse_calib(store.read_bytes(names["calib"]).decode(), store.display(names["calib"]))["P2"]
+        data = store.read_bytes(names["image"])
+        h, w = images.decode_image(data, store.display(names["image"])).shape[:2]
+        rows = [kitti_sample(o, frame=frame, split="source", source=names["label"], image_size=(w, h), P2=P2,
+                             window=crops.kitti_window(o.bbox, w, h)) for o in objs]
+        return rows, data
+    root, files = sav_source(src)
+    for rel in files:
+        ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
+        with root.open(rel, "rb") as f:  # streamed: annotation files can hold a million lines
+            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(f)
+                    if (ann_dir + t.split(",", 1)[0].strip()) == frame]
+        if objs:
+            data = root.read_bytes(ann_dir + objs[0].frame)
+            h, w = images.decode_image(data, root.display(ann_dir + objs[0].frame)).shape[:2]
+            return [sav_sample(o, frame=frame, split="source", source=rel, image_size=(w, h),
+                               window=crops.sav_window(o.front_rel, w, h)) for o in objs], data
+    raise ValueError(f"{src}: no annotation names frame {frame!r}")

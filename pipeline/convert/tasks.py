@@ -1,0 +1,174 @@
+"""One shard task: read its frames, decode each once, crop every object, write the shard.
+
+I/O goes through :class:`~monobev_data.pipeline.storage.Store` (local folder or fsspec URL),
+so the same function runs in a local process pool and as a Ray task.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+
+from ..errors import InputError
+from ..format.shards import ShardWriter
+from ..sources import crops, images, kitti, sav
+from ..storage.store import Store
+from .plan import Options, Task
+from .samples import kitti_sample, sav_sample
+
+
+@dataclass
+class TaskResult:
+    record: dict  # the manifest's shard record
+    rejects: list[dict] = field(default_factory=list)
+    out_of_range: dict = field(default_factory=dict)
+    dontcare: int = 0
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+class _Rejects:
+    """Collects rejects (``--on-error skip``) or raises the first one (``fail``)."""
+
+    def __init__(self, on_error: str):
+        self.on_error, self.items = on_error, []
+
+    def __call__(self, err: InputError) -> None:
+        if self.on_error == "fail":
+            raise err
+        self.items.append(err.to_reject())
+
+
+def _read(src: Store, name: str) -> bytes:
+    try:
+        return src.read_bytes(name)
+    except FileNotFoundError:
+        raise InputError(src.display(name), None, "file not found") from None
+    except OSError as e:
+        raise InputError(src.display(name), None, f"unreadable: {e}") from None
+
+
+def _tally(counter: Counter, sample: dict) -> None:
+    for name in sample["out_of_range"]:
+        counter[name] += 1
+    if sample["out_of_range"]:
+        counter["samples"] += 1
+
+
+def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writer, oor: Counter) -> int:
+    """Convert one KITTI frame; returns its DontCare count."""
+    names = kitti.frame_names(frame)
+    label_path = src.display(names["label"])
+    objs, dontcare = [], 0
+    allowed = set(opts.classes or kitti.LABELED_CLASSES)
+    for i, line in enumerate(_read(src, names["label"]).decode("utf-8", "replace").splitlines()):
+        if not line.strip():
+            continue
+        try:
+            obj = kitti.parse_label_line(line, label_path, i)
+        except InputError as e:
+            reject(e)
+            continue
+        if obj.cls == "DontCare":
+            dontcare += 1
+        elif obj.cls in allowed:
+            objs.append(obj)
+    if not objs:
+        return dontcare  # nothing to crop: no need to decode the image
+    P2 = kitti.parse_calib(_read(src, names["calib"]).decode("utf-8", "replace"), src.display(names["calib"]))["P2"]
+    img = images.decode_image(_read(src, names["image"]), src.display(names["image"]))
+    h, w = img.shape[:2]
+    for obj in objs:
+        window = crops.kitti_window(obj.bbox, w, h)
+        why = crops.window_error(window)
+        if why:
+            reject(InputError(label_path, obj.line + 1, why))
+            continue
+        sample = kitti_sample(obj, frame=frame, split=split, source=names["label"], image_size=(w, h), P2=P2, window=window)
+        writer.add(sample, {f"front.{opts.image_format}": images.encode_image(crops.crop(img, window), opts.image_format, opts.quality)})
+        _tally(oor, sample)
+    return dontcare
+
+
+def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts: Options, reject, writer, oor: Counter) -> None:
+    """Objects of consecutive lines sharing a frontal frame: each frame is decoded once."""
+    ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
+    ann_path = src.display(rel)
+    decoded: dict[str, object] = {}
+
+    def frame(name: str):
+        if name not in decoded:
+            try:
+                decoded[name] = images.decode_image(_read(src, ann_dir + name), src.display(ann_dir + name))
+            except InputError as e:
+                decoded[name] = e
+        return decoded[name]
+
+    for o in objs:
+        front, top = frame(o.frame), frame(o.birdseye)
+        bad = next(((what, f) for what, f, img in (("frontal", o.frame, front), ("bird's-eye", o.birdseye, top)) if isinstance(img, InputError)), None)
+        if bad:
+            reject(InputError(ann_path, o.line + 1, f"{bad[0]} frame {bad[1]}: {decoded[bad[1]].reason}"))
+            continue
+        fh, fw = front.shape[:2]
+        th, tw = top.shape[:2]
+        window, top_window = crops.sav_window(o.front_rel, fw, fh), crops.sav_window(o.top_rel, tw, th)
+        why = crops.window_error(window) or crops.window_error(top_window)
+        if why:
+            reject(InputError(ann_path, o.line + 1, why))
+            continue
+        sample = sav_sample(o, frame=ann_dir + o.frame, split=split, source=rel, image_size=(fw, fh), window=window)
+        ext = opts.image_format
+        writer.add(sample, {
+            f"front.{ext}": images.encode_image(crops.crop(front, window), ext, opts.quality),
+            f"top.{ext}": images.encode_image(crops.crop(top, top_window), ext, opts.quality),
+        })
+        _tally(oor, sample)
+
+
+def _sav_groups(src: Store, units: tuple, reject):
+    """Yield (rel, [SavObject]) per run of lines with the same frontal frame."""
+    for rel, start, end, first in units:
+        data = src.read_range(rel, start, end)
+        group: list[sav.SavObject] = []
+        for i, text in sav.iter_lines(data.splitlines(keepends=True), first):
+            try:
+                obj = sav.parse_sav_line(text, src.display(rel), i)
+            except InputError as e:
+                reject(e)
+                continue
+            if group and obj.frame != group[0].frame:
+                yield rel, group
+                group = []
+            group.append(obj)
+        if group:
+            yield rel, group
+
+
+def run_task(src_url: str, out_url: str, task: Task, opts: Options) -> TaskResult:
+    """Convert one shard task and commit ``<split>-NNNNNN.{tar,parquet}``.
+
+    Arguments are plain data (URLs, dataclasses), so this runs in any process or on Ray.
+    With ``on_error='fail'`` the first bad input raises :class:`InputError` and nothing
+    of this shard is committed.
+    """
+    src, out = Store(src_url), Store(out_url)
+    reject = _Rejects(opts.on_error)
+    oor: Counter = Counter()
+    dontcare = 0
+    writer = ShardWriter(out, task.split, task.index)
+    try:
+        if opts.dataset == "kitti":
+            for frame in task.units:
+                try:
+                    dontcare += _kitti_frame(src, frame, task.split, opts, reject, writer, oor)
+                except InputError as e:
+                    reject(e)
+        else:
+            for rel, group in _sav_groups(src, task.units, reject):
+                _sav_group(src, rel, group, task.split, opts, reject, writer, oor)
+    except BaseException:
+        writer.abort()
+        raise
+    return TaskResult(writer.close(), reject.items, dict(oor), dontcare)

@@ -1,0 +1,27 @@
+"""Annotation rows read back from the Parquet tables a manifest lists."""
+
+from __future__ import annotations
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ..storage.store import Store
+from . import manifest as S
+
+
+def is_dataset(url: str) -> bool:
+    return Store(url).exists(S.MANIFEST)
+
+
+def read_table(url: str, split: str | None = None, columns: list[str] | None = None) -> pa.Table:
+    """Every listed shard's table, concatenated in manifest order (only what the manifest lists)."""
+    store = Store(url)
+    m = S.read_manifest(store)
+    parts = []
+    for s in m["shards"]:
+        if split is None or s["split"] == split:
+            with store.open(s["table"]["name"], "rb") as f:
+                parts.append(pq.read_table(f, columns=columns))
+    if not parts:
+        raise ValueError(f"{url}: no shards" + (f" in split {split!r}" if split else ""))
+    return pa.concat_tables(parts)

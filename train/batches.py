@@ -1,0 +1,97 @@
+"""Batches of decoded crops streamed from the shards, for the trainer and predict.
+
+The augmentation of a sample is reseeded from (seed, epoch, view, key), so a sample's
+augmented views do not depend on the worker, rank or position that delivers it; that
+keeps resume and DDP exact (1.7 ms per reseed; a ResNet forward costs far more).
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import torch
+from torch.utils.data import DataLoader
+
+from monobev_data.pipeline.format.stream import open_dataset
+
+from .augment import Augment, AugmentConfig, sample_to_tensors
+
+STREAM_FIELDS = ("__key__", "__stream__", "__streams__", "__workers__")
+
+
+def seed_of(*parts) -> list[int]:
+    """SeedSequence entropy from ints and strings (crc32: stable across processes, unlike hash())."""
+    return [p if isinstance(p, int) else zlib.crc32(str(p).encode()) for p in parts]
+
+
+class SampleTransform:
+    """Decoded stream item -> ``sample_to_tensors`` dict (+ the stream's "__" fields).
+
+    ``keep_ann``: also return the (augmented) annotation dict, for the feature cache.
+    ``epoch`` and ``view`` are set by the caller before the loader forks its workers.
+    """
+
+    def __init__(self, seed: int, augment: bool, p: float, keep_ann: bool = False):
+        self.seed, self.augment, self.keep_ann = seed, augment, keep_ann
+        self.epoch, self.view = 0, 0
+        self._aug = Augment(0, AugmentConfig.uniform(p)) if augment else None
+
+    def __call__(self, item: dict) -> dict:
+        image, ann = item["front"], item["json"]
+        if self.augment:
+            self._aug.reseed(seed_of(self.seed, self.epoch, self.view, item["__key__"]))
+            image, ann = self._aug(image, ann)
+        out = sample_to_tensors(image, ann)
+        if self.keep_ann:
+            out["ann"] = ann
+        out.update({k: item[k] for k in STREAM_FIELDS})
+        return out
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack tensors to (B, ...); keep everything else (keys, annotation dicts, ints) as lists."""
+    return {k: torch.stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
+            else [it[k] for it in items] for k in items[0]}
+
+
+def steps_per_epoch(ds, world: int, workers: int, batch_size: int) -> int:
+    """Full batches every rank can deliver this epoch: the min over ranks, computed alike on
+    every rank from the manifest (no communication). Each DataLoader worker batches its own
+    stream, so a rank's full batches are the sum over its workers' streams."""
+    w = max(1, workers)
+    return min(sum(ds.stream_length(r * w + i, world * w) // batch_size for i in range(w)) for r in range(world))
+
+
+class StreamBatches:
+    """Batches of decoded crops straight from the shards (BR-1 runs every step).
+
+    ``cfg`` is the trainer's TrainConfig (seed, augment, augment_p, shuffle_buffer,
+    workers, batch_size are read).
+    """
+
+    def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool):
+        self.cfg, self.world, self.train = cfg, world, train
+        self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p)
+        self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
+                               transform=self.transform, images=("front",))
+
+    def steps(self, epoch: int) -> int:
+        self.ds.set_epoch(epoch)
+        return steps_per_epoch(self.ds, self.world, self.cfg.workers, self.cfg.batch_size)
+
+    def batches(self, epoch: int, start: int, stream_state: dict | None):
+        """Training batches ``start .. steps(epoch) - 1`` of ``epoch``; validation: all of this rank's."""
+        n = self.steps(epoch)  # also resets the stream to the epoch's beginning
+        if stream_state is not None:
+            self.ds.load_state_dict(stream_state)
+        self.transform.epoch = epoch  # read by the workers, which fork when the loader iterates
+        loader = DataLoader(self.ds, batch_size=self.cfg.batch_size, num_workers=self.cfg.workers,
+                            collate_fn=collate, drop_last=self.train)
+        for i, batch in enumerate(loader, start=start):
+            if self.train and i >= n:
+                break
+            self.ds.advance(batch)
+            yield batch
+
+    def state(self) -> dict:
+        return self.ds.state_dict()

@@ -1,0 +1,50 @@
+"""`monobev-data eval`: predict with a checkpoint, then the paper's metrics.
+
+Top-view hit rate and AP (:mod:`monobev_data.pipeline.eval.top_view`), 3D errors and, for
+stage-2 checkpoints on KITTI data, the devkit's bbox/bev/3d rows
+(:mod:`monobev_data.pipeline.eval.kitti_eval`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+from monobev_data.pipeline.eval import kitti_eval, top_view
+from monobev_data.pipeline.eval.kitti_files import json_safe, load_frames, read_annos
+from monobev_data.pipeline.format import tables
+
+from .predict import predict
+
+
+def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, ious=top_view.TOP_IOUS, batch_size: int = 64,
+                 workers: int = 0, split: str | None = None) -> dict:
+    """Predict with ``checkpoint`` over ``data_urls`` into ``out_dir``, then measure.
+
+    Returns ``{"rows", "errors", "stage", "objects"}``; rows share eval-kitti's format,
+    with ``metric: "top"`` rows also carrying ``hit_rate``.
+    """
+    out = Path(out_dir)
+    info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split)
+    preds = {r["key"]: r for r in pq.read_table(out / "predictions.parquet").to_pylist()}
+    samples = [r for u in data_urls for r in tables.read_table(str(u), split).to_pylist() if r["key"] in preds]
+    rows = [{**s, **{k: v for k, v in preds[s["key"]].items() if k.startswith(("pred_", "top_iou"))}} for s in samples]
+    result = {"stage": info["stage"], "objects": len(rows), "rows": top_view.top_rows(rows, ious), "errors": top_view.error_summary(rows)}
+    kitti_rows = [r for r in rows if r["dataset"] == "kitti"]
+    if kitti_rows and info["stage"] >= 2 and info.get("kitti_dir"):
+        frames = sorted({r["frame"] for r in kitti_rows})
+        kd = Path(info["kitti_dir"])
+        if kitti_gt:
+            _, gts, dts, _ = load_frames(Path(kitti_gt), kd, frames)
+        else:
+            by_frame: dict = {}
+            for r in kitti_rows:
+                by_frame.setdefault(r["frame"], []).append(r)
+            gts = [kitti_eval.Annos.from_objects(top_view.kitti_objects_from_rows(by_frame[f])) for f in frames]
+            dts = [read_annos(kd / f"{f}.txt", result=True) for f in frames]
+        classes = [c for c in ("Car", "Pedestrian", "Cyclist") if any(r["class"] == c for r in kitti_rows)]
+        if classes:
+            result["rows"] += kitti_eval.evaluate(gts, dts, classes, ious)
+        result["kitti_gt"] = str(kitti_gt) if kitti_gt else "rebuilt from the shards (no DontCare regions)"
+    return json_safe(result)
