@@ -12,8 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from monobev_data.pipeline.geometry.targets import encode_target, wrap_angle
-from monobev_data.train.augment import (IMAGENET_MEAN, IMAGENET_STD, AugmentConfig, hflip_annotation, hflip_sample,
-                                        make_augment, sample_to_tensors, to_tensor)
+from monobev_data.pipeline.format.tensors import IMAGENET_MEAN, IMAGENET_STD, sample_to_tensors
+from monobev_data.pipeline.format.tensors import image_tensor as to_tensor
+from monobev_data.train.augment import AugmentConfig, hflip_annotation, hflip_sample, make_augment
 
 RED, BLUE = (255, 0, 0), (0, 0, 255)
 FLIP_ONLY = AugmentConfig(p_flip=1.0, p_brightness=0, p_contrast=0, p_hue_saturation=0, p_noise=0)

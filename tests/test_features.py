@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from monobev_data.train.augment import sample_to_tensors
+from monobev_data.pipeline.format.tensors import sample_to_tensors
 from monobev_data.train.features import (CachedBatches, feature_paths, model_features, read_feature_meta,
                                          read_feature_shard, write_feature_shard)
 from monobev_data.train.model import ModelConfig, MonoBEVNet

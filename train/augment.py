@@ -1,8 +1,8 @@
-"""Training augmentation (SPEC 6) and the sample -> tensors conversion.
+"""Training augmentation (the paper's five, each p = 0.25).
 
 Each of five augmentations fires with p = 0.25: horizontal flip, brightness, contrast,
 hue/saturation, additive Gaussian noise. The flip is the only geometric one and it must
-change the annotation with the crop (SPEC 3), so it is decided here, once per sample, by
+change the annotation with the crop (``schemas/README.md``, "Flips"), so it is decided here, once per sample, by
 this module's own RNG, and applied to the image (np.fliplr) and to the annotation
 (``pipeline.targets`` helpers) together. The photometric four run in an ``A.Compose``
 with its own seed; they never touch the annotation.
@@ -16,20 +16,12 @@ forked copy of one seeded augment would otherwise repeat the same sequence in ev
 from __future__ import annotations
 
 import copy
-import math
 from dataclasses import dataclass
 
 import albumentations as A
-import cv2
 import numpy as np
-import torch
 
 from monobev_data.pipeline.geometry.targets import flip_angle, flip_box, flip_box_px, flip_target
-
-# ImageNet statistics of torchvision's ResNet weights (RGB, on [0, 1] pixels).
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
 
 @dataclass
 class AugmentConfig:
@@ -119,59 +111,5 @@ class Augment:
 
 
 def make_augment(seed: int | None, p: float = 0.25, config: AugmentConfig | None = None) -> Augment:
-    """The SPEC 6 augmentation, every transform with probability ``p`` (or ``config``)."""
+    """The paper's augmentation, every transform with probability ``p`` (or ``config``)."""
     return Augment(seed, config if config is not None else AugmentConfig.uniform(p))
-
-
-_SCALE = (1.0 / (255.0 * np.array(IMAGENET_STD, np.float32)))[:, None, None]
-_OFFSET = (np.array(IMAGENET_MEAN, np.float32) / np.array(IMAGENET_STD, np.float32))[:, None, None]
-
-
-def to_tensor(image: np.ndarray) -> torch.Tensor:
-    """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input).
-
-    Crops in the shards are 224x224; no resizing happens here.
-    """
-    # Runs per sample in every loader: cv2's blob does the HWC -> CHW float conversion in one
-    # pass (3-4x faster than torch's permute + float), then one multiply-subtract in place.
-    x = cv2.dnn.blobFromImage(np.ascontiguousarray(image))[0]
-    x *= _SCALE
-    x -= _OFFSET
-    return torch.from_numpy(x)
-
-
-def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
-    """The model's view of one annotation, as fixed-shape, NaN-free numpy arrays.
-
-    front_box (4,) f32; top_box (4,) f32, zeros where null; top_mask () bool;
-    target (8,) f32, zeros where null/non-finite; target_mask (8,) bool, False there too.
-    """
-    front = np.asarray(ann["front_box"], dtype=np.float32)
-    top = ann.get("top_box")
-    top_mask = top is not None
-    top = np.asarray(top, dtype=np.float32) if top_mask else np.zeros(4, np.float32)
-    raw = ann.get("target")
-    t = np.full(8, np.nan) if raw is None else np.array([math.nan if v is None else v for v in raw], dtype=np.float64)
-    m = np.asarray(ann.get("target_mask") or [False] * 8, dtype=bool) & np.isfinite(t)
-    if front.shape != (4,) or top.shape != (4,) or t.shape != (8,) or m.shape != (8,):
-        raise ValueError(f"sample {ann.get('key')!r}: bad box/target shapes")
-    if top_mask and not np.isfinite(top).all():
-        top, top_mask = np.zeros(4, np.float32), False
-    return {
-        "front_box": front,
-        "top_box": top,
-        "top_mask": np.bool_(top_mask),
-        "target": np.where(m, t, 0.0).astype(np.float32),
-        "target_mask": m,
-    }
-
-
-def sample_to_tensors(image: np.ndarray, ann: dict) -> dict[str, torch.Tensor]:
-    """One decoded (optionally augmented) sample -> the tensors the model and losses use.
-
-    image (3,224,224) f32 normalised; front_box (4,); top_box (4,) (zeros where null);
-    top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool.
-    Default ``torch.utils.data.default_collate`` stacks these into a batch.
-    """
-    out = {k: torch.from_numpy(np.asarray(v)) for k, v in annotation_arrays(ann).items()}
-    return {"image": to_tensor(image), **out}

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import zlib
 
-import torch
 from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.format.tensors import collate, sample_to_tensors
 
-from .augment import Augment, AugmentConfig, sample_to_tensors
+from .augment import Augment, AugmentConfig
 
 STREAM_FIELDS = ("__key__", "__stream__", "__streams__", "__workers__")
 
@@ -46,12 +46,6 @@ class SampleTransform:
             out["ann"] = ann
         out.update({k: item[k] for k in STREAM_FIELDS})
         return out
-
-
-def collate(items: list[dict]) -> dict:
-    """Stack tensors to (B, ...); keep everything else (keys, annotation dicts, ints) as lists."""
-    return {k: torch.stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
-            else [it[k] for it in items] for k in items[0]}
 
 
 def steps_per_epoch(ds, world: int, workers: int, batch_size: int) -> int:

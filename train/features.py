@@ -11,7 +11,7 @@ A feature shard is two files, neither of them pickle:
     PREFIX.features.npy    (N, D) float16 or float32, ``np.save(allow_pickle=False)``
     PREFIX.index.parquet   one row per feature row: key, view, dataset, class, front_box,
                            top_box, top_mask, target, target_mask (the fixed-shape,
-                           NaN-free arrays of ``augment.annotation_arrays``), plus schema
+                           NaN-free arrays of ``format.tensors.annotation_arrays``), plus schema
                            metadata ``monobev.features`` = JSON {format, version, rows, dim,
                            dtype, features_sha256, meta}
 
@@ -38,10 +38,10 @@ import torch
 from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.format.tensors import annotation_arrays, collate
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_document, sha256_file
 
-from .augment import annotation_arrays
-from .batches import SampleTransform, collate
+from .batches import SampleTransform
 from .distributed import all_sum, barrier
 from .model import MonoBEVNet
 

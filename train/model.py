@@ -12,7 +12,7 @@ Training is staged (``MonoBEVNet.freeze``): stage 1 trains BR-2 and BR-3 on the 
 BR-1..BR-3 frozen. A frozen BR-1 never changes, so its features can be cached once
 (``train/features.py``) and the heads run from them: ``model(front_box=..., features=...)``.
 
-The batch contract of the losses (what ``augment.sample_to_tensors`` / ``features.FeatureDataset``
+The batch contract of the losses (what ``pipeline.format.tensors.sample_to_tensors`` and the feature cache
 give, collated): ``front_box`` (B,4) float, ``top_box`` (B,4) float (zeros where absent),
 ``top_mask`` (B,) bool, ``target`` (B,8) float (zeros where absent), ``target_mask`` (B,8) bool.
 """
@@ -156,7 +156,7 @@ class MonoBEVNet(nn.Module):
         return {"BR-1": self.backbone, "BR-2": self.box_encoder, "BR-3": self.top_head, "BR-4": self.target_head}
 
     def backbone_features(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B,3,H,W) float, ImageNet-normalised (``augment.to_tensor``) -> (B,D)."""
+        """images (B,3,H,W) float, ImageNet-normalised (``pipeline.format.tensors.image_tensor``) -> (B,D)."""
         return self.backbone(images)
 
     def forward(self, images: torch.Tensor | None = None, front_box: torch.Tensor | None = None,

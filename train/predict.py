@@ -31,12 +31,11 @@ import torch
 from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
 from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
 from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, alpha_from_rotation, decode_target, top_box_to_metres
 from monobev_data.pipeline.storage.files import atomic_write
 
-from .augment import annotation_arrays, to_tensor
-from .batches import collate
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .distributed import resolve_device
 from .features import normalize_features
@@ -50,7 +49,7 @@ SCORE = 1.0
 def _transform(item: dict) -> dict:
     ann = item["json"]
     arr = annotation_arrays(ann)
-    return {"image": to_tensor(item["front"]), "front_box": torch.from_numpy(arr["front_box"]),
+    return {"image": image_tensor(item["front"]), "front_box": torch.from_numpy(arr["front_box"]),
             "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
 
 

@@ -58,7 +58,8 @@ class Tensors:
         self.seed, self._pid, self._aug = seed, None, None
 
     def __call__(self, image: np.ndarray, ann: dict) -> dict:
-        from monobev_data.train.augment import make_augment, sample_to_tensors
+        from monobev_data.pipeline.format.tensors import sample_to_tensors
+        from monobev_data.train.augment import make_augment
 
         if self._pid != os.getpid():
             self._pid, self._aug = os.getpid(), make_augment(self.seed + os.getpid())

@@ -1,0 +1,97 @@
+"""Shard samples as tensors: the public conversion for trainer authors, and its collate.
+
+``to_tensors(item)`` turns one item of :func:`.stream.open_dataset` (or an image and its
+annotation) into fixed-shape, NaN-free tensors; ``collate`` stacks them. Both are what the
+project's own trainer uses::
+
+    ds = open_dataset("out/kitti", transform=to_tensors)
+    loader = ds.loader(batch_size=64, num_workers=4)       # collate is the default
+    for batch in loader:
+        batch["image"]        # (B, 3, 224, 224) float32, ImageNet mean/std normalised
+        batch["front_box"]    # (B, 4) float32 in [-1, 1]
+        batch["top_box"], batch["top_mask"]          # (B, 4) float32 (zeros where unknown), (B,) bool
+        batch["target"], batch["target_mask"]        # (B, 8) float32 (zeros where unknown), (B, 8) bool
+        batch["key"]          # list of B sample keys
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+
+# ImageNet statistics of torchvision's ResNet weights (RGB, on [0, 1] pixels).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+_SCALE = (1.0 / (255.0 * np.array(IMAGENET_STD, np.float32)))[:, None, None]
+_OFFSET = (np.array(IMAGENET_MEAN, np.float32) / np.array(IMAGENET_STD, np.float32))[:, None, None]
+
+
+def image_tensor(image: np.ndarray) -> torch.Tensor:
+    """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input).
+
+    Crops in the shards are 224x224; no resizing happens here.
+    """
+    # Runs per sample in every loader: cv2's blob does the HWC -> CHW float conversion in one
+    # pass (3-4x faster than torch's permute + float), then one multiply-subtract in place.
+    x = cv2.dnn.blobFromImage(np.ascontiguousarray(image))[0]
+    x *= _SCALE
+    x -= _OFFSET
+    return torch.from_numpy(x)
+
+
+def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
+    """The model's view of one annotation, as fixed-shape, NaN-free numpy arrays.
+
+    front_box (4,) f32; top_box (4,) f32, zeros where null; top_mask () bool;
+    target (8,) f32, zeros where null/non-finite; target_mask (8,) bool, False there too.
+    """
+    front = np.asarray(ann["front_box"], dtype=np.float32)
+    top = ann.get("top_box")
+    top_mask = top is not None
+    top = np.asarray(top, dtype=np.float32) if top_mask else np.zeros(4, np.float32)
+    raw = ann.get("target")
+    t = np.full(8, np.nan) if raw is None else np.array([math.nan if v is None else v for v in raw], dtype=np.float64)
+    m = np.asarray(ann.get("target_mask") or [False] * 8, dtype=bool) & np.isfinite(t)
+    if front.shape != (4,) or top.shape != (4,) or t.shape != (8,) or m.shape != (8,):
+        raise ValueError(f"sample {ann.get('key')!r}: bad box/target shapes")
+    if top_mask and not np.isfinite(top).all():
+        top, top_mask = np.zeros(4, np.float32), False
+    return {
+        "front_box": front,
+        "top_box": top,
+        "top_mask": np.bool_(top_mask),
+        "target": np.where(m, t, 0.0).astype(np.float32),
+        "target_mask": m,
+    }
+
+
+def sample_to_tensors(image: np.ndarray, ann: dict) -> dict[str, torch.Tensor]:
+    """One decoded (optionally augmented) sample -> the tensors the model and losses use.
+
+    image (3,224,224) f32 normalised; front_box (4,); top_box (4,) (zeros where null);
+    top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool.
+    ``collate`` (or ``torch.utils.data.default_collate``) stacks these into a batch.
+    """
+    out = {k: torch.from_numpy(np.asarray(v)) for k, v in annotation_arrays(ann).items()}
+    return {"image": image_tensor(image), **out}
+
+
+def to_tensors(item: dict) -> dict:
+    """One :func:`.stream.open_dataset` item -> :func:`sample_to_tensors` of its front crop and
+    JSON, plus ``key`` and the stream's bookkeeping fields (``__key__`` ...), which
+    :func:`collate` keeps as lists. Use it as ``open_dataset(..., transform=to_tensors)``."""
+    out = sample_to_tensors(item["front"], item["json"])
+    out["key"] = item["__key__"]
+    out.update({k: v for k, v in item.items() if k.startswith("__")})
+    return out
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack tensors to (B, ...); keep everything else (keys, annotation dicts, ints) as lists."""
+    return {k: torch.stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
+            else [it[k] for it in items] for k in items[0]}
