@@ -1,9 +1,10 @@
 """The format contract: versioned JSON Schema files, and the small Python that uses them.
 
-``sample.v1.json`` states every per-object field (shape, dtype, unit, frame, angle
-convention); ``manifest.v1.json`` the commit file. Both the writer and the tests validate
-against these files, and the Parquet (Arrow) schema is derived from the same file
-(``x-arrow`` annotations), so the three can never drift apart.
+``sample.v2.json`` states every per-object field (shape, dtype, unit, frame, angle
+convention); ``manifest.v2.json`` the commit file; ``README.md`` the layout, the formulas
+and the rules. The writer and the tests validate against these files, and the Parquet
+(Arrow) schema is derived from the same file (``x-arrow`` annotations), so they cannot
+drift apart. The version 1 files describe folders written before format version 2.
 """
 
 from __future__ import annotations
@@ -15,8 +16,9 @@ from importlib import resources
 
 import pyarrow as pa
 
-SAMPLE_SCHEMA = "sample.v1.json"
-MANIFEST_SCHEMA = "manifest.v1.json"
+SAMPLE_SCHEMA = "sample.v2.json"
+MANIFEST_SCHEMA = "manifest.v2.json"
+MANIFEST_SCHEMAS = {1: "manifest.v1.json", 2: "manifest.v2.json"}
 
 
 @lru_cache(maxsize=None)
@@ -80,6 +82,17 @@ def errors(value, schema: dict, where: str = "$") -> list[str]:
     return out
 
 
+def table_columns() -> tuple[str, ...]:
+    """The table-only columns (``x-table-columns``): a row minus these is a sample."""
+    return tuple(load(SAMPLE_SCHEMA)["x-table-columns"])
+
+
+def sample_of_row(row: dict) -> dict:
+    """The ``<key>.json`` document a table row stands for: no table-only columns, no nulls."""
+    extra = table_columns()
+    return {k: v for k, v in row.items() if k not in extra and v is not None}
+
+
 def validate(value, name: str) -> None:
     """Raise ValueError listing every violation of schema file ``name``."""
     errs = errors(value, load(name))
@@ -96,8 +109,10 @@ _ARROW = {
 
 @lru_cache(maxsize=None)
 def arrow_schema() -> pa.Schema:
-    """The Parquet table schema: every sample field (sorted) plus ``shard``, from ``x-arrow``."""
-    props = load(SAMPLE_SCHEMA)["properties"]
+    """The Parquet table schema: every sample field (sorted, nullable), then the table-only
+    columns (``shard``, ``members``, ``member_bytes``, ``member_sha256``), from ``x-arrow``."""
+    doc = load(SAMPLE_SCHEMA)
+    props, extra = doc["properties"], doc["x-table-columns"]
     fields = [pa.field(k, _ARROW[props[k]["x-arrow"]], nullable=True) for k in sorted(props)]
-    return pa.schema(fields + [pa.field("shard", pa.string(), nullable=False)],
-                     metadata={"monobev.sample_schema": load(SAMPLE_SCHEMA)["$id"]})
+    fields += [pa.field(k, _ARROW[v["x-arrow"]], nullable=False) for k, v in extra.items()]
+    return pa.schema(fields, metadata={"monobev.sample_schema": doc["$id"]})

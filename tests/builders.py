@@ -51,3 +51,21 @@ def sav_folder(root: Path, lines: list[str], size=(192, 108), name="annotations.
                 cv2.imwrite(str(p), image(*size, seed=i))
     (root / name).write_text("".join(ln + "\n" for ln in lines))
     return root
+
+
+def rows(out) -> list[dict]:
+    """Every table row of a shard folder, read the stock way: the tables folder is plain Parquet."""
+    import pyarrow.parquet as pq
+
+    return pq.read_table(Path(out) / "tables").to_pylist()
+
+
+def tars(out) -> list[Path]:
+    """The tar shards of a folder, sorted."""
+    return sorted((Path(out) / "shards").glob("*.tar"))
+
+
+def tree_bytes(out) -> dict[str, bytes]:
+    """Every file of a shard folder except the lock: relative name -> bytes."""
+    out = Path(out)
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file() and p.name != "_lock.json"}

@@ -5,12 +5,11 @@ import tarfile
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 import webdataset as wds
 from typer.testing import CliRunner
 
-from builders import car, kitti_tree
+from builders import car, kitti_tree, rows, tars, tree_bytes
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
@@ -23,7 +22,7 @@ def run(*args):
 
 
 def table(out):
-    return pq.read_table(sorted(out.glob("*.parquet"))).to_pylist()
+    return rows(out)
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +39,7 @@ def real_out(tmp_path_factory):
 def test_real_manifest(real_out):
     m = json.loads((real_out / "manifest.json").read_text())
     schemas.validate(m, schemas.MANIFEST_SCHEMA)
-    assert m["format"] == "monobev-shards" and m["version"] == 1 and m["dataset"] == "kitti"
+    assert m["format"] == "monobev-shards" and m["version"] == 2 and m["dataset"] == "kitti"
     # 000000: 1 Pedestrian; 000001: Truck Car Cyclist; 000002: Misc Car; 000003: Car; 000004: 2 Car; 000005: Pedestrian
     assert m["samples"] == 10 and m["splits"] == {"training": {"samples": 10, "shards": 1}}
     assert m["rejected"] == 0 and m["dontcare"] == 4 + 2 + 5 + 4
@@ -60,19 +59,23 @@ def test_real_fields_hand_computed(real_out):
     assert p["target_mask"] == [True] * 8 and p["difficulty"] == 0
     assert p["location"] == [1.84, 1.47, 8.41] and p["dimensions_hwl"] == [1.89, 0.48, 1.20]
     assert p["P2"][0] == pytest.approx(707.0493) and p["top_box_frame"] == "kitti_bev_80x100m"
-    assert p["source"] == "training/label_2/000000.txt" and p["shard"] == "training-000000.tar"
+    assert p["source"] == "training/label_2/000000.txt" and p["shard"] == m_shard(real_out, 0)
     assert {rows[k]["image_size"][0] for k in rows if not k.startswith("kitti_000000")} == {1242}
     # difficulty: Truck 32.85 px tall, unoccluded -> moderate; Car 21.58 px -> ignored; Cyclist occluded 3 -> ignored
     assert [rows[f"kitti_000001_{i:03d}"]["difficulty"] for i in range(3)] == [1, -1, -1]
     assert rows["kitti_000001_000"]["out_of_range"] == ["L"]
     for r in rows.values():
-        r.pop("shard")
-        schemas.validate(r, schemas.SAMPLE_SCHEMA)
+        schemas.validate(schemas.sample_of_row(r), schemas.SAMPLE_SCHEMA)
+    assert "distance" not in schemas.sample_of_row(p) and p["distance"] is None  # absent in JSON, null in the table
+
+
+def m_shard(out, i: int) -> str:
+    return json.loads((out / "manifest.json").read_text())["shards"][i]["name"]
 
 
 def test_real_crops_are_the_window(real_out, kitti_root):
     img = cv2.imread(str(kitti_root / "training/image_2/000000.png"))
-    with tarfile.open(real_out / "training-000000.tar") as tf:
+    with tarfile.open(real_out / m_shard(real_out, 0)) as tf:
         names = tf.getnames()
         crop = cv2.imdecode(np.frombuffer(tf.extractfile("kitti_000000_000.front.png").read(), np.uint8), cv2.IMREAD_COLOR)
         info = tf.getmember("kitti_000000_000.json")
@@ -83,7 +86,7 @@ def test_real_crops_are_the_window(real_out, kitti_root):
 
 
 def test_stock_webdataset_reads_shards(real_out):
-    ds = wds.WebDataset(str(real_out / "training-000000.tar"), shardshuffle=False).decode("rgb")
+    ds = wds.WebDataset([str(p) for p in tars(real_out)], shardshuffle=False).decode("rgb")
     samples = list(ds)
     assert len(samples) == 10
     s = samples[0]
@@ -98,12 +101,10 @@ def test_deterministic_bytes_any_worker_count(kitti_root, tmp_path):
         r = run("convert", "kitti", kitti_root, out, "--workers", workers, "--shard-size", 3)
         assert r.exit_code == 0, r.output
         outs.append(out)
-    files = sorted(p.name for p in outs[0].iterdir())
-    assert files == sorted(p.name for p in outs[2].iterdir())
-    assert len([f for f in files if f.endswith(".tar")]) >= 3  # several shards, frames never split
+    first = tree_bytes(outs[0])
+    assert len(tars(outs[0])) >= 3  # several shards, frames never split
     for o in outs[1:]:
-        for f in files:
-            assert (o / f).read_bytes() == (outs[0] / f).read_bytes(), f
+        assert tree_bytes(o) == first
     m = json.loads((outs[0] / "manifest.json").read_text())
     assert sum(s["samples"] for s in m["shards"]) == 10
     assert all(s["samples"] >= 3 for s in m["shards"][:-1])
@@ -122,7 +123,7 @@ def test_splits_and_classes(kitti_root, tmp_path):
     assert r.exit_code == 0, r.output
     m = json.loads((out / "manifest.json").read_text())
     assert {k: v["samples"] for k, v in m["splits"].items()} == {"train": 2, "val": 2, "mine": 1}
-    assert sorted(p.name for p in out.glob("*.tar")) == ["mine-000000.tar", "train-000000.tar", "val-000000.tar"]
+    assert [p.name.rsplit("-", 1)[0] for p in tars(out)] == ["mine-000000", "train-000000", "val-000000"]
     rows = table(out)
     assert {r["class"] for r in rows} == {"Car", "Pedestrian"}  # 000002's Misc is filtered, not rejected
     assert m["rejected"] == 0
@@ -170,17 +171,15 @@ def _broken_tree(tmp_path, what):
 
 
 @pytest.mark.parametrize("what, message", BAD)
-def test_bad_input_fail_is_one_line_and_no_manifest(tmp_path, what, message):
+def test_bad_input_fail_is_one_line_and_commits_nothing(tmp_path, what, message):
     src = _broken_tree(tmp_path, what)
     out = tmp_path / "out"
-    out.mkdir()
-    (out / "manifest.json").write_text("{}")  # a stale commit point must not survive a failed run
     r = run("convert", "kitti", src, out, "--workers", 1)
     assert r.exit_code == 1
     lines = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and message in lines[0], r.output
     assert "Traceback" not in r.output
-    assert not (out / "manifest.json").exists()
+    assert not (out / "manifest.json").exists() and not list(out.glob("tables/*"))
 
 
 @pytest.mark.parametrize("what, message", BAD)

@@ -5,11 +5,11 @@ import tarfile
 
 import cv2
 import numpy as np
-import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from builders import sav_folder, sav_line
+from builders import rows as table_rows
+from builders import sav_folder, sav_line, tars, tree_bytes
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.convert.plan import plan_sav
@@ -27,7 +27,7 @@ def test_real_pair_sdpn_window(sav_root, tmp_path):
     out = tmp_path / "out"
     r = run("convert", "sav", sav_root / "sample_data.txt", out, "--image-format", "png", "--workers", 1)
     assert r.exit_code == 0, r.output
-    (row,) = pq.read_table(out / "train-000000.parquet").to_pylist()
+    (row,) = table_rows(out)
     # 0.535, 0.503, 0.618, 0.544 of 1920x1080 -> int(): the SDPN reference window
     assert row["crop_window"] == [int(0.535 * 1920), int(0.503 * 1080), int(0.618 * 1920), int(0.544 * 1080)] == [1027, 543, 1186, 587]
     assert row["image_size"] == [1920, 1080] and row["distance"] == 20.367 and row["yaw_deg"] == 229.76
@@ -36,7 +36,8 @@ def test_real_pair_sdpn_window(sav_root, tmp_path):
     assert row["target_mask"] == [False] * 8 and row["vehicle_id"] == "000694048" and row["top_box_frame"] == "sav_birdseye"
     front = cv2.imread(str(sav_root / "004190.jpg"))
     top = cv2.imread(str(sav_root / "004190_b.jpg"))
-    with tarfile.open(out / "train-000000.tar") as tf:
+    (shard,) = tars(out)
+    with tarfile.open(shard) as tf:
         assert tf.getnames() == ["sav_sample_data_0000000.front.png", "sav_sample_data_0000000.json", "sav_sample_data_0000000.top.png"]
         got_f = cv2.imdecode(np.frombuffer(tf.extractfile("sav_sample_data_0000000.front.png").read(), np.uint8), cv2.IMREAD_COLOR)
         got_t = cv2.imdecode(np.frombuffer(tf.extractfile("sav_sample_data_0000000.top.png").read(), np.uint8), cv2.IMREAD_COLOR)
@@ -45,7 +46,7 @@ def test_real_pair_sdpn_window(sav_root, tmp_path):
     np.testing.assert_array_equal(got_t, cv2.resize(top[tw[1]:tw[3], tw[0]:tw[2]], (224, 224), interpolation=cv2.INTER_LINEAR))
     # the folder form finds the same annotation file
     r = run("convert", "sav", sav_root, tmp_path / "out2", "--image-format", "png", "--workers", 1)
-    assert r.exit_code == 0 and (tmp_path / "out2/train-000000.tar").read_bytes() == (out / "train-000000.tar").read_bytes()
+    assert r.exit_code == 0 and tars(tmp_path / "out2")[0].read_bytes() == shard.read_bytes()
 
 
 def _tree(tmp_path):
@@ -69,16 +70,13 @@ def test_recursive_folder_plan_and_determinism(tmp_path):
         r = run("convert", "sav", src, out, "--shard-size", 5, "--workers", w)
         assert r.exit_code == 0, r.output
         outs.append(out)
-    names = sorted(p.name for p in outs[0].iterdir())
-    for n in names:
-        assert (outs[0] / n).read_bytes() == (outs[1] / n).read_bytes(), n
-    rows = pq.read_table(sorted(outs[0].glob("*.parquet"))).to_pylist()
+    assert tree_bytes(outs[0]) == tree_bytes(outs[1])
+    rows = table_rows(outs[0])
     assert len(rows) == 18 and len({r["key"] for r in rows}) == 18
     assert {r["frame"] for r in rows if r["source"] == "run_b/annotations.txt"} == {f"run_b/img/{i:06d}.jpg" for i in range(3)}
     assert [r["object_index"] for r in rows[:4]] == [0, 1, 2, 3]
     for r in rows:
-        r.pop("shard")
-        schemas.validate(r, schemas.SAMPLE_SCHEMA)
+        schemas.validate(schemas.sample_of_row(r), schemas.SAMPLE_SCHEMA)
 
 
 def test_bad_lines_skip_and_fail(tmp_path):

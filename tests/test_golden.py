@@ -1,8 +1,9 @@
 """Golden bytes: the synthetic generator and the converter write exactly these files.
 
 Every refactor and speed-up must keep them (the format's promise: same input and options,
-byte-identical output). The hashes were recorded before the package was split into
-subpackages and hold after it. They depend on the codecs of the installed opencv
+byte-identical output). The source hashes were recorded before the package was split into
+subpackages and hold after it; the shard hashes were recorded anew once, for format
+version 2 (JSON without null keys, member digests in the tables, hashed file names). They depend on the codecs of the installed opencv
 (libjpeg-turbo, libpng/zlib) and pyarrow (zstd): if a dependency upgrade changes them,
 check the bytes differ only by the codec, then record them anew, in a commit that says so.
 """
@@ -53,25 +54,25 @@ SOURCES = {  # synth kitti --frames 6 --seed 3 --size 320x120; synth sav --frame
     "ss/annotations.txt": "9c70f6a2b7e45227eba51b8430adce8008069f37f6d61674568caec92be9f2a1",
 }
 
-SHARDS = {  # every shard and table of five conversions (see _convert)
-    "k_jpg/training-000000.parquet": "0e84f02a8df85add2b40d5b6cd4fdb705ffb77a3f9d2661f49df91fe1120d1c5",
-    "k_jpg/training-000000.tar": "75015cc168e457ba475d1fc9064755bdb0a98941385a1499402a133f90ef50ae",
-    "k_jpg/training-000001.parquet": "31cb96e8d7b056690a0cf502a88dc7c2eb2a7a3e01362554a2842123ee7016d3",
-    "k_jpg/training-000001.tar": "1c389a62b75755f011769b083133424270079663058f50780b2dd80be55ec876",
-    "k_jpg/training-000002.parquet": "178e4dd72ebe5c4fa3c7dc8c76cc62f89d54f4047accc7ec03fa162972ce65d8",
-    "k_jpg/training-000002.tar": "059484b240cf8a0e29237d14d200d2753844a7398b5dbadbd4d5fa5a6e442dbc",
-    "k_png/training-000000.parquet": "d17053d5d599cfc201cee772a009e84f4e64716ebf4316969fffa3f8c8a67786",
-    "k_png/training-000000.tar": "1fd9ce04f7a4ca05278553aee87192994ad48d15985d691fede5a532c405a783",
-    "s_real/train-000000.parquet": "4f77a46e0dce3fc123f0159dd9b0ce09fe4fae9b83aa7e0001e5edf62096956d",
-    "s_real/train-000000.tar": "3492230ec0663866e5f6ea2cff8254c74d6bceb88e498c5771949d46c3f22ea3",
-    "sk_out/train-000000.parquet": "09b19cb44cefb32f75eb057d1b9229ec566f01fce3a626ad6f5ac7dccd818746",
-    "sk_out/train-000000.tar": "9ecff47d715338631b376ecb28674bbe8576ef89191f4b20021d478e32715818",
-    "sk_out/val-000000.parquet": "92f0e91c35192d2c5bde243252235b31d6d3000f918a26ae7cf23c480ca49dce",
-    "sk_out/val-000000.tar": "5d67dd473372f291bd17456007344a4b2eb852a60518e3ae00f5119c5c57c46a",
-    "ss_out/train-000000.parquet": "925a33116bbd1bcffdae8302625b6db5f89037d4a982cce7e264d06534aaa9a4",
-    "ss_out/train-000000.tar": "4fb069c6c181b2796ee8b1af7e5769a3bc0adba53669b02657ec20a7564e3508",
-    "ss_out/train-000001.parquet": "9debbd06adfeeff0cff02f0c46195a16e6e8f33fbc3b3e9c4343a0db61b856da",
-    "ss_out/train-000001.tar": "75c48a22a2c6c1b968fadff4101421d04a9e11845ce0ccae4ae04b27750b304a",
+SHARDS = {  # every shard and table of five conversions (format version 2; see the test)
+    "k_jpg/shards/training-000000-aeb2331bd156.tar": "aeb2331bd156632566a02f609cb9ae689f37cf4dda78e80fbd05a79103fe704a",
+    "k_jpg/shards/training-000001-bd805fefb89e.tar": "bd805fefb89e635041b37b6b85fb4d8346e5b614492e0afd3f8ce78aba061794",
+    "k_jpg/shards/training-000002-c9eeec5daf2e.tar": "c9eeec5daf2ecdde2c51c24040082696b82f6c59bda19bbf2de421e17d87333d",
+    "k_jpg/tables/training-000000-99c72cda6cda.parquet": "99c72cda6cda46117932fd6c1b73df771c221e4692ad6e5ef64ee9781a5b71d6",
+    "k_jpg/tables/training-000001-54fe978e885a.parquet": "54fe978e885ab48ddcf23d4d7a184f917a73a69b9bc9e3d70eea80ad5ecbb086",
+    "k_jpg/tables/training-000002-5c8733727bfe.parquet": "5c8733727bfe87c81a992645213cf153791563b0b40f2e16d86ccbcd9723341a",
+    "k_png/shards/training-000000-525daa710f87.tar": "525daa710f87ba5cb23b0d4ee8456e46f276ce9d77711732cd1af1805546fdb6",
+    "k_png/tables/training-000000-c9d833ac30c2.parquet": "c9d833ac30c285bd13afa8c208e31d51fb3eaa999f26d90f7eceb5e431307c0a",
+    "s_real/shards/train-000000-516460b2c89e.tar": "516460b2c89e86117a887c9d025982a7f35618760cc7070c032a158bac981d88",
+    "s_real/tables/train-000000-6da19a05129d.parquet": "6da19a05129db5a083526d00c1c34be70fd26a359c89015b1167866530e981cb",
+    "sk_out/shards/train-000000-ed16f31c0767.tar": "ed16f31c0767135a4ee52d31da870d63e418de39faa57568615749dbddb293d4",
+    "sk_out/shards/val-000000-9ca0f542d245.tar": "9ca0f542d245f6747f867f17845853eadb1adb85fb577fc78dfa5545b185c1e9",
+    "sk_out/tables/train-000000-bd05363d2dcb.parquet": "bd05363d2dcbd3c5b371547dc45ab45f41958f2f841ff50cacf66f5a5b45c77f",
+    "sk_out/tables/val-000000-ed3569e41edc.parquet": "ed3569e41edcad827f9e170d7d2c96ec338a008c85163d1ff3d3ea1dd08546b7",
+    "ss_out/shards/train-000000-c42a45f88dfd.tar": "c42a45f88dfd58dde34ee8219ebb4886c54934be96112332b0007598ba0c50c5",
+    "ss_out/shards/train-000001-7d1e39fa95ad.tar": "7d1e39fa95add8f483246489ae59db3f903ece7be26d00a4a6264443fe58cf53",
+    "ss_out/tables/train-000000-6c2914463d6a.parquet": "6c2914463d6a47fa411b19ec9d23838ba0358c777f33de37c0aa7e22071c152f",
+    "ss_out/tables/train-000001-d6d3e67919a0.parquet": "d6d3e67919a0ab79eed35a54a2d1ae3bbeccfe36d2dcc086f39dd52ab084468d",
 }
 
 

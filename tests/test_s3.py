@@ -7,7 +7,7 @@ import pytest
 import webdataset as wds
 from typer.testing import CliRunner
 
-from builders import car, kitti_tree, sav_folder, sav_line
+from builders import car, kitti_tree, sav_folder, sav_line, tars, tree_bytes
 from monobev_data.pipeline.cli import app
 from monobev_data.pipeline.format.stream import open_dataset, register_webdataset_fsspec
 
@@ -30,18 +30,20 @@ def test_convert_to_s3_same_bytes_as_local_and_verified(kitti_src, tmp_path, s3_
     r = run("convert", "kitti", kitti_src, remote, "--shard-size", 4, "--workers", 2)
     assert r.exit_code == 0, r.output
     fs = fsspec.filesystem("s3")
-    names = sorted(p.rsplit("/", 1)[-1] for p in fs.ls(remote[5:]))
-    assert names == sorted(p.name for p in local.iterdir())
-    for n in names:
-        assert fs.cat_file(f"{remote[5:]}/{n}") == (local / n).read_bytes(), n
+    here = tree_bytes(local)
+    there = {p[len(remote) - 4:]: fs.cat_file(p) for p in sorted(fs.find(remote[5:]))}
+    assert set(there) == set(here) | {"_lock.json"} - {"_lock.json"}  # the lock is gone once the run ends
+    for n in here:
+        assert there[n] == here[n], n
     r = run("verify", remote)
-    assert r.exit_code == 0 and "ok: 6 files checked" in r.output, r.output
+    assert r.exit_code == 0 and "ok: 7 files checked" in r.output, r.output
     # corrupt one shard in the bucket: verify names it and fails
-    fs.pipe_file(f"{remote[5:]}/training-000001.tar", b"not a tar")
-    fs.rm_file(f"{remote[5:]}/training-000002.parquet")
+    m = json.loads(here["manifest.json"])
+    fs.pipe_file(f"{remote[5:]}/{m['shards'][1]['name']}", b"not a tar")
+    fs.rm_file(f"{remote[5:]}/{m['shards'][2]['table']['name']}")
     r = run("verify", remote)
     assert r.exit_code == 1
-    assert "corrupt: training-000001.tar" in r.output and "missing: training-000002.parquet" in r.output
+    assert f"corrupt: {m['shards'][1]['name']}" in r.output and f"missing: {m['shards'][2]['table']['name']}" in r.output
 
 
 def test_convert_from_s3_source(tmp_path, s3_bucket):
@@ -52,9 +54,9 @@ def test_convert_from_s3_source(tmp_path, s3_bucket):
     assert r.exit_code == 0, r.output
     ref = tmp_path / "ref"
     assert run("convert", "sav", src, ref, "--workers", 1).exit_code == 0
-    assert (tmp_path / "out/train-000000.tar").read_bytes() == (ref / "train-000000.tar").read_bytes()
+    assert tars(tmp_path / "out")[0].read_bytes() == tars(ref)[0].read_bytes()
     r = run("convert", "sav", f"{s3_bucket}/sav-src/annotations.txt", tmp_path / "out2", "--workers", 1)
-    assert r.exit_code == 0 and (tmp_path / "out2/train-000000.tar").read_bytes() == (ref / "train-000000.tar").read_bytes()
+    assert r.exit_code == 0 and tars(tmp_path / "out2")[0].read_bytes() == tars(ref)[0].read_bytes()
     r = run("convert", "sav", f"{s3_bucket}/no-such-prefix", tmp_path / "out3")
     assert r.exit_code == 1 and "no such annotation file or folder" in r.output
 
@@ -67,7 +69,8 @@ def test_stream_and_stock_webdataset_from_s3(kitti_src, s3_bucket):
     first = next(iter(open_dataset(remote)))
     assert first["front"].shape == (224, 224, 3) and first["json"]["dataset"] == "kitti"
     register_webdataset_fsspec()
-    stock = list(wds.WebDataset(f"{remote}/training-000000.tar", shardshuffle=False))
+    m = json.loads(fsspec.filesystem("s3").cat_file(f"{remote[5:]}/manifest.json"))
+    stock = list(wds.WebDataset(f"{remote}/{m['shards'][0]['name']}", shardshuffle=False))
     assert [s["__key__"] for s in stock] == keys[:len(stock)] and json.loads(stock[0]["json"])["key"] == keys[0]
     r = run("head", remote, "-n", 3)
     assert r.exit_code == 0 and [json.loads(ln)["key"] for ln in r.output.splitlines()] == keys[:3]

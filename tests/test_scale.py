@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from builders import sav_folder, sav_line
+from builders import sav_folder, sav_line, tars, tree_bytes
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
 
@@ -24,7 +24,7 @@ def run(*args):
 
 
 def files(out: Path) -> dict[str, bytes]:
-    return {p.name: p.read_bytes() for p in sorted(out.iterdir()) if not p.name.startswith(".")}
+    return tree_bytes(out)
 
 
 @pytest.fixture(scope="module")
@@ -90,36 +90,43 @@ def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference,
     m = json.loads((out / "manifest.json").read_text())
     assert m["samples"] == 120 and len(m["shards"]) == 40
     assert run("verify", out).exit_code == 0
-    assert not [p.name for p in out.iterdir() if ".tmp-" in p.name]
+    assert not [p.name for p in out.rglob("*") if ".tmp-" in p.name] and not (out / "_staging").exists()
 
 
-def test_resume_redoes_corrupt_or_foreign_shards(src, tmp_path):
+def test_resume_keeps_what_verifies_and_redoes_the_rest(src, tmp_path):
     out = tmp_path / "out"
     opts = C.Options("sav", shard_size=9)
     C.convert_sav(src, out, opts, workers=1, progress=False)
     good = files(out)
-    (out / "train-000002.tar").write_bytes(b"garbage")  # corrupt: hash no longer matches its sidecar
-    (out / "train-000003.done.json").unlink()  # unfinished: no sidecar
-    stamp = (out / "train-000004.tar").stat().st_mtime_ns
+    m = json.loads((out / "manifest.json").read_text())
+    shard = lambda i: out / m["shards"][i]["name"]  # noqa: E731
+    shard(2).write_bytes(b"garbage")  # corrupt: its hash no longer matches the manifest
+    (out / m["shards"][3]["table"]["name"]).unlink()  # half gone
+    stamp = shard(4).stat().st_mtime_ns
     time.sleep(0.01)
     C.convert_sav(src, out, opts, workers=1, progress=False, resume=True)
     assert files(out) == good
-    assert (out / "train-000004.tar").stat().st_mtime_ns == stamp  # kept, not rewritten
+    assert shard(4).stat().st_mtime_ns == stamp  # kept, not rewritten
+    assert shard(2).stat().st_mtime_ns > stamp  # redone
     # different options: nothing is reused (fingerprints differ), output still right
     C.convert_sav(src, out, C.Options("sav", shard_size=9, quality=80), workers=1, progress=False, resume=True)
-    assert (out / "train-000004.tar").read_bytes() != good["train-000004.tar"]
+    m2 = json.loads((out / "manifest.json").read_text())
+    assert m2["shards"][4]["sha256"] != m["shards"][4]["sha256"] and not shard(4).exists()  # replaced, then removed
+    assert run("verify", out).exit_code == 0
 
 
 def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
     out = tmp_path / "out"
     C.convert_sav(src, out, C.Options("sav", shard_size=50), workers=1, progress=False)
-    (out / "train-000099.tar").write_bytes(b"")
+    assert run("verify", out).exit_code == 0
+    (out / "shards/train-000099-000000000000.tar").write_bytes(b"")
     m = json.loads((out / "manifest.json").read_text())
     m["shards"][0]["samples"] += 1
     (out / "manifest.json").write_text(json.dumps(m))
     r = run("verify", out)
     assert r.exit_code == 1
     # frames of 3 lines, shard size 50: the first shard closes at 51 samples
-    assert "extra: train-000099.tar" in r.output and "corrupt: train-000000.tar: 51 samples, manifest says 52" in r.output
+    t0 = m["shards"][0]["table"]["name"]
+    assert "extra: shards/train-000099-000000000000.tar" in r.output and f"corrupt: {t0}: 51 rows, manifest says 52" in r.output
     r = run("verify", tmp_path / "nothing")
     assert r.exit_code == 1 and "no manifest" in r.output

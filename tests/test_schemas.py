@@ -5,7 +5,7 @@ import json
 import pyarrow as pa
 import pytest
 
-from builders import car, kitti_tree
+from builders import car, kitti_tree, tars
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
 
@@ -23,9 +23,24 @@ def test_every_field_documents_unit_or_type():
 
 def test_arrow_schema_is_derived_from_the_file():
     s = schemas.arrow_schema()
-    assert s.names == sorted(schemas.load(schemas.SAMPLE_SCHEMA)["properties"]) + ["shard"]
+    doc = schemas.load(schemas.SAMPLE_SCHEMA)
+    assert s.names == sorted(doc["properties"]) + list(doc["x-table-columns"])
+    assert s.names[-4:] == ["shard", "members", "member_bytes", "member_sha256"] == list(schemas.table_columns())
     assert s.field("target").type == pa.list_(pa.float64()) and s.field("object_index").type == pa.int64()
-    assert s.metadata[b"monobev.sample_schema"] == b"monobev-sample/1"
+    assert s.field("member_sha256").type == pa.list_(pa.string()) and not s.field("shard").nullable
+    assert s.metadata[b"monobev.sample_schema"] == b"monobev-sample/2"
+
+
+def test_optional_fields_are_absent_never_null():
+    """Version 2: a field a dataset lacks is left out of <key>.json, so one field never has
+    two types across datasets (Hugging Face infers one type per column)."""
+    doc = schemas.load(schemas.SAMPLE_SCHEMA)
+    optional = {k for k, p in doc["properties"].items() if p.get("x-optional")}
+    assert optional == set(doc["properties"]) - set(doc["required"])
+    assert {"distance", "yaw_deg", "location", "rotation_y", "P2"} <= optional
+    for k in optional:
+        assert "null" not in (doc["properties"][k]["type"] if isinstance(doc["properties"][k]["type"], list)
+                              else [doc["properties"][k]["type"]]), k
 
 
 @pytest.mark.parametrize("mutate, message", [
@@ -35,13 +50,14 @@ def test_arrow_schema_is_derived_from_the_file():
     (lambda d: d.update(difficulty=3), r"\$.difficulty: 3 not in"),
     (lambda d: d.update(key="a.b"), "does not match"),
     (lambda d: d.update(object_index=True), "expected integer, got bool"),
-    (lambda d: d.update(top_box="x"), "expected array/null"),
+    (lambda d: d.update(top_box="x"), r"\$.top_box: expected array, got str"),
+    (lambda d: d.update(distance=None), r"\$.distance: expected number, got NoneType"),
 ])
 def test_validator_rejects(mutate, message, tmp_path):
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
     C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
     import tarfile
-    with tarfile.open(tmp_path / "o/training-000000.tar") as tf:
+    with tarfile.open(tars(tmp_path / "o")[0]) as tf:
         sample = json.loads(tf.extractfile("kitti_000000_000.json").read())
     schemas.validate(sample, schemas.SAMPLE_SCHEMA)
     mutate(sample)
@@ -55,7 +71,7 @@ def test_hugging_face_datasets_reads_the_shards(tmp_path, monkeypatch):
     monkeypatch.setenv("HF_DATASETS_CACHE", str(tmp_path / "hf"))
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50), car(60, 10, 120, 60)]})
     C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
-    ds = datasets.load_dataset("webdataset", data_files={"train": [str(tmp_path / "o/training-000000.tar")]}, split="train",
+    ds = datasets.load_dataset("webdataset", data_files={"train": [str(p) for p in tars(tmp_path / "o")]}, split="train",
                                cache_dir=str(tmp_path / "hf"))
     assert ds.num_rows == 2 and ds[1]["__key__"] == "kitti_000000_001"
     assert ds[0]["front.jpg"].size == (224, 224) and ds[0]["json"]["class"] == "Car"
@@ -68,7 +84,7 @@ def test_shard_writer_validates_per_its_setting(tmp_path):
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
     C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
     import tarfile
-    with tarfile.open(tmp_path / "o/training-000000.tar") as tf:
+    with tarfile.open(tars(tmp_path / "o")[0]) as tf:
         good = json.loads(tf.extractfile("kitti_000000_000.json").read())
     bad = {**good, "key": "second", "difficulty": 7}
     w = ShardWriter(Store(str(tmp_path)), "x", 0, validate="all")
@@ -80,4 +96,4 @@ def test_shard_writer_validates_per_its_setting(tmp_path):
     with pytest.raises(ValueError, match="difficulty"):
         w.add({**bad, "key": "first"}, {})
     w.abort()
-    assert not list(tmp_path.glob(".*tmp*"))
+    assert not list(tmp_path.rglob(".*tmp*"))

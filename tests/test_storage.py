@@ -1,4 +1,6 @@
-"""Stores: local and fsspec URLs behave alike; retries only for transient errors."""
+"""Stores: local and fsspec URLs behave alike; retries only for transient errors, within a budget."""
+
+import time
 
 import pytest
 
@@ -18,7 +20,7 @@ def test_retry_transient_then_success():
     assert retry(flaky, backoff=0) == "ok" and len(calls) == 3
 
 
-def test_retry_gives_up_and_never_retries_missing_files():
+def test_retry_gives_up_within_its_budget_and_never_retries_missing_files():
     calls = []
 
     def missing():
@@ -33,9 +35,43 @@ def test_retry_gives_up_and_never_retries_missing_files():
         calls.append(1)
         raise TimeoutError("slow")
 
+    t0 = time.monotonic()
     with pytest.raises(TimeoutError):
-        retry(down, retries=2, backoff=0)
-    assert len(calls) == 1 + 3
+        retry(down, timeout=0.3, backoff=0.05)
+    assert 1 + 2 <= len(calls) <= 1 + 4  # 0.05, 0.1 fit in 0.3 s; 0.2 more would not
+    assert time.monotonic() - t0 < 2
+
+
+class BotocoreLikeError(Exception):
+    """What botocore raises: not an OSError (its module is faked below)."""
+
+
+BotocoreLikeError.__module__ = "botocore.exceptions"
+
+
+def test_remote_errors_become_one_oserror_naming_the_url(monkeypatch):
+    def refused():
+        raise BotocoreLikeError("Could not connect to the endpoint URL: http://127.0.0.1:9/x\nmore")
+
+    with pytest.raises(OSError, match=r"^s3://b/x: Could not connect to the endpoint URL: http://127.0.0.1:9/x \(gave up after 0.2 s"):
+        retry(refused, where="s3://b/x", timeout=0.2, backoff=0.05)
+
+    class NoCredentialsError(Exception):
+        pass
+
+    NoCredentialsError.__module__ = "botocore.exceptions"
+    calls = []
+
+    def nocreds():
+        calls.append(1)
+        raise NoCredentialsError("Unable to locate credentials")
+
+    with pytest.raises(OSError, match="^s3://b: Unable to locate credentials$"):
+        retry(nocreds, where="s3://b", timeout=5)
+    assert len(calls) == 1  # never retried: waiting brings no credentials
+    monkeypatch.setenv(storage.IO_TIMEOUT_ENV, "0")
+    with pytest.raises(ValueError, match="MONOBEV_IO_TIMEOUT='0' must be > 0"):
+        retry(lambda: None)
 
 
 @pytest.mark.parametrize("kind", ["path", "file_url", "memory"])

@@ -13,7 +13,8 @@ from monobev_data import __version__
 from . import convert, demo, evaluate, shards, synth, train, viz
 
 app = typer.Typer(help="monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
+                  no_args_is_help=True, pretty_exceptions_enable=False,
+                  context_settings={"help_option_names": ["-h", "--help"]})
 app.add_typer(convert.app, name="convert")
 app.add_typer(synth.app, name="synth")
 app.add_typer(train.app, name="train")
@@ -34,7 +35,7 @@ def _version(value: bool):
 
 
 @app.callback()
-def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version.")):
+def _main(version: bool = typer.Option(False, "--version", "-V", callback=_version, is_eager=True, help="Print the version.")):
     pass
 
 

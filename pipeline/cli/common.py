@@ -13,10 +13,36 @@ Errors, one idiom for every command:
 from __future__ import annotations
 
 import contextlib
+import os
+from typing import Annotated, Optional
 
 import typer
 
+from .. import progress
+
 EXIT_FAILED = 1
+
+
+def default_workers() -> int:
+    """The one default for every --workers: the CPU cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: the CPU cores this process may use).")]
+Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
+
+
+@contextlib.contextmanager
+def quiet(on: bool):
+    """Silence every progress bar of the command while on."""
+    old, progress.QUIET = progress.QUIET, on or progress.QUIET
+    try:
+        yield
+    finally:
+        progress.QUIET = old
 
 
 def one_line(e: BaseException) -> str:

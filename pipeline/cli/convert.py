@@ -2,26 +2,46 @@
 
 from __future__ import annotations
 
+import os
+from enum import Enum
 from typing import Annotated, Optional
 
 import typer
 
 from .. import convert as C
-from ..convert.executors import default_workers
+from ..convert.run import Interrupted
 from ..sources.kitti import LABELED_CLASSES
-from .common import fail, report
+from ..storage.store import IO_TIMEOUT_ENV
+from .common import Quiet, Workers, default_workers, fail, quiet, report
 
 app = typer.Typer(help="Convert a native dataset (KITTI, SAV) into monobev shards.", no_args_is_help=True)
 
+
+class OnErrorChoice(str, Enum):
+    fail = "fail"
+    skip = "skip"
+
+
+class ImageFormatChoice(str, Enum):
+    jpg = "jpg"
+    png = "png"
+
+
+class ExecutorChoice(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
 ShardSize = Annotated[int, typer.Option(min=1, help="Samples (objects) per shard; frames are never split.")]
-Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: the CPU count).")]
-OnError = Annotated[str, typer.Option(help="fail: stop, exit 1, write no manifest. skip: convert the rest, list rejects in OUT/rejects.jsonl.")]
-ImageFormat = Annotated[str, typer.Option(help="Crop encoding: jpg or png.")]
+OnError = Annotated[OnErrorChoice, typer.Option(help="fail: stop at the first bad input, exit 1, commit nothing. skip: convert the rest, list rejects in OUT/rejects.jsonl.")]
+ImageFormat = Annotated[ImageFormatChoice, typer.Option(help="Encoding of the 224x224 crops.")]
 Quality = Annotated[int, typer.Option(min=1, max=100, help="JPEG quality of the crops.")]
 Out = Annotated[str, typer.Argument(help="Output folder or URL (s3://bucket/prefix, gs://, file://); created.")]
-Resume = Annotated[bool, typer.Option(help="Keep shards already complete and verified (sidecar hash and count); redo the rest.")]
-Executor = Annotated[str, typer.Option(help="local: a process pool on this machine. ray: one Ray task per shard.")]
+Resume = Annotated[bool, typer.Option(help="Keep the shards a failed or killed run finished (fingerprint of frames, inputs and options; hashes); redo the rest.")]
+Executor = Annotated[ExecutorChoice, typer.Option(help="local: a process pool on this machine. ray: one Ray task per shard.")]
 RayAddress = Annotated[Optional[str], typer.Option(help="Ray cluster address (default: RAY_ADDRESS, else a local instance).")]
+BreakLock = Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if another run's lock file is there (that run was killed).")]
+IoTimeout = Annotated[float, typer.Option(min=0.1, help="Seconds one storage operation may keep retrying connection errors before failing.")]
 
 
 def _classes(text: Optional[str]):
@@ -32,8 +52,27 @@ def _classes(text: Optional[str]):
     return names
 
 
-def _run(workers, executor, ray_address, resume) -> dict:
-    return {"workers": workers or default_workers(), "executor": executor, "ray_address": ray_address, "resume": resume}
+def _convert(fn, src, out, opts_args, run_kw, io_timeout, quiet_flag) -> None:
+    old = os.environ.get(IO_TIMEOUT_ENV)
+    os.environ[IO_TIMEOUT_ENV] = str(io_timeout)  # read by every Store, in this process and in its workers
+    try:
+        with quiet(quiet_flag), fail():
+            try:
+                manifest = fn(src, out, C.Options(*opts_args), **run_kw)
+            except Interrupted as e:
+                typer.echo(str(e), err=True)
+                raise typer.Exit(130) from None
+    finally:
+        if old is None:
+            os.environ.pop(IO_TIMEOUT_ENV, None)
+        else:
+            os.environ[IO_TIMEOUT_ENV] = old
+    report(out, manifest)
+
+
+def _run(workers, executor, ray_address, resume, break_lock, quiet_flag) -> dict:
+    return {"workers": workers or default_workers(), "executor": executor.value, "ray_address": ray_address,
+            "resume": resume, "break_lock": break_lock, "progress": not quiet_flag}
 
 
 @app.command("kitti")
@@ -45,20 +84,22 @@ def kitti_cmd(
     classes: Annotated[Optional[str], typer.Option(help="Comma-separated classes to keep (default: every labeled class except DontCare).")] = None,
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
     workers: Workers = None,
-    on_error: OnError = "fail",
-    image_format: ImageFormat = "jpg",
+    on_error: OnError = OnErrorChoice.fail,
+    image_format: ImageFormat = ImageFormatChoice.jpg,
     quality: Quality = 95,
     resume: Resume = False,
-    executor: Executor = "local",
+    executor: Executor = ExecutorChoice.local,
     ray_address: RayAddress = None,
+    break_lock: BreakLock = False,
+    io_timeout: IoTimeout = 10.0,
+    quiet_flag: Quiet = False,
 ):
     """Convert a KITTI object tree: one 224x224 crop and annotation per labeled object."""
     keep = _classes(classes)
-    with fail():
-        opts = C.Options("kitti", keep, shard_size, on_error, image_format, quality)
-        names = [s.strip() for s in split.split(",") if s.strip()] if split else None
-        manifest = C.convert_kitti(src, out, opts, splits=names, split_files=split_file, **_run(workers, executor, ray_address, resume))
-    report(out, manifest)
+    names = [s.strip() for s in split.split(",") if s.strip()] if split else None
+    _convert(lambda s, o, opts, **kw: C.convert_kitti(s, o, opts, splits=names, split_files=split_file, **kw), src, out,
+             ("kitti", keep, shard_size, on_error.value, image_format.value, quality),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)
 
 
 @app.command("sav")
@@ -68,15 +109,17 @@ def sav_cmd(
     split: Annotated[str, typer.Option(help="Split name of the output shards.")] = "train",
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
     workers: Workers = None,
-    on_error: OnError = "fail",
-    image_format: ImageFormat = "jpg",
+    on_error: OnError = OnErrorChoice.fail,
+    image_format: ImageFormat = ImageFormatChoice.jpg,
     quality: Quality = 95,
     resume: Resume = False,
-    executor: Executor = "local",
+    executor: Executor = ExecutorChoice.local,
     ray_address: RayAddress = None,
+    break_lock: BreakLock = False,
+    io_timeout: IoTimeout = 10.0,
+    quiet_flag: Quiet = False,
 ):
     """Convert SAV annotations: frontal and bird's-eye 224x224 crops per vehicle line."""
-    with fail():
-        opts = C.Options("sav", None, shard_size, on_error, image_format, quality)
-        manifest = C.convert_sav(src, out, opts, split=split, **_run(workers, executor, ray_address, resume))
-    report(out, manifest)
+    _convert(lambda s, o, opts, **kw: C.convert_sav(s, o, opts, split=split, **kw), src, out,
+             ("sav", None, shard_size, on_error.value, image_format.value, quality),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)

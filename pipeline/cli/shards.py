@@ -20,6 +20,9 @@ def verify_cmd(url: Url, shallow: Annotated[bool, typer.Option("--shallow", help
     for kind, names in (("missing", rep.missing), ("corrupt", rep.corrupt), ("extra", rep.extra)):
         for n in names:
             typer.echo(f"{kind}: {n}", err=True)
+    if rep.uncommitted:
+        typer.echo(f"note: {len(rep.uncommitted)} file(s) of an uncommitted run (in progress, or failed: "
+                   "--resume continues it, a new run removes them), not part of the dataset", err=True)
     typer.echo(f"{'ok' if rep.ok else 'FAILED'}: {rep.checked} files checked, {len(rep.missing)} missing, "
                f"{len(rep.corrupt)} corrupt, {len(rep.extra)} extra")
     if not rep.ok:

@@ -4,12 +4,19 @@ Frames are never split across shards; a shard closes once it holds ``shard_size`
 candidate objects. KITTI units are frame ids; SAV units are byte ranges of annotation
 files, found by streaming them once, so planning a million lines keeps only one small
 tuple per shard in memory.
+
+Each task also carries a digest of its inputs, taken while planning reads them anyway:
+the label or annotation bytes it will parse, and the size and modification time (object
+stores: ETag) of every image and calibration file it will open. A task's fingerprint
+covers the digest, so ``--resume`` redoes every shard whose inputs changed since.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
+from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 from ... import __version__
@@ -59,25 +66,56 @@ class Task:
     index: int
     units: tuple
     planned: int  # candidate objects, for progress and balancing
+    inputs: str = ""  # sha256 of what the task reads (see the module docstring)
 
     def fingerprint(self, opts: Options) -> str:
         """Identifies the work: a resumed run keeps a shard only if this matches."""
-        text = json.dumps({"split": self.split, "index": self.index, "units": self.units,
+        text = json.dumps({"split": self.split, "index": self.index, "units": self.units, "inputs": self.inputs,
                            "options": opts.to_json(), "tool_version": __version__}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _cut(units_with_counts, split: str, shard_size: int) -> list[Task]:
-    tasks, cur, n = [], [], 0
-    for unit, count in units_with_counts:
+def _cut(units, split: str, shard_size: int) -> list[Task]:
+    """``units``: (unit, candidate objects, digest bytes of its inputs) in order -> tasks."""
+    tasks, cur, n, h = [], [], 0, hashlib.sha256()
+    for unit, count, digest in units:
         cur.append(unit)
         n += count
+        h.update(digest)
         if n >= shard_size:
-            tasks.append(Task(split, len(tasks), tuple(cur), n))
-            cur, n = [], 0
+            tasks.append(Task(split, len(tasks), tuple(cur), n, h.hexdigest()))
+            cur, n, h = [], 0, hashlib.sha256()
     if cur or not tasks:
-        tasks.append(Task(split, len(tasks), tuple(cur), n))
+        tasks.append(Task(split, len(tasks), tuple(cur), n, h.hexdigest()))
     return tasks
+
+
+class InputStats:
+    """``stats(rel)`` -> bytes naming a source file's version: size and mtime (ns) locally,
+    size and ETag on object stores (one listing per folder, the last few kept), or
+    ``missing``. Cheap enough to take for every file a plan touches."""
+
+    def __init__(self, src: Store, folders: int = 4):
+        self.src, self.folders = src, folders
+        self._listings: OrderedDict[str, dict] = OrderedDict()
+
+    def __call__(self, rel: str) -> bytes:
+        if self.src.local:
+            try:
+                st = os.stat(self.src.path(rel))
+            except OSError:
+                return b"missing;"
+            return f"{rel}:{st.st_size}:{st.st_mtime_ns};".encode()
+        folder = rel.rsplit("/", 1)[0] if "/" in rel else ""
+        if folder not in self._listings:
+            self._listings[folder] = self.src.listdir_detail(folder)
+            while len(self._listings) > self.folders:
+                self._listings.popitem(last=False)
+        info = self._listings[folder].get(rel)
+        if info is None:
+            return b"missing;"
+        version = info.get("ETag") or info.get("etag") or info.get("LastModified") or info.get("mtime") or info.get("created")
+        return f"{rel}:{info.get('size')}:{version};".encode()
 
 
 # --- KITTI -------------------------------------------------------------------------------
@@ -91,41 +129,57 @@ def _count_candidates(data, allowed: set[str]) -> int:
 
 def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512) -> list[Task]:
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
+    stats = InputStats(src)
     tasks = []
     for split in sorted(splits):
         frames = splits[split]
 
-        def counts():
+        def units():
             for i in range(0, len(frames), batch):
                 chunk = frames[i:i + batch]
                 got = src.read_many([kitti.frame_names(f)["label"] for f in chunk])
                 for f in chunk:
-                    yield f, _count_candidates(got[kitti.frame_names(f)["label"]], allowed)
+                    names = kitti.frame_names(f)
+                    label = got[names["label"]]
+                    digest = hashlib.sha256(label if isinstance(label, bytes) else b"missing").digest()
+                    yield f, _count_candidates(label, allowed), digest + stats(names["image"]) + stats(names["calib"])
 
-        tasks += _cut(counts(), split, opts.shard_size)
+        tasks += _cut(units(), split, opts.shard_size)
     return tasks
 
 
 # --- SAV ---------------------------------------------------------------------------------
 
-def sav_frame_groups(src: Store, rel: str):
-    """Stream one annotation file: yield ((rel, start, end, first_line), lines) per run of
-    consecutive lines with the same frontal frame. Only byte offsets are kept."""
+def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
+    """Stream one annotation file: yield ((rel, start, end, first_line), lines, digest) per
+    run of consecutive lines with the same frontal frame. Only byte offsets are kept; the
+    digest covers the run's bytes and the versions (``stats``) of the frames it names."""
+    stats = stats or InputStats(src)
+    ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
+
+    def digest(h, frames: set[bytes]) -> bytes:
+        for name in sorted(frames):
+            h.update(stats(ann_dir + name.decode("utf-8", "replace")))
+        return h.digest()
+
     with src.open(rel, "rb", block_size=1 << 22) as f:
         start = pos = line_no = first = n = 0
-        cur = None
+        cur, h, frames = None, hashlib.sha256(), set()
         for raw in f:
             if raw.strip():
-                frame = raw.split(b",", 1)[0].strip()
+                fields = raw.split(b",", 2)
+                frame = fields[0].strip()
                 if frame != cur:
                     if n:
-                        yield (rel, start, pos, first), n
-                    start, first, n, cur = pos, line_no, 0, frame
+                        yield (rel, start, pos, first), n, digest(h, frames)
+                    start, first, n, cur, h, frames = pos, line_no, 0, frame, hashlib.sha256(), set()
+                frames.update(x.strip() for x in fields[:2])
                 n += 1
+            h.update(raw)
             pos += len(raw)
             line_no += 1
         if n:
-            yield (rel, start, pos, first), n
+            yield (rel, start, pos, first), n, digest(h, frames)
 
 
 def _merge_ranges(units: tuple) -> tuple:
@@ -140,5 +194,6 @@ def _merge_ranges(units: tuple) -> tuple:
 
 
 def plan_sav(src: Store, files: list[str], split: str, opts: Options) -> list[Task]:
-    groups = (g for rel in files for g in sav_frame_groups(src, rel))
-    return [Task(t.split, t.index, _merge_ranges(t.units), t.planned) for t in _cut(groups, split, opts.shard_size)]
+    stats = InputStats(src)
+    groups = (g for rel in files for g in sav_frame_groups(src, rel, stats))
+    return [Task(t.split, t.index, _merge_ranges(t.units), t.planned, t.inputs) for t in _cut(groups, split, opts.shard_size)]

@@ -1,7 +1,9 @@
-"""Parsed records -> the canonical sample annotation (schemas/sample.v1.json). Pure.
+"""Parsed records -> the canonical sample annotation (schemas/sample.v2.json). Pure.
 
-One dict per object, JSON-able, keys exactly the schema's properties. Targets and boxes
-are computed here, once, from the parsed records; every writer stores this dict.
+One dict per object, JSON-able, keys exactly the schema's properties, None where the
+dataset has no value (the table keeps a null there, ``<key>.json`` leaves the key out).
+Targets and boxes are computed here, once, from the parsed records; every writer stores
+this dict.
 """
 
 from __future__ import annotations
@@ -12,12 +14,29 @@ from ..geometry import targets as T
 from ..sources.kitti import KittiObject, difficulty
 from ..sources.sav import SavObject
 
-_KEY_UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
+_KEEP = re.compile(r"[A-Za-z0-9_]")
+_ESCAPES = {"/": "-s", "-": "--", ".": "-d"}
 
 
-def safe_key(*parts: str) -> str:
-    """A WebDataset-safe key: letters, digits, '_' and '-' only (no dots, no slashes)."""
-    return "_".join(_KEY_UNSAFE.sub("-", p).strip("-") for p in parts)
+def escape_key_part(text: str) -> str:
+    """``text`` in the key alphabet (letters, digits, '_', '-'; no dots), injectively.
+
+    Letters, digits and '_' stay; '/' -> '-s', '-' -> '--', '.' -> '-d', any other
+    character -> '-x' + its UTF-8 bytes in hex + '-'. Every escape starts with '-' and is
+    prefix-free, so two different paths never give the same key (``sub/a`` -> ``sub-sa``,
+    ``sub-a`` -> ``sub--a``).
+    """
+    return "".join(c if _KEEP.match(c) else _ESCAPES.get(c) or f"-x{c.encode().hex()}-" for c in text)
+
+
+def kitti_key(frame: str, line: int) -> str:
+    return f"kitti_{escape_key_part(frame)}_{line:03d}"
+
+
+def sav_key(source: str, line: int) -> str:
+    """``sav_<annotation file relative to SRC, '.txt' dropped, escaped>_<line:07d>``."""
+    stem = source[:-4] if source.endswith(".txt") else source
+    return f"sav_{escape_key_part(stem)}_{line:07d}"
 
 
 def _out_of_range(target: list[float], mask: list[bool], top_box) -> list[str]:
@@ -35,7 +54,7 @@ def kitti_sample(obj: KittiObject, *, frame: str, split: str, source: str, image
     mask = [True] * 8
     top = [float(v) for v in T.kitti_top_box(obj.location, obj.dimensions_hwl, obj.rotation_y)]
     return {
-        "key": safe_key("kitti", frame, f"{obj.line:03d}"),
+        "key": kitti_key(frame, obj.line),
         "dataset": "kitti", "split": split, "frame": frame, "source": source,
         "object_index": obj.line, "class": obj.cls,
         "image_size": [int(w), int(h)],
@@ -64,7 +83,7 @@ def sav_sample(obj: SavObject, *, frame: str, split: str, source: str, image_siz
     target, mask = [0.0] * 8, [False] * 8
     top = T.relative_to_unit(obj.top_rel)
     return {
-        "key": safe_key("sav", source.rsplit(".", 1)[0], f"{obj.line:07d}"),
+        "key": sav_key(source, obj.line),
         "dataset": "sav", "split": split, "frame": frame, "source": source,
         "object_index": obj.line, "class": "Vehicle",
         "image_size": [int(w), int(h)],

@@ -10,6 +10,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
+from ..format.manifest import shard_stem
 from ..format.shards import ShardWriter
 from ..sources import crops, images, kitti, sav
 from ..storage.store import Store
@@ -31,13 +32,13 @@ class TaskResult:
 class _Rejects:
     """Collects rejects (``--on-error skip``) or raises the first one (``fail``)."""
 
-    def __init__(self, on_error: str):
-        self.on_error, self.items = on_error, []
+    def __init__(self, on_error: str, stem: str):
+        self.on_error, self.stem, self.items = on_error, stem, []
 
     def __call__(self, err: InputError) -> None:
         if self.on_error == "fail":
             raise err
-        self.items.append(err.to_reject())
+        self.items.append({**err.to_reject(), "shard": self.stem})
 
 
 def _read(src: Store, name: str) -> bytes:
@@ -56,8 +57,8 @@ def _tally(counter: Counter, sample: dict) -> None:
         counter["samples"] += 1
 
 
-def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writer, oor: Counter) -> int:
-    """Convert one KITTI frame; returns its DontCare count."""
+def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writer, oor: Counter, report) -> int:
+    """Convert one KITTI frame; returns its DontCare count, reports its candidate objects."""
     names = kitti.frame_names(frame)
     label_path = src.display(names["label"])
     objs, dontcare = [], 0
@@ -88,6 +89,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
         sample = kitti_sample(obj, frame=frame, split=split, source=names["label"], image_size=(w, h), P2=P2, window=window)
         writer.add(sample, {f"front.{opts.image_format}": images.encode_image(crops.crop(img, window), opts.image_format, opts.quality)})
         _tally(oor, sample)
+    report(len(objs))
     return dontcare
 
 
@@ -146,15 +148,17 @@ def _sav_groups(src: Store, units: tuple, reject):
             yield rel, group
 
 
-def run_task(src_url: str, out_url: str, task: Task, opts: Options) -> TaskResult:
-    """Convert one shard task and commit ``<split>-NNNNNN.{tar,parquet}``.
+def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None) -> TaskResult:
+    """Convert one shard task: its tar into ``shards/``, its table into the staging area.
 
     Arguments are plain data (URLs, dataclasses), so this runs in any process or on Ray.
+    ``report(n)``: called after each frame with the objects it held (progress).
     With ``on_error='fail'`` the first bad input raises :class:`InputError` and nothing
-    of this shard is committed.
+    of this shard is written.
     """
+    report = report or (lambda n: None)
     src, out = Store(src_url), Store(out_url)
-    reject = _Rejects(opts.on_error)
+    reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
     dontcare = 0
     writer = ShardWriter(out, task.split, task.index)
@@ -162,12 +166,13 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options) -> TaskResul
         if opts.dataset == "kitti":
             for frame in task.units:
                 try:
-                    dontcare += _kitti_frame(src, frame, task.split, opts, reject, writer, oor)
+                    dontcare += _kitti_frame(src, frame, task.split, opts, reject, writer, oor, report)
                 except InputError as e:
                     reject(e)
         else:
             for rel, group in _sav_groups(src, task.units, reject):
                 _sav_group(src, rel, group, task.split, opts, reject, writer, oor)
+                report(len(group))
     except BaseException:
         writer.abort()
         raise

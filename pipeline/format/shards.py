@@ -23,24 +23,39 @@ from monobev_data import schemas
 
 from ..storage.files import HashingWriter, canonical_json
 from ..storage.store import Store
-from .manifest import shard_stem
+from .manifest import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
+
+
+def member_digest(data: bytes) -> str:
+    """What a table row stores per tar member and readers check: sha256, first 32 hex digits."""
+    return hashlib.sha256(data).hexdigest()[:32]
+
+
+def json_doc(sample: dict) -> dict:
+    """The ``<key>.json`` of a sample: its fields without the ones it does not have (null)."""
+    return {k: v for k, v in sample.items() if v is not None}
 
 
 class ShardWriter:
-    """Writes one shard: ``<stem>.tar`` (samples) and ``<stem>.parquet`` (one row each).
+    """Writes one shard: the tar under its content-addressed name (staged, see
+    :func:`.manifest.tar_staging`) and its table (one row per sample) into the staging area;
+    the commit moves them into ``shards/`` and ``tables/``.
 
-    ``add(sample, files)``: ``sample`` is the schema dict, ``files`` maps extensions
-    (``"front.jpg"``, ``"top.jpg"``) to bytes; ``<key>.json`` is added from the sample.
-    ``close()`` commits both files and returns the manifest's shard record.
-    ``validate``: "first" checks the first sample of the shard against the schema (the
-    samples are built by one code path, tested against it in full), "all" every sample.
+    ``add(sample, files)``: ``sample`` is the canonical sample dict (every schema field, None
+    where the dataset has none), ``files`` maps extensions (``"front.jpg"``, ``"top.jpg"``)
+    to bytes; ``<key>.json`` is added from the sample. ``close()`` finishes both files and
+    returns the manifest's shard record. ``validate``: "first" checks the first sample of
+    the shard against the schema (samples are built by one code path, tested in full),
+    "all" every sample. The tar is built in a temporary file (local: beside its final name;
+    object stores: the local temp folder, then one upload) that never outlives the writer.
     """
 
     def __init__(self, out: Store, split: str, index: int, *, validate: str = "first"):
         self.out = out
-        self.split, self.stem = split, shard_stem(split, index)
-        self.tar_name, self.table_name = f"{self.stem}.tar", f"{self.stem}.parquet"
-        stage = out.root if out.local else tempfile.gettempdir()
+        self.split, self.index, self.stem = split, index, shard_stem(split, index)
+        if out.local:
+            out.makedirs(staged(SHARDS_DIR))
+        stage = out.path(staged(SHARDS_DIR)) if out.local else tempfile.gettempdir()
         fd, tmp = tempfile.mkstemp(prefix=f".{self.stem}.tar.tmp-", dir=stage)
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
@@ -61,14 +76,17 @@ class ShardWriter:
         key = sample["key"]
         if key in self._keys:
             raise ValueError(f"duplicate sample key {key!r} in shard {self.stem}: keys must be unique")
+        doc = json_doc(sample)
         if self._validate == "all" or (self._validate == "first" and not self._rows):
-            schemas.validate(sample, schemas.SAMPLE_SCHEMA)
+            schemas.validate(doc, schemas.SAMPLE_SCHEMA)
         self._keys.add(key)
-        members = {f"{key}.{ext}": data for ext, data in files.items()}
-        members[f"{key}.json"] = canonical_json(sample)
-        for name in sorted(members):
-            self._member(name, members[name])
-        self._rows.append({**sample, "shard": self.tar_name})
+        members = dict(files)
+        members["json"] = canonical_json(doc)
+        exts = sorted(members)
+        for ext in exts:
+            self._member(f"{key}.{ext}", members[ext])
+        self._rows.append({**sample, "members": exts, "member_bytes": [len(members[e]) for e in exts],
+                           "member_sha256": [member_digest(members[e]) for e in exts]})
 
     def abort(self) -> None:
         self._tar.close()
@@ -76,22 +94,33 @@ class ShardWriter:
         self._tmp.unlink(missing_ok=True)
 
     def close(self) -> dict:
-        self._tar.close()
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
-        tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
-        if tar_bytes != self._tmp.stat().st_size:
-            raise OSError(f"{self._tmp}: {self._tmp.stat().st_size} bytes on disk, {tar_bytes} written: the disk lost data")
-        table = pa.Table.from_pylist(self._rows, schema=schemas.arrow_schema())
-        buf = pa.BufferOutputStream()
-        pq.write_table(table, buf, compression="zstd")
-        table_bytes = buf.getvalue().to_pybytes()
-        self.out.put_file(self._tmp, self.tar_name)
-        self.out.write_bytes(self.table_name, table_bytes)
+        try:
+            self._tar.close()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.chmod(self._tmp, 0o644)  # mkstemp makes 0600: a shard must be readable by others
+            tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
+            if tar_bytes != self._tmp.stat().st_size:
+                raise OSError(f"{self._tmp}: {self._tmp.stat().st_size} bytes on disk, {tar_bytes} written: the disk lost data")
+            name = shard_name(self.stem, tar_sha)
+            for r in self._rows:
+                r["shard"] = name
+            table = pa.Table.from_pylist(self._rows, schema=schemas.arrow_schema())
+            buf = pa.BufferOutputStream()
+            pq.write_table(table, buf, compression="zstd")
+            table_bytes = buf.getvalue().to_pybytes()
+            table_sha = hashlib.sha256(table_bytes).hexdigest()
+            self.out.put_file(self._tmp, tar_staging(self.out, name))
+        finally:
+            self._file.close()
+            self._tmp.unlink(missing_ok=True)  # gone already after a successful move
+        tname = table_name(self.stem, table_sha)
+        if self.out.local:
+            self.out.makedirs(staged(TABLES_DIR))
+        self.out.write_bytes(staged(tname), table_bytes)
         return {
-            "split": self.split, "name": self.tar_name, "samples": len(self._rows),
+            "split": self.split, "index": self.index, "name": name, "samples": len(self._rows),
             "bytes": tar_bytes, "sha256": tar_sha,
-            "table": {"name": self.table_name, "rows": table.num_rows, "bytes": len(table_bytes),
-                      "sha256": hashlib.sha256(table_bytes).hexdigest()},
+            "table": {"name": tname, "rows": table.num_rows, "bytes": len(table_bytes), "sha256": table_sha},
         }

@@ -3,35 +3,56 @@
 ``open_dataset(url)`` reads ``url/manifest.json`` (local, file://, s3://, ...) and streams
 the listed tar shards through fsspec, never downloading a whole dataset first.
 
+Items. ``front`` (224, 224, 3) uint8 RGB, ``top`` (SAV only, same shape), ``json`` (the
+sample dict; fields a dataset lacks are absent), and ``__key__``, ``__pos__`` (position
+in the epoch's stream) plus the stream's bookkeeping ``__stream__``, ``__streams__``,
+``__workers__``. ``transform`` runs on each item; :func:`.tensors.to_tensors` makes model
+tensors of it.
+
+Integrity. Every shard is checked against what the manifest promises while it streams:
+its size, its sample count and keys, and (version 2) every member that is read against
+the sha256 in its table row, whose own sha256 the manifest holds. A short, malformed or
+changed shard raises :class:`InputError` naming it; nothing unchecked is returned
+(``verify=False`` skips the member hashes, about 3% of read time, and keeps the rest).
+
 Order. Each epoch permutes the shards with ``seed`` and ``epoch``; the shards are dealt to
 ``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin,
 so every sample is seen once per epoch (with fewer shards than streams, every stream reads
 all shards and keeps every n-th sample). Within a stream, samples are shuffled in blocks
 of ``buffer_size``: the permutation of block ``b`` depends only on (seed, epoch, stream,
-b). Unlike a stateful shuffle buffer, this makes the order a pure function of the
-position, so a stream can be resumed exactly: ``state_dict()`` records the samples
-consumed per stream, and ``load_state_dict()`` skips whole shards and blocks without
-decoding and continues with the next unseen sample, in the order an uninterrupted run
-uses. The consumer reports what it consumed with ``advance(batch)``.
+b). The order is thus a pure function of the position, so a stream resumes exactly:
+``state_dict()`` records the samples consumed per stream, and ``load_state_dict()`` skips
+whole shards and blocks without decoding them. Resumed with another number of ranks or
+workers, the samples consumed so far are worked out from the old layout's positions and
+left out of the rest of the epoch: none is seen twice or skipped, in a new order.
+
+Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a DataLoader that counts
+what it delivers (any collate), knows its exact length and moves to the next epoch after
+a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
+must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoch(e)``.
 """
 
 from __future__ import annotations
 
+import base64
 import importlib
 import json
-import tarfile
 from collections.abc import Callable, Iterator
 
 import fsspec
 import numpy as np
 import torch
-from torch.utils.data import IterableDataset, get_worker_info
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from . import manifest as S
 from ..sources.images import decode_rgb
+from ..storage.files import check_document
 from ..storage.store import Store
+from . import manifest as M
+from .reader import Shard, read_shard, shards_of
+from .tensors import collate as default_collate
 
-STATE_VERSION = 1
+STATE_VERSION = 2
+META_FIELDS = ("__stream__", "__streams__", "__workers__")
 
 
 def register_webdataset_fsspec(schemes=("s3", "gs", "gcs", "az", "abfs", "r2", "memory")) -> None:
@@ -64,78 +85,118 @@ def decode_sample(members: dict[str, bytes]) -> dict:
 
 
 class ShardStream(IterableDataset):
-    """See the module docstring. Items: ``transform(decoded)`` where ``decoded`` has
-    "__key__", "__stream__" (of "__streams__", with "__workers__" per rank), "__pos__",
-    "json", "front" and (SAV) "top". Keep the "__" fields through ``transform`` (and
-    collation) so that ``advance`` can count them."""
+    """See the module docstring (items, integrity, order, resume). Build it with :func:`open_dataset`."""
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None):
-        self.shards: list[tuple[str, str, int]] = []  # (dataset url, shard name, samples)
+                 images: tuple[str, ...] | None = None, verify: bool = True):
+        self.shards: list[Shard] = []
         self.manifests = []
         for url in urls:
-            m = S.read_manifest(Store(url))
+            m = M.read_manifest(Store(url))
             self.manifests.append(m)
-            self.shards += [(url, s["name"], s["samples"]) for s in m["shards"] if split is None or s["split"] == split]
+            self.shards += shards_of(url, m, split)
         if split is not None and not self.shards:
             have = sorted({s for m in self.manifests for s in m["splits"]})
             raise ValueError(f"split {split!r} not in {', '.join(urls)} (splits: {', '.join(have)})")
-        self.shuffle, self.seed, self.buffer_size = shuffle, seed, max(1, buffer_size)
-        self.transform, self.decode = transform, decode
+        if buffer_size < 1:
+            raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
+        self.shuffle, self.seed, self.buffer_size = shuffle, seed, buffer_size
+        self.transform, self.decode, self.verify = transform, decode, verify
         # Which image members to read ("front", "top"); the others are never extracted or decoded.
         self.images = None if images is None else tuple(images)
+        self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
         self.epoch = 0
-        self._start: dict[int, int] = {}  # stream -> samples already consumed this epoch
-        self._consumed: dict[int, int] = {}
-        self._layout: tuple[int, int] | None = None  # (world_size, num_workers) the state refers to
+        self._start: dict[int, int] = {}  # stream -> samples consumed when this (re)start began
+        self._consumed: dict[int, int] = {}  # stream -> samples consumed since
+        self._layout: tuple[int, int] | None = None  # (world_size, num_workers) the positions refer to
+        # Samples of this epoch already consumed under an earlier layout: shard index -> mask.
+        self._excluded: dict[int, np.ndarray] = {}
         # DataLoader serves workers round-robin from worker 0; on resume, worker 0 must be
         # the stream whose batch was next, so the global batch order is unchanged.
         self._rotation: dict[int, int] = {}  # rank -> local stream served by worker 0
         self._next: dict[int, int] = {}
+        self._tagged = False  # set by loader(): items travel as (position, item) pairs
 
     # --- bookkeeping ----------------------------------------------------------------
     def __len__(self) -> int:
-        return sum(n for _, _, n in self.shards)
+        """Samples this rank delivers in the current epoch (all its DataLoader workers)."""
+        rank, world = _dist()
+        return self.rank_length(rank, world, self.num_workers)
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning (positions reset)."""
         self.epoch, self._start, self._consumed = epoch, {}, {}
-        self._rotation, self._next = {}, {}
+        self._rotation, self._next, self._excluded = {}, {}, {}
+
+    def _record(self, stream: int, count: int, n_streams: int, workers: int) -> None:
+        self._adopt((n_streams // workers, workers))
+        self._consumed[stream] = self._consumed.get(stream, 0) + count
+        self._next[stream // workers] = (stream % workers + 1) % workers
 
     def advance(self, batch) -> None:
-        """Record that the consumer has used ``batch`` (a collated batch or one sample)."""
+        """Record that the consumer has used ``batch`` (a batch collated with the ``__``
+        fields kept, e.g. by :func:`.tensors.collate`, or one item)."""
+        missing = [k for k in META_FIELDS if k not in batch]
+        if missing:
+            raise ValueError(f"advance() needs the batch's {', '.join(missing)} fields (the collate dropped them): "
+                             "iterate ds.loader(...) instead, which counts batches with any collate")
         streams = batch["__stream__"]
         streams = streams.tolist() if hasattr(streams, "tolist") else streams
         streams = [streams] if isinstance(streams, int) else streams
-        for s in streams:
-            self._consumed[s] = self._consumed.get(s, 0) + 1
         nw = batch["__workers__"]
         nw = int(nw[0] if hasattr(nw, "__len__") else nw)
-        world = int(batch["__streams__"][0] if hasattr(batch["__streams__"], "__len__") else batch["__streams__"]) // nw
-        self._layout = (world, nw)
-        if streams:
-            self._next[streams[-1] // nw] = (streams[-1] % nw + 1) % nw
+        n = batch["__streams__"]
+        n = int(n[0] if hasattr(n, "__len__") else n)
+        for s in streams:
+            self._record(s, 1, n, nw)
+
     def state_dict(self) -> dict:
         pos = {**self._start}
         for s, n in self._consumed.items():
             pos[s] = pos.get(s, 0) + n
+        excluded = {self.shards[i].id: base64.b64encode(np.packbits(m).tobytes()).decode()
+                    for i, m in sorted(self._excluded.items()) if m.any()}
         return {"version": STATE_VERSION, "epoch": self.epoch, "seed": self.seed, "shuffle": self.shuffle,
                 "buffer_size": self.buffer_size, "layout": list(self._layout) if self._layout else None,
                 "consumed": {str(k): v for k, v in sorted(pos.items())},
-                "next_worker": {str(k): v for k, v in sorted({**self._rotation, **self._next}.items())}}
+                "next_worker": {str(k): v for k, v in sorted({**self._rotation, **self._next}.items())},
+                "excluded": excluded}
 
     def load_state_dict(self, state: dict) -> None:
-        if state.get("version") != STATE_VERSION:
-            raise ValueError(f"stream state version {state.get('version')!r} not supported (expected {STATE_VERSION})")
+        check_document(state, "stream state", versions=(1, STATE_VERSION))
         for k in ("seed", "shuffle", "buffer_size"):
             if state[k] != getattr(self, k):
                 raise ValueError(f"stream state has {k}={state[k]!r}, this dataset {getattr(self, k)!r}: resume with the same settings")
+        ids = {s.id: i for i, s in enumerate(self.shards)}
+        excluded = {}
+        for sid, bits in state.get("excluded", {}).items():
+            if sid not in ids:
+                raise ValueError(f"stream state names shard {sid!r}, which this dataset does not list")
+            i = ids[sid]
+            excluded[i] = np.unpackbits(np.frombuffer(base64.b64decode(bits), np.uint8))[: self.shards[i].samples].astype(bool)
         self.epoch = state["epoch"]
         self._layout = tuple(state["layout"]) if state["layout"] else None
         self._start = {int(k): v for k, v in state["consumed"].items()}
         self._rotation = {int(k): v for k, v in state.get("next_worker", {}).items()}
-        self._consumed, self._next = {}, {}
+        self._consumed, self._next, self._excluded = {}, {}, excluded
+
+    def _adopt(self, layout: tuple[int, int]) -> None:
+        """Continue under ``layout``: if positions refer to another one, what they consumed
+        becomes excluded for the rest of the epoch and the new layout starts at zero."""
+        if self._layout is not None and tuple(self._layout) != layout:
+            pos = {**self._start}
+            for s, n in self._consumed.items():
+                pos[s] = pos.get(s, 0) + n
+            n_old = self._layout[0] * self._layout[1]
+            for s, c in pos.items():
+                if c:
+                    shard, j = self._stream_ids(s, n_old)
+                    for i in np.unique(shard[:c]):
+                        mask = self._excluded.setdefault(int(i), np.zeros(self.shards[i].samples, bool))
+                        mask[j[:c][shard[:c] == i]] = True
+            self._start, self._consumed, self._rotation, self._next = {}, {}, {}, {}
+        self._layout = layout
 
     # --- the order ------------------------------------------------------------------
     def _shard_order(self) -> list[int]:
@@ -151,55 +212,63 @@ class ShardStream(IterableDataset):
             return order[stream::n_streams], 1, 0
         return order, n_streams, stream
 
+    def _kept(self, shard_ids: list[int], every: int, offset: int):
+        """Per shard of the stream: the boolean mask of its samples the stream delivers."""
+        raw = 0
+        for i in shard_ids:
+            n = self.shards[i].samples
+            keep = (np.arange(raw, raw + n) % every) == offset
+            if i in self._excluded:
+                keep &= ~self._excluded[i]
+            raw += n
+            yield i, keep
+
+    def _stream_ids(self, stream: int, n_streams: int) -> tuple[np.ndarray, np.ndarray]:
+        """(shard index, sample index) of each position of a stream, in delivery order."""
+        shard_ids, every, offset = self.stream_plan(stream, n_streams)
+        parts = [(np.full(int(k.sum()), i), np.flatnonzero(k)) for i, k in self._kept(shard_ids, every, offset)]
+        shard = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, int)
+        j = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, int)
+        if self.shuffle:
+            B = self.buffer_size
+            order = np.concatenate([b * B + np.random.default_rng([self.seed, self.epoch, stream, b]).permutation(
+                min(B, len(shard) - b * B)) for b in range((len(shard) + B - 1) // B)] or [np.zeros(0, int)])
+            shard, j = shard[order], j[order]
+        return shard, j
+
     def stream_length(self, stream: int, n_streams: int) -> int:
-        shards, every, offset = self.stream_plan(stream, n_streams)
-        total = sum(self.shards[i][2] for i in shards)
-        return len(range(offset, total, every))
+        shard_ids, every, offset = self.stream_plan(stream, n_streams)
+        return int(sum(k.sum() for _, k in self._kept(shard_ids, every, offset)))
 
     def rank_length(self, rank: int, world_size: int, num_workers: int = 1) -> int:
         """Samples rank ``rank`` delivers per epoch (for equal step counts across ranks)."""
         w = max(1, num_workers)
         return sum(self.stream_length(rank * w + i, world_size * w) for i in range(w))
 
-    def _raw(self, shard_ids: list[int], skip: int) -> Iterator[tuple[str, dict[str, bytes]]]:
-        """(key, members) of the given shards in order, after skipping ``skip`` samples.
-        Whole shards are skipped without being opened; skipped samples are not extracted."""
-        for i in shard_ids:
-            url, name, n = self.shards[i]
-            if skip >= n:
-                skip -= n
-                continue
-            with Store(url).open(name, "rb", block_size=1 << 22) as f, tarfile.open(fileobj=f, mode="r|") as tf:
-                key, members = None, {}
-                for m in tf:
-                    k = m.name.split(".", 1)[0]
-                    if k != key:
-                        if key is not None:
-                            if skip:
-                                skip -= 1
-                            else:
-                                yield key, members
-                        key, members = k, {}
-                    if not skip and self._wanted(m.name):
-                        members[m.name] = tf.extractfile(m).read()
-                if key is not None:
-                    if skip:
-                        skip -= 1
-                    else:
-                        yield key, members
-
+    # --- reading --------------------------------------------------------------------
     def _wanted(self, name: str) -> bool:
         if self.images is None:
             return True
         ext = name.split(".", 1)[1]
         return not ext.endswith(("jpg", "png")) or ext.split(".")[0] in self.images
 
+    def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
+        return read_shard(self.shards[i], keep, self._wanted, verify=self.verify)
+
     def _items(self, shard_ids: list[int], every: int, offset: int, first: int):
-        """Stream items from position ``first``: raw sample j is position j // every when
-        j % every == offset (every = 1 when the stream owns its shards)."""
-        for j, item in enumerate(self._raw(shard_ids, first * every), start=first * every):
-            if j % every == offset:
-                yield item
+        """The stream's items (key, members) from item ``first`` on, in shard order; shards
+        before it are skipped unopened and its samples before it unread."""
+        skip = first
+        for i, keep in self._kept(shard_ids, every, offset):
+            n = int(keep.sum())
+            if skip >= n:
+                skip -= n
+                continue
+            if skip:
+                keep = keep.copy()
+                keep[np.flatnonzero(keep)[:skip]] = False
+                skip = 0
+            yield from self._samples(i, keep)
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
@@ -222,21 +291,76 @@ class ShardStream(IterableDataset):
         rank, world = _dist()
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
-        layout = (world, nw)
-        if self._start and self._layout and tuple(self._layout) != layout:
-            raise ValueError(f"stream state was saved with world_size, num_workers = {tuple(self._layout)}, "
-                             f"now {layout}: resume with the same layout")
-        self._layout = layout
+        self._adopt((world, nw))
         stream, n_streams = rank * nw + (wid + self._rotation.get(rank, 0)) % nw, world * nw
         for pos, key, members in self._stream(stream, n_streams, self._start.get(stream, 0)):
             item = decode_sample(members) if self.decode else dict(members)
             item.update({"__key__": key, "__stream__": stream, "__streams__": n_streams, "__workers__": nw, "__pos__": pos})
-            yield self.transform(item) if self.transform else item
+            out = self.transform(item) if self.transform else item
+            yield ((stream, n_streams, nw), out) if self._tagged else out
+
+    def loader(self, batch_size: int, num_workers: int = 0, collate_fn: Callable | None = None,
+               drop_last: bool = False, **kwargs) -> StreamLoader:
+        """A DataLoader over this stream that tracks positions itself: see :class:`StreamLoader`."""
+        return StreamLoader(self, batch_size, num_workers, collate_fn or default_collate, drop_last, **kwargs)
+
+
+class _TaggedCollate:
+    """Runs in the worker: splits each item's (stream, n_streams, workers) tag off, collates
+    the items with the user's collate, returns (tag, count, batch)."""
+
+    def __init__(self, collate_fn):
+        self.collate_fn = collate_fn
+
+    def __call__(self, pairs):
+        tag = pairs[0][0]
+        return tag, len(pairs), self.collate_fn([item for _, item in pairs])
+
+
+class StreamLoader:
+    """A DataLoader over a :class:`ShardStream` that counts what it delivers, whatever the
+    collate, so ``state_dict()`` is exact; ``len()`` is the exact number of batches of this
+    rank's epoch; a full pass moves the stream to the next epoch.
+
+    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`).
+    Every batch comes from one worker's stream, as with any IterableDataset DataLoader.
+    """
+
+    def __init__(self, ds: ShardStream, batch_size: int, num_workers: int, collate_fn: Callable, drop_last: bool, **kwargs):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.ds, self.batch_size, self.drop_last = ds, batch_size, drop_last
+        ds.num_workers = num_workers
+        ds._tagged = True
+        self._loader = DataLoader(ds, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(collate_fn),
+                                  drop_last=drop_last, **kwargs)
+
+    def __len__(self) -> int:
+        rank, world = _dist()
+        w = max(1, self.ds.num_workers)
+        lengths = [self.ds.stream_length(rank * w + i, world * w) for i in range(w)]
+        if self.drop_last:
+            return sum(n // self.batch_size for n in lengths)
+        return sum(-(-n // self.batch_size) for n in lengths)
+
+    def __iter__(self):
+        rank, world = _dist()
+        self.ds._adopt((world, max(1, self.ds.num_workers)))
+        for (stream, n_streams, workers), count, batch in self._loader:
+            self.ds._record(stream, count, n_streams, workers)
+            yield batch
+        self.ds.set_epoch(self.ds.epoch + 1)
+
+    def state_dict(self) -> dict:
+        return self.ds.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.ds.load_state_dict(state)
 
 
 def merge_states(states: list[dict]) -> dict:
     """One state from every rank's ``state_dict()`` (each rank knows only its own streams)."""
-    out = {**states[0], "consumed": {}, "next_worker": {}}
+    out = {**states[0], "consumed": {}, "next_worker": {}, "excluded": dict(states[0].get("excluded", {}))}
     for st in states:
         out["consumed"].update(st["consumed"])
         out["next_worker"].update(st["next_worker"])
@@ -245,12 +369,13 @@ def merge_states(states: list[dict]) -> dict:
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None) -> ShardStream:
+                 images: tuple[str, ...] | None = None, verify: bool = True) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
+    ``verify``: check every member read against its table row (default; see the module docstring).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
-                       decode=decode, images=images)
+                       decode=decode, images=images, verify=verify)

@@ -17,25 +17,80 @@ from fsspec.implementations.local import LocalFileSystem
 
 from .files import atomic_write
 
-RETRIES = 5
-BACKOFF_S = 0.5
+# How long one operation may keep retrying transient errors (connection refused, timeouts,
+# 5xx), in seconds: an unreachable store fails within this budget, not after minutes.
+# MONOBEV_IO_TIMEOUT sets it (the CLI's --io-timeout does), default 10 s.
+IO_TIMEOUT_ENV = "MONOBEV_IO_TIMEOUT"
+DEFAULT_IO_TIMEOUT_S = 10.0
+BACKOFF_S = 0.25
+# botocore's own retries and timeouts, so that ours (and s3fs's few short ones, < 2 s) are
+# the only ones: one attempt each, a connect timeout well inside the budget. The instance-metadata lookup for credentials
+# (AWS_METADATA_SERVICE_*) gets one short attempt unless the user configured it.
+S3_OPTIONS = {"config_kwargs": {"connect_timeout": 3, "read_timeout": 60, "retries": {"max_attempts": 1, "mode": "standard"}},
+              # no cached listings: a file's size and ETag are always the store's, never a stale copy
+              "use_listings_cache": False}
+_AWS_DEFAULTS = {"AWS_METADATA_SERVICE_TIMEOUT": "1", "AWS_METADATA_SERVICE_NUM_ATTEMPTS": "1"}
+_PERMANENT = (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+def io_timeout() -> float:
+    text = os.environ.get(IO_TIMEOUT_ENV)
+    if text is None:
+        return DEFAULT_IO_TIMEOUT_S
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"{IO_TIMEOUT_ENV}={text!r} is not a number of seconds") from None
+    if not value > 0:
+        raise ValueError(f"{IO_TIMEOUT_ENV}={text!r} must be > 0 seconds")
+    return value
 
 
 def _transient(exc: BaseException) -> bool:
-    if isinstance(exc, (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)):
+    if isinstance(exc, _PERMANENT):
         return False
+    name = type(exc).__name__
+    if "Credential" in name or name in ("ParamValidationError", "InvalidRegionError"):
+        return False  # retrying does not bring credentials
     return isinstance(exc, (OSError, ConnectionError, TimeoutError)) or type(exc).__module__.startswith(("botocore", "aiohttp"))
 
 
-def retry(fn, *args, retries: int = RETRIES, backoff: float = BACKOFF_S, **kwargs):
-    """Call ``fn`` and retry transient errors with exponential backoff."""
-    for attempt in range(retries + 1):
+def _like(e: BaseException, message: str) -> OSError:
+    """An error of ``e``'s kind (FileNotFoundError stays one) carrying ``message``."""
+    if isinstance(e, OSError):
+        try:
+            return type(e)(message)
+        except TypeError:  # a subclass with another signature
+            pass
+        for kind in (FileNotFoundError, PermissionError, FileExistsError):
+            if isinstance(e, kind):
+                return kind(message)
+    return OSError(message)
+
+
+def retry(fn, *args, where: str = "", timeout: float | None = None, backoff: float = BACKOFF_S, **kwargs):
+    """Call ``fn``; retry transient errors with exponential backoff for at most ``timeout``
+    seconds (default :func:`io_timeout`). A failure that is not already an ``OSError`` or
+    ``ValueError`` (botocore's, aiohttp's) is re-raised as ``OSError("<where>: <reason>")``,
+    so every storage failure reaches the user as one line naming the file or URL."""
+    budget = io_timeout() if timeout is None else timeout
+    deadline = time.monotonic() + budget
+    attempt = 0
+    while True:
         try:
             return fn(*args, **kwargs)
         except BaseException as e:  # noqa: BLE001 - re-raised unless transient
-            if attempt == retries or not _transient(e):
-                raise
-            time.sleep(backoff * 2**attempt)
+            wait = backoff * 2**attempt
+            if not _transient(e) or time.monotonic() + wait > deadline:
+                if isinstance(e, ValueError) or not isinstance(e, Exception):
+                    raise
+                reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                if isinstance(e, OSError) and (not where or where in reason or "/" in reason):
+                    raise  # already names its file
+                gave_up = f" (gave up after {budget:g} s; --io-timeout sets it)" if _transient(e) else ""
+                raise _like(e, f"{where or 'storage'}: {reason}{gave_up}") from e
+            time.sleep(wait)
+            attempt += 1
 
 
 def is_url(text: str) -> bool:
@@ -43,12 +98,21 @@ def is_url(text: str) -> bool:
 
 
 class Store:
-    """A root folder on some filesystem; names are posix paths relative to it."""
+    """A root folder on some filesystem; names are posix paths relative to it.
+
+    Every operation retries transient errors within the I/O budget (:func:`retry`) and fails
+    with an error naming the file as the user would type it (:meth:`display`).
+    """
 
     def __init__(self, url):
         url = str(url)
         if is_url(url):
-            self.fs, root = fsspec.core.url_to_fs(url)
+            options = {}
+            if url.startswith(("s3://", "s3a://")):
+                options = S3_OPTIONS
+                for k, v in _AWS_DEFAULTS.items():
+                    os.environ.setdefault(k, v)
+            self.fs, root = fsspec.core.url_to_fs(url, **options)
         else:
             self.fs, root = LocalFileSystem(), os.path.abspath(url)
         self.local = isinstance(self.fs, LocalFileSystem)
@@ -66,68 +130,112 @@ class Store:
         base = self.url.rstrip("/") if not self.local or is_url(self.url) else self.root
         return f"{base}/{name}" if name else base
 
+    def _retry(self, fn, name: str, *args, **kwargs):
+        return retry(fn, *args, where=self.display(name), **kwargs)
+
     # reads ---------------------------------------------------------------------------
     def exists(self, name: str) -> bool:
-        return retry(self.fs.exists, self.path(name))
+        return self._retry(self.fs.exists, name, self.path(name))
 
     def isdir(self, name: str = "") -> bool:
-        return retry(self.fs.isdir, self.path(name))
+        return self._retry(self.fs.isdir, name, self.path(name))
+
+    def isfile(self, name: str = "") -> bool:
+        return self._retry(self.fs.isfile, name, self.path(name))
 
     def read_bytes(self, name: str) -> bytes:
-        return retry(self.fs.cat_file, self.path(name))
+        return self._retry(self.fs.cat_file, name, self.path(name))
 
     def read_range(self, name: str, start: int, end: int) -> bytes:
-        return retry(self.fs.cat_file, self.path(name), start=start, end=end)
+        return self._retry(self.fs.cat_file, name, self.path(name), start=start, end=end)
 
     def read_many(self, names: list[str]) -> dict[str, bytes | Exception]:
         """Concurrent reads where the filesystem supports it; missing files map to the error."""
         if not names:
             return {}
-        got = retry(self.fs.cat, [self.path(n) for n in names], on_error="return")
+        got = self._retry(self.fs.cat, names[0], [self.path(n) for n in names], on_error="return")
         return {n: got.get(self.path(n), FileNotFoundError(self.path(n))) for n in names}
 
     def open(self, name: str, mode: str = "rb", **kw):
-        return self.fs.open(self.path(name), mode, **kw)
+        return self._retry(self.fs.open, name, self.path(name), mode, **kw)
 
     def size(self, name: str) -> int:
-        return retry(self.fs.size, self.path(name))
+        return self._retry(self.fs.size, name, self.path(name))
 
     def listdir(self, name: str = "") -> list[str]:
         """Names (relative to the root) directly under ``name``, sorted."""
+        return sorted(self.listdir_detail(name))
+
+    def listdir_detail(self, name: str = "") -> dict[str, dict]:
+        """{name relative to the root: fsspec info (size, mtime or ETag, type)} directly under ``name``."""
         if not self.isdir(name):
-            return []
+            return {}
         base = self.path(name).rstrip("/")
-        out = retry(self.fs.ls, base, detail=False)
-        return sorted(p.rstrip("/")[len(self.root) + 1:] for p in out if p.rstrip("/") != base)
+        out = self._retry(self.fs.ls, name, base, detail=True)
+        return {d["name"].rstrip("/")[len(self.root) + 1:]: d for d in out if d["name"].rstrip("/") != base}
 
     def find(self, name: str = "") -> list[str]:
         """Every file under ``name``, recursively, relative to the root, sorted."""
-        out = retry(self.fs.find, self.path(name))
+        out = self._retry(self.fs.find, name, self.path(name))
         return sorted(p[len(self.root) + 1:] for p in out)
 
     # writes --------------------------------------------------------------------------
-    def makedirs(self) -> None:
+    def makedirs(self, name: str = "") -> None:
+        """Create ``name`` (local folders; object stores have no folders to make)."""
         if self.local:
-            if os.path.exists(self.root) and not os.path.isdir(self.root):
-                raise NotADirectoryError(f"{self.root}: exists and is not a folder")
-            os.makedirs(self.root, exist_ok=True)
+            path = self.path(name)
+            if os.path.exists(path) and not os.path.isdir(path):
+                raise NotADirectoryError(f"{self.display(name)}: exists and is not a folder")
+            os.makedirs(path, exist_ok=True)
 
     def put_file(self, local: Path, name: str) -> None:
         """Move (local) or upload (remote) a finished file into place, atomically."""
         if self.local:
             os.replace(local, self.path(name))
         else:
-            retry(self.fs.put_file, str(local), self.path(name))
+            self._retry(self.fs.put_file, name, str(local), self.path(name))
             os.unlink(local)
 
     def write_bytes(self, name: str, data: bytes) -> None:
         if self.local:
+            os.makedirs(os.path.dirname(self.path(name)), exist_ok=True)
             atomic_write(self.path(name), data)
         else:
-            retry(self.fs.pipe_file, self.path(name), data)
+            self._retry(self.fs.pipe_file, name, self.path(name), data)
+
+    def create(self, name: str, data: bytes) -> bool:
+        """Write ``name`` only if it does not exist (S3 conditional put); False if it did."""
+        if self.local:
+            try:
+                fd = os.open(self.path(name), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            except FileExistsError:
+                return False
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            return True
+        try:
+            self._retry(self.fs.pipe_file, name, self.path(name), data, mode="create")
+        except FileExistsError:
+            return False
+        return True
+
+    def move(self, src: str, dst: str) -> None:
+        """Rename ``src`` to ``dst`` (object stores: a server-side copy, then a delete)."""
+        if self.local:
+            os.replace(self.path(src), self.path(dst))
+        else:
+            self._retry(self.fs.mv, src, self.path(src), self.path(dst))
 
     def rm(self, name: str) -> None:
         try:
-            retry(self.fs.rm_file, self.path(name))
+            self._retry(self.fs.rm_file, name, self.path(name))
+        except FileNotFoundError:
+            pass
+
+    def rm_tree(self, name: str) -> None:
+        """Remove the folder ``name`` and everything under it (gone already is fine)."""
+        try:
+            if self.isdir(name):
+                self._retry(self.fs.rm, name, self.path(name), recursive=True)
         except FileNotFoundError:
             pass
