@@ -1,7 +1,10 @@
+import re
+
 import pytest
 
-from monobev_data.pipeline.sources import kitti
 from monobev_data.pipeline.errors import InputError
+from monobev_data.pipeline.sources import discover, fields, kitti
+from monobev_data.pipeline.storage.store import Store
 
 LINE = "Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57"
 DONTCARE = "DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10"
@@ -98,3 +101,61 @@ def test_real_labels_parse(kitti_root):
     for p in sorted((kitti_root / "training" / "label_2").glob("*.txt")):
         objs = kitti.parse_label_file(p.read_text(), str(p))
         assert objs, p
+
+
+# ------------------------------------------------------------ numbers and text (fields)
+@pytest.mark.parametrize("text, value", [
+    ("34.38", 34.38), ("-0", 0.0), ("+1", 1.0), (".5", 0.5), ("5.", 5.0), ("1.5e+02", 150.0), ("7.07E-1", 0.707), ("1e3", 1000.0),
+])
+def test_number_grammar_accepts_decimal_and_exponent(text, value):
+    assert fields.finite_floats([text], ["v"], "f.txt", 1) == [value]
+
+
+@pytest.mark.parametrize("text, reason", [
+    ("3_4.38", "is not a number"),  # float() reads 34.38
+    ("0x1A", "is not a number"), ("1e", "is not a number"), ("--1", "is not a number"), ("", "is not a number"),
+    ("\u0663.5", "is not a number"),  # float() reads the Arabic-Indic digit as 3
+    ("1,5", "is not a number"), ("e5", "is not a number"),
+    ("nan", "is not finite"), ("-Infinity", "is not finite"), ("inf", "is not finite"), ("1e999", "is not finite"),
+])
+def test_number_grammar_refuses(text, reason):
+    with pytest.raises(InputError, match=f"^f.txt:3: field 'v' {reason}: {re.escape(repr(text))}$"):
+        fields.finite_floats([text], ["v"], "f.txt", 3)
+
+
+def test_underscore_in_a_label_field_is_refused():
+    with pytest.raises(InputError, match=r"l\.txt:1: field 'z' is not a number: '5_8\.49'"):
+        kitti.parse_label_line(LINE.replace("58.49", "5_8.49"), "l.txt", 0)
+
+
+def test_text_lines_bom_line_breaks_and_str_bytes_agree():
+    assert fields.text_lines(b"\xef\xbb\xbfa\r\nb\rc\n\nd", "f") == ["a", "b", "c", "", "d"]
+    assert fields.text_lines("\ufeffa\r\nb\rc\n\nd", "f") == ["a", "b", "c", "", "d"]
+    assert fields.text_lines(b"", "f") == fields.text_lines("", "f") == []
+    assert fields.text_lines(b"a\n", "f") == fields.text_lines("a\n", "f") == ["a"]
+    # a BOM counts only at the very start
+    assert fields.text_lines(b"a\n\xef\xbb\xbfb", "f") == ["a", "\ufeffb"]
+    # characters str.splitlines would also break on are text here, as for bytes
+    assert fields.text_lines("a\x0cb\u2028c", "f") == ["a\x0cb\u2028c"]
+
+
+@pytest.mark.parametrize("data, reason", [
+    (b"ok\nCar\x00 1\n", r"^f\.txt:2: NUL byte at column 4 \(a binary file\?\)$"),
+    (b"ok\nok\nCar \xe9t\xe9\n", r"^f\.txt:3: not UTF-8 text: byte 0xe9 at column 5$"),
+    (b"\xff\xfeC\x00a\x00r\x00", r"^f\.txt:1: not UTF-8 text: byte 0xff at column 1$"),  # UTF-16 with its BOM
+    ("ok\x00", r"^f\.txt:1: NUL byte at column 3"),
+])
+def test_text_lines_refuse_binary_and_non_utf8(data, reason):
+    with pytest.raises(InputError, match=reason):
+        fields.text_lines(data, "f.txt")
+
+
+def test_parsers_take_bytes_with_a_bom():
+    bom = b"\xef\xbb\xbf"
+    assert kitti.parse_label_file(bom + LINE.encode() + b"\r\n", "l.txt")[0].cls == "Car"
+    assert kitti.parse_calib(bom + CALIB.encode())["P0"] == [0.0] * 12
+    assert kitti.parse_split_list(bom + b"000002\r\n000001\r\n") == ["000001", "000002"]
+    with pytest.raises(InputError, match=r"s\.txt:1: frame id must be digits, got '\\ufeff000001'"):
+        kitti.parse_split_list(b"\xef\xbb\xbf\xef\xbb\xbf000001", "s.txt")  # a second BOM is not a BOM
+    with pytest.raises(InputError, match=r"s\.txt:1: frame id must be digits"):
+        kitti.parse_split_list("\u0661\u0662", "s.txt")  # non-ASCII digits

@@ -1,7 +1,10 @@
+import re
+
 import pytest
 
-from monobev_data.pipeline.sources import sav
 from monobev_data.pipeline.errors import InputError
+from monobev_data.pipeline.sources import discover, sav
+from monobev_data.pipeline.storage.store import Store
 
 LINE = "004190.jpg, 004190_b.jpg, 000694048, 004067225593, 20.367, 229.760, 0.535, 0.503, 0.618, 0.544, 0.549, 0.021, 0.679, 0.190"
 
@@ -44,3 +47,31 @@ def test_iter_lines_skips_blank_keeps_numbers():
 def test_real_sample_line(sav_root):
     (line,) = [ln for ln in (sav_root / "sample_data.txt").read_text().splitlines() if ln.strip()]
     assert sav.parse_sav_line(line).frame == "004190.jpg"
+
+
+def test_iter_lines_drops_a_bom_at_the_first_line_only():
+    assert list(sav.iter_lines([b"\xef\xbb\xbfa\n", b"\xef\xbb\xbfb\n"])) == [(0, "a"), (1, "\ufeffb")]
+    # a range that starts inside the file: its first line is not the file's first line
+    assert list(sav.iter_lines([b"\xef\xbb\xbfb\n"], 5)) == [(5, "\ufeffb")]
+
+
+def test_bom_does_not_reach_the_frame_path():
+    ((_, o),) = list(sav.parse_lines([b"\xef\xbb\xbf" + LINE.encode() + b"\r\n"], "a.txt"))
+    assert o.frame == "004190.jpg"
+
+
+def test_parse_lines_yields_each_bad_line_and_goes_on():
+    raw = [LINE.encode() + b"\n", b"\n", _with(0, "x.j\x00pg").encode() + b"\n", b"caf\xe9" + LINE.encode()[6:] + b"\n",
+           _with(4, "2_0.367").encode() + b"\n", LINE.encode()]
+    got = list(sav.parse_lines(raw, "a.txt", 10))
+    assert [i for i, _ in got] == [10, 12, 13, 14, 15]
+    assert [str(x) if isinstance(x, InputError) else x.frame for _, x in got] == [
+        "004190.jpg", "a.txt:13: NUL byte at column 4 (a binary file?)", "a.txt:14: not UTF-8 text: byte 0xe9 at column 4",
+        "a.txt:15: field 'distance' is not a number: '2_0.367'", "004190.jpg"]
+    with pytest.raises(InputError, match=r"^a\.txt:3: NUL byte"):
+        list(sav.iter_lines(raw, 0, "a.txt"))
+
+
+def test_underscore_number_is_refused():
+    with pytest.raises(InputError, match=r"a\.txt:3: field 'yaw' is not a number: '22_9\.760'"):
+        sav.parse_sav_line(_with(5, "22_9.760"), "a.txt", 2)

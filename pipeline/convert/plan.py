@@ -13,7 +13,7 @@ import json
 from dataclasses import asdict, dataclass
 
 from ... import __version__
-from ..sources import kitti
+from ..sources import fields, kitti
 from ..storage.store import Store
 
 DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
@@ -86,7 +86,8 @@ def _count_candidates(data, allowed: set[str]) -> int:
     """Objects a label file will yield, counted cheaply (first token only)."""
     if isinstance(data, Exception):
         return 0  # the task reports the missing file, with its name
-    return sum(1 for ln in data.decode("utf-8", "replace").splitlines() if (t := ln.split()) and t[0] in allowed)
+    text = data.removeprefix(fields.UTF8_BOM).decode("utf-8", "replace")  # a count only: the task reports bad bytes
+    return sum(1 for ln in text.splitlines() if (t := ln.split()) and t[0] in allowed)
 
 
 def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512) -> list[Task]:
@@ -116,7 +117,7 @@ def sav_frame_groups(src: Store, rel: str):
         cur = None
         for raw in f:
             if raw.strip():
-                frame = raw.split(b",", 1)[0].strip()
+                frame = (raw.removeprefix(fields.UTF8_BOM) if line_no == 0 else raw).split(b",", 1)[0].strip()
                 if frame != cur:
                     if n:
                         yield (rel, start, pos, first), n

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
 from ..format.shards import ShardWriter
-from ..sources import crops, images, kitti, sav
+from ..sources import crops, fields, images, kitti, sav
 from ..storage.store import Store
 from .plan import Options, Task
 from .samples import kitti_sample, sav_sample
@@ -62,7 +62,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
     label_path = src.display(names["label"])
     objs, dontcare = [], 0
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
-    for i, line in enumerate(_read(src, names["label"]).decode("utf-8", "replace").splitlines()):
+    for i, line in enumerate(fields.text_lines(_read(src, names["label"]), label_path)):
         if not line.strip():
             continue
         try:
@@ -76,7 +76,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
             objs.append(obj)
     if not objs:
         return dontcare  # nothing to crop: no need to decode the image
-    P2 = kitti.parse_calib(_read(src, names["calib"]).decode("utf-8", "replace"), src.display(names["calib"]))["P2"]
+    P2 = kitti.parse_calib(_read(src, names["calib"]), src.display(names["calib"]))["P2"]
     img = images.decode_image(_read(src, names["image"]), src.display(names["image"]))
     h, w = img.shape[:2]
     for obj in objs:
@@ -132,11 +132,9 @@ def _sav_groups(src: Store, units: tuple, reject):
     for rel, start, end, first in units:
         data = src.read_range(rel, start, end)
         group: list[sav.SavObject] = []
-        for i, text in sav.iter_lines(data.splitlines(keepends=True), first):
-            try:
-                obj = sav.parse_sav_line(text, src.display(rel), i)
-            except InputError as e:
-                reject(e)
+        for i, obj in sav.parse_lines(data.splitlines(keepends=True), src.display(rel), first):
+            if isinstance(obj, InputError):
+                reject(obj)
                 continue
             if group and obj.frame != group[0].frame:
                 yield rel, group

@@ -26,7 +26,7 @@ def read_annos(path: Path, *, result: bool = False) -> kitti_eval.Annos:
     path = Path(path)
     if result and not path.is_file():
         return kitti_eval.Annos.from_objects([])
-    return kitti_eval.Annos.from_objects(parse_label_file(path.read_text(), str(path), result=result))
+    return kitti_eval.Annos.from_objects(parse_label_file(path.read_bytes(), str(path), result=result))
 
 
 def load_frames(gt_dir: Path, pred_dir: Path, frames: list[str] | None = None):

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..errors import InputError
-from .fields import finite_floats
+from .fields import finite_floats, text_lines
 
 # The object benchmark's layout below its root (posix, relative to SRC).
 IMAGE_DIR, LABEL_DIR, CALIB_DIR = "training/image_2", "training/label_2", "training/calib"
@@ -55,9 +55,9 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     """Parse one label line (``result=True``: a 16-field result line with a score).
 
     ``index`` is the 0-based line number; errors name ``path:index+1``.
-    Raises :class:`InputError` for a wrong field count, a non-numeric, NaN or infinite
-    field, an unknown class, an inverted box, or (for labeled classes) non-positive
-    dimensions, truncation outside [0, 1] or occlusion outside 0..3.
+    Raises :class:`InputError` for a wrong field count, a field that is not a finite
+    number (:mod:`.fields` grammar), an unknown class, an inverted box, or (for labeled
+    classes) non-positive dimensions, truncation outside [0, 1] or occlusion outside 0..3.
     """
     lineno = index + 1
     fields = line.split()
@@ -88,15 +88,16 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     )
 
 
-def parse_label_file(text: str, path: str = "<label>", *, result: bool = False) -> list[KittiObject]:
-    """Every non-blank line of a label file (an empty file is valid: no objects)."""
-    return [parse_label_line(ln, path, i, result=result) for i, ln in enumerate(text.splitlines()) if ln.strip()]
+def parse_label_file(data: bytes | str, path: str = "<label>", *, result: bool = False) -> list[KittiObject]:
+    """Every non-blank line of a label file, its bytes as read or its text (an empty file
+    is valid: no objects). Decoding follows :func:`.fields.text_lines`."""
+    return [parse_label_line(ln, path, i, result=result) for i, ln in enumerate(text_lines(data, path)) if ln.strip()]
 
 
-def parse_calib(text: str, path: str = "<calib>") -> dict[str, list[float]]:
-    """Calib file -> {key: floats}; requires ``P2`` with 12 values (row-major 3x4)."""
+def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[float]]:
+    """Calib file (bytes or text) -> {key: floats}; requires ``P2`` with 12 values (row-major 3x4)."""
     out: dict[str, list[float]] = {}
-    for i, ln in enumerate(text.splitlines()):
+    for i, ln in enumerate(text_lines(data, path)):
         if not ln.strip():
             continue
         key, sep, rest = ln.partition(":")
@@ -122,14 +123,14 @@ def difficulty(height_px: float, occluded: int, truncated: float) -> int:
     return -1
 
 
-def parse_split_list(text: str, path: str = "<split>") -> list[str]:
-    """A split file: one frame id a line (e.g. ``000123``); returns the ids sorted, unique."""
+def parse_split_list(data: bytes | str, path: str = "<split>") -> list[str]:
+    """A split file (bytes or text): one frame id a line (e.g. ``000123``); returns the ids sorted, unique."""
     ids = []
-    for i, ln in enumerate(text.splitlines()):
+    for i, ln in enumerate(text_lines(data, path)):
         s = ln.strip()
         if not s:
             continue
-        if not s.isdigit():
+        if not (s.isascii() and s.isdigit()):
             raise InputError(path, i + 1, f"frame id must be digits, got {s!r}")
         ids.append(s)
     return sorted(set(ids))

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import PurePosixPath
 
 from ..errors import InputError
-from .fields import finite_floats
+from .fields import decode_line, finite_floats
 
 N_FIELDS = 14
 _BOX_NAMES = ("front_x_min", "front_y_min", "front_x_max", "front_y_max", "top_x_min", "top_y_min", "top_x_max", "top_y_max")
@@ -74,12 +74,29 @@ def parse_sav_line(line: str, path: str = "<annotations>", index: int = 0) -> Sa
     return SavObject(frame, birdseye, fields[2], fields[3], distance, yaw, boxes[0], boxes[1], line=index)
 
 
-def iter_lines(stream, start_line: int = 0) -> Iterator[tuple[int, str]]:
+def iter_lines(stream, start_line: int = 0, path: str = "<annotations>") -> Iterator[tuple[int, str]]:
     """(0-based line number, text) of a binary or text stream, blank lines skipped.
 
-    Decodes each line as UTF-8 on its own so a byte range of a huge file can be streamed.
+    Decodes each line on its own (:func:`.fields.decode_line`: UTF-8, a byte-order mark
+    at the file's first line, no NUL) so a byte range of a huge file can be streamed;
+    the first bad line raises :class:`InputError`.
     """
     for i, raw in enumerate(stream, start=start_line):
-        text = raw.decode("utf-8", errors="replace") if isinstance(raw, bytes) else raw
+        text = decode_line(raw, path, i + 1)
         if text.strip():
-            yield i, text.rstrip("\r\n")
+            yield i, text
+
+
+def parse_lines(stream, path: str, start_line: int = 0) -> Iterator[tuple[int, SavObject | InputError]]:
+    """(0-based line number, record or the line's error) for every non-blank line.
+
+    A line that cannot be decoded or parsed yields its :class:`InputError` and the stream
+    goes on, so ``--on-error skip`` drops just that line.
+    """
+    for i, raw in enumerate(stream, start=start_line):
+        try:
+            text = decode_line(raw, path, i + 1)
+            if text.strip():
+                yield i, parse_sav_line(text, path, i)
+        except InputError as e:
+            yield i, e
