@@ -159,3 +159,22 @@ def test_parsers_take_bytes_with_a_bom():
         kitti.parse_split_list(b"\xef\xbb\xbf\xef\xbb\xbf000001", "s.txt")  # a second BOM is not a BOM
     with pytest.raises(InputError, match=r"s\.txt:1: frame id must be digits"):
         kitti.parse_split_list("\u0661\u0662", "s.txt")  # non-ASCII digits
+
+
+# ------------------------------------------------------------------- result lines (-1 -1)
+def test_result_lines_accept_minus_one_truncation_and_occlusion():
+    r = kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1") + " 0.8", "r.txt", 0, result=True)
+    assert (r.truncated, r.occluded, r.score) == (-1.0, -1, 0.8)
+    assert kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car 0.1 -1") + " 0.8", result=True).occluded == -1
+    # labels still refuse them; result lines still check the fields evaluation uses
+    with pytest.raises(InputError, match=r"l\.txt:1: occluded must be 0, 1, 2 or 3, got '-1'"):
+        kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1"), "l.txt", 0)
+    for bad, reason in [("Car -1 4", r"occluded must be 0, 1, 2 or 3 \(or -1 in a result line\), got '4'"),
+                        ("Car -2 -1", r"truncated must lie in \[0, 1\] \(or -1 in a result line\), got '-2'"),
+                        ("Car -1 -1.5", r"occluded must be")]:
+        with pytest.raises(InputError, match=reason):
+            kitti.parse_label_line(LINE.replace("Car 0.00 0", bad) + " 0.8", "r.txt", 0, result=True)
+    with pytest.raises(InputError, match=r"r\.txt:1: dimensions h w l must be positive"):
+        kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1").replace(" 1.87 ", " -1.87 ") + " 0.8", "r.txt", 0, result=True)
+    with pytest.raises(InputError, match=r"field 'score' is not a number: '0_8'"):
+        kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1") + " 0_8", "r.txt", 0, result=True)

@@ -58,6 +58,8 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     Raises :class:`InputError` for a wrong field count, a field that is not a finite
     number (:mod:`.fields` grammar), an unknown class, an inverted box, or (for labeled
     classes) non-positive dimensions, truncation outside [0, 1] or occlusion outside 0..3.
+    Result lines may give -1 for truncation and occlusion: detectors write ``-1 -1``
+    (OpenPCDet does) and the devkit ignores both fields in result files.
     """
     lineno = index + 1
     fields = line.split()
@@ -73,10 +75,12 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     if x2 < x1 or y2 < y1:
         raise InputError(path, lineno, f"inverted box ({x1}, {y1}, {x2}, {y2}): need x1 <= x2 and y1 <= y2")
     if cls != "DontCare":
-        if occ != int(occ) or not 0 <= occ <= 3:
-            raise InputError(path, lineno, f"occluded must be 0, 1, 2 or 3, got {fields[2]!r}")
-        if not 0.0 <= trunc <= 1.0:
-            raise InputError(path, lineno, f"truncated must lie in [0, 1], got {fields[1]!r}")
+        # A result line may give -1 for either: the devkit ignores both there.
+        or_unknown = " (or -1 in a result line)" if result else ""
+        if not (result and occ == -1) and (occ != int(occ) or not 0 <= occ <= 3):
+            raise InputError(path, lineno, f"occluded must be 0, 1, 2 or 3{or_unknown}, got {fields[2]!r}")
+        if not (result and trunc == -1) and not 0.0 <= trunc <= 1.0:
+            raise InputError(path, lineno, f"truncated must lie in [0, 1]{or_unknown}, got {fields[1]!r}")
         if min(h, w, l) <= 0:
             raise InputError(path, lineno, f"dimensions h w l must be positive, got ({h}, {w}, {l})")
         if x2 == x1 or y2 == y1:
