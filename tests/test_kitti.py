@@ -178,3 +178,42 @@ def test_result_lines_accept_minus_one_truncation_and_occlusion():
         kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1").replace(" 1.87 ", " -1.87 ") + " 0.8", "r.txt", 0, result=True)
     with pytest.raises(InputError, match=r"field 'score' is not a number: '0_8'"):
         kitti.parse_label_line(LINE.replace("Car 0.00 0", "Car -1 -1") + " 0_8", "r.txt", 0, result=True)
+
+
+# ------------------------------------------------------------------------ split lists
+def _splits_tree(tmp_path, lists):
+    (tmp_path / "ImageSets").mkdir()
+    for name, text in lists.items():
+        (tmp_path / "ImageSets" / f"{name}.txt").write_text(text)
+    return Store(str(tmp_path))
+
+
+def test_a_frame_in_two_splits_is_refused(tmp_path):
+    src = _splits_tree(tmp_path, {"train": "000001\n000002\n000003\n", "val": "000004\n000003\n000002\n"})
+    want = (rf"^frame 000002 is listed in two splits, {re.escape(str(tmp_path))}/ImageSets/train\.txt and "
+            rf"{re.escape(str(tmp_path))}/ImageSets/val\.txt \(and 1 more\): a frame may belong to one split only$")
+    with pytest.raises(ValueError, match=want):
+        discover.kitti_splits(src, ["train", "val"], None)
+    other = tmp_path / "mine.txt"
+    other.write_text("000009\n000001\n")
+    with pytest.raises(ValueError, match=rf"frame 000001 is listed in two splits, {re.escape(str(other))} and .*/train\.txt: "):
+        discover.kitti_splits(src, ["train"], [other])
+    assert discover.kitti_splits(src, ["val"], [other]) == {"val": ["000002", "000003", "000004"], "mine": ["000001", "000009"]}
+
+
+@pytest.mark.parametrize("name", ["a/b", "../x", "..", ".", "", "a.b", "-x", "a b", "a\\b", "x\x00"])
+def test_split_names_are_plain_stems(tmp_path, name):
+    src = _splits_tree(tmp_path, {"train": "000001\n"})
+    with pytest.raises(ValueError, match=r"^--split .* is not a plain name \(allowed: letters, digits, '_' and '-'"):
+        discover.kitti_splits(src, [name], None)
+
+
+def test_split_file_stem_is_checked_and_names_accepted(tmp_path):
+    src = _splits_tree(tmp_path, {"train_3dop-v2": "000001\n"})
+    assert discover.kitti_splits(src, ["train_3dop-v2"], None) == {"train_3dop-v2": ["000001"]}
+    bad = tmp_path / "my split.txt"
+    bad.write_text("000002\n")
+    with pytest.raises(ValueError, match=r"--split-file .*my split\.txt: split name 'my split' is not a plain name"):
+        discover.kitti_splits(src, None, [bad])
+    with pytest.raises(ValueError, match=r"split 'train_3dop-v2' given twice"):
+        discover.kitti_splits(src, ["train_3dop-v2", "train_3dop-v2"], None)

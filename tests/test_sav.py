@@ -75,3 +75,42 @@ def test_parse_lines_yields_each_bad_line_and_goes_on():
 def test_underscore_number_is_refused():
     with pytest.raises(InputError, match=r"a\.txt:3: field 'yaw' is not a number: '22_9\.760'"):
         sav.parse_sav_line(_with(5, "22_9.760"), "a.txt", 2)
+
+
+# --------------------------------------------------------- inputs stay inside SRC (discover)
+def test_check_inside_follows_symlinks(tmp_path):
+    (tmp_path / "src" / "sub").mkdir(parents=True)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "x.jpg").write_bytes(b"x")
+    (tmp_path / "src" / "sub" / "a.jpg").write_bytes(b"a")
+    (tmp_path / "src" / "in.jpg").symlink_to(tmp_path / "src" / "sub" / "a.jpg")
+    (tmp_path / "src" / "out.jpg").symlink_to(tmp_path / "out" / "x.jpg")
+    (tmp_path / "src" / "dir").symlink_to(tmp_path / "out", target_is_directory=True)
+    (tmp_path / "src" / "dangling.jpg").symlink_to(tmp_path / "out" / "missing.jpg")
+    src = Store(str(tmp_path / "src"))
+    for name in ("sub/a.jpg", "in.jpg", "missing.jpg"):
+        discover.check_inside(src, name)
+    for name in ("out.jpg", "dir/x.jpg", "dangling.jpg"):
+        with pytest.raises(InputError, match=rf"^{re.escape(src.display(name))}: resolves to .*/out/.*, outside the source folder "):
+            discover.check_inside(src, name)
+    assert discover.read_source(src, "out.jpg") == b"x"  # unconfined (KITTI): the tree's own links are followed
+    with pytest.raises(InputError, match="outside the source folder"):
+        discover.read_source(src, "out.jpg", confined=True)
+    with pytest.raises(InputError, match=r"missing\.jpg: file not found$"):
+        discover.read_source(src, "missing.jpg", confined=True)
+    # a SRC that is itself a symlink is resolved first
+    (tmp_path / "alias").symlink_to(tmp_path / "src", target_is_directory=True)
+    discover.check_inside(Store(str(tmp_path / "alias")), "in.jpg")
+
+
+def test_sav_source_refuses_an_annotation_file_outside_src(tmp_path):
+    (tmp_path / "src").mkdir()
+    (tmp_path / "src" / "a.txt").write_text(LINE + "\n")
+    (tmp_path / "other.txt").write_text(LINE + "\n")
+    root, files = discover.sav_source(str(tmp_path / "src"))
+    assert files == ["a.txt"]
+    (tmp_path / "src" / "b.txt").symlink_to(tmp_path / "other.txt")
+    with pytest.raises(InputError, match=r"src/b\.txt: resolves to .*/other\.txt, outside the source folder"):
+        discover.sav_source(str(tmp_path / "src"))
+    # naming the file itself is a choice of the user's: allowed
+    assert discover.sav_source(str(tmp_path / "src" / "b.txt"))[1] == ["b.txt"]

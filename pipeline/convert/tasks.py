@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
 from ..format.shards import ShardWriter
-from ..sources import crops, fields, images, kitti, sav
+from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import Store
 from .plan import Options, Task
 from .samples import kitti_sample, sav_sample
@@ -40,13 +40,8 @@ class _Rejects:
         self.items.append(err.to_reject())
 
 
-def _read(src: Store, name: str) -> bytes:
-    try:
-        return src.read_bytes(name)
-    except FileNotFoundError:
-        raise InputError(src.display(name), None, "file not found") from None
-    except OSError as e:
-        raise InputError(src.display(name), None, f"unreadable: {e}") from None
+def _read(src: Store, name: str, confined: bool = False) -> bytes:
+    return discover.read_source(src, name, confined=confined)
 
 
 def _tally(counter: Counter, sample: dict) -> None:
@@ -100,7 +95,7 @@ def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts
     def frame(name: str):
         if name not in decoded:
             try:
-                decoded[name] = images.decode_image(_read(src, ann_dir + name), src.display(ann_dir + name))
+                decoded[name] = images.decode_image(_read(src, ann_dir + name, confined=True), src.display(ann_dir + name))
             except InputError as e:
                 decoded[name] = e
         return decoded[name]
