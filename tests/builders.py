@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+import zlib
 from pathlib import Path
 
 import cv2
@@ -51,3 +53,46 @@ def sav_folder(root: Path, lines: list[str], size=(192, 108), name="annotations.
                 cv2.imwrite(str(p), image(*size, seed=i))
     (root / name).write_text("".join(ln + "\n" for ln in lines))
     return root
+
+
+# --- hostile bytes (tests/test_hostile_inputs.py, tests/test_images.py) --------------------
+
+PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+def png_header_only(w: int, h: int) -> bytes:
+    """A well-formed PNG signature + IHDR claiming w x h, one empty IDAT, IEND: a tiny file
+    whose header asks for a huge image."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) + chunk(b"IDAT", zlib.compress(b"")) + PNG_IEND
+
+
+def jpeg_with_size(data: bytes, w: int, h: int) -> bytes:
+    """A JPEG's bytes with the size in its SOF header replaced (the entropy data unchanged)."""
+    i = next(i for i in range(2, len(data) - 1) if data[i] == 0xFF and data[i + 1] in (0xC0, 0xC1, 0xC2))
+    return data[:i + 5] + h.to_bytes(2, "big") + w.to_bytes(2, "big") + data[i + 9:]
+
+
+def cut_jpeg(data: bytes, keep: float = 0.2) -> bytes:
+    """The first ``keep`` of a JPEG with an end-of-image marker appended: cv2 decodes it
+    without an error (the rest grey)."""
+    return data[: int(len(data) * keep)] + b"\xff\xd9"
+
+
+def cut_png(data: bytes, keep: float = 0.2) -> bytes:
+    """The first ``keep`` of a PNG with an IEND chunk appended."""
+    return data[: int(len(data) * keep)] + PNG_IEND
+
+
+def png_without_last_idat(data: bytes) -> bytes:
+    """A PNG whose last IDAT chunk is dropped: every chunk whole, the pixel data short."""
+    pos, last = 8, None
+    while data[pos + 4:pos + 8] != b"IEND":
+        n = struct.unpack(">I", data[pos:pos + 4])[0]
+        if data[pos + 4:pos + 8] == b"IDAT":
+            last = (pos, pos + 12 + n)
+        pos += 12 + n
+    return data[:last[0]] + data[last[1]:]

@@ -1,43 +1,184 @@
-"""Image decoding and encoding at the I/O edge: completeness checks, decode once, JPEG/PNG out."""
+"""Image decoding and encoding at the I/O edge: whole-image checks, decode once, JPEG/PNG out.
+
+:func:`decode_image` refuses, with :class:`InputError` naming the file, everything that is
+not a whole PNG or JPEG:
+
+- the header's size is read first (PNG ``IHDR``, JPEG ``SOF``) and an image of more than
+  ``max_pixels`` (default :data:`DEFAULT_MAX_PIXELS`) is refused before any pixel is
+  decoded: a 2.6 MB PNG can claim 30000x30000 (2.7 GB of pixels);
+- PNG: the chunk structure is walked (each chunk's length, ``IEND`` last); libpng itself
+  fails on a short or corrupt ``IDAT`` stream;
+- JPEG: libjpeg only *warns* when the entropy-coded data end early ("premature end of
+  data segment") and fills the rest with grey, so a JPEG cut to 20% with an ``FFD9``
+  marker appended decodes "fine". libjpeg writes its warnings to the C ``stderr``, which
+  OpenCV does not intercept: the decode runs with file descriptor 2 pointed at a
+  temporary file, and a corrupt-data warning refuses the image. Other text that lands
+  there meanwhile is passed on to the real ``stderr`` unchanged.
+"""
 
 from __future__ import annotations
+
+import os
+import struct
+import tempfile
+import threading
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
 
+# Larger than any camera frame in use (8K UHD is 33 MP; KITTI 0.47 MP, SAV 2.1 MP): a
+# bigger header is a hostile or broken file. 100 MP decodes to 300 MB of BGR.
+DEFAULT_MAX_PIXELS = 100_000_000
+
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-_PNG_END = b"IEND\xaeB`\x82"
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+# Start-of-frame markers (baseline, extended, progressive, lossless; Huffman or arithmetic).
+_SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
+# libjpeg's warnings that mean the pixels are not all there (jerror.h JWRN_*).
+_JPEG_CORRUPT = (b"Corrupt JPEG data", b"Premature end of JPEG file", b"Inconsistent progression sequence",
+                 b"Invalid SOS parameters")
 
 
-def check_complete(data: bytes, path: str) -> None:
-    """Reject empty, unknown or truncated PNG/JPEG bytes (cv2 silently decodes truncated files)."""
+def png_size(data: bytes, path: str) -> tuple[int, int]:
+    """(width, height) from the IHDR chunk, after checking the whole chunk structure."""
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise InputError(path, None, "truncated PNG (no IHDR header chunk)")
+    width, height = struct.unpack_from(">II", data, 16)
+    pos, n = 8, len(data)
+    while True:
+        if pos + 12 > n:
+            raise InputError(path, None, f"truncated PNG (file ends at byte {n} inside a chunk header, before IEND)")
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        if end > n:
+            raise InputError(path, None, f"truncated PNG (chunk {ctype!r} at byte {pos} needs {end} bytes, the file has {n})")
+        if ctype == b"IEND":
+            break
+        pos = end
+    if data[end:].strip(b"\x00"):
+        raise InputError(path, None, f"PNG has {n - end} bytes of data after its IEND chunk")
+    return width, height
+
+
+def jpeg_size(data: bytes, path: str) -> tuple[int, int]:
+    """(width, height) from the first SOF segment; the file must also end with EOI."""
+    # Some encoders pad after EOI; look for it near the end.
+    if _JPEG_EOI not in data[-64:]:
+        raise InputError(path, None, "truncated JPEG (no end-of-image marker)")
+    pos, n = 2, len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            raise InputError(path, None, f"corrupt JPEG (no marker at byte {pos} of its header)")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # standalone markers
+            pos += 2
+            continue
+        if marker in (0xD9, 0xDA):
+            break  # EOI or start of scan before any frame header
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if marker in _SOF:
+            if pos + 9 > n:
+                break
+            height, width = struct.unpack_from(">HH", data, pos + 5)
+            return width, height
+        pos += 2 + length
+    raise InputError(path, None, "corrupt JPEG (no frame header with the image size before the image data)")
+
+
+def image_size(data: bytes, path: str) -> tuple[str, int, int]:
+    """(format 'png' or 'jpg', width, height) from the header, checking the file's structure."""
     if not data:
         raise InputError(path, None, "image file is empty")
     if data.startswith(_PNG_MAGIC):
-        if not data.rstrip(b"\x00").endswith(_PNG_END):
-            raise InputError(path, None, "truncated PNG (no IEND chunk at the end)")
-    elif data.startswith(b"\xff\xd8"):
-        # Some encoders pad after EOI; look for it near the end.
-        if b"\xff\xd9" not in data[-64:]:
-            raise InputError(path, None, "truncated JPEG (no end-of-image marker)")
-    else:
-        raise InputError(path, None, "not a PNG or JPEG file")
+        return ("png", *png_size(data, path))
+    if data.startswith(_JPEG_SOI):
+        return ("jpg", *jpeg_size(data, path))
+    raise InputError(path, None, "not a PNG or JPEG file")
 
 
-def decode_image(data: bytes, path: str) -> np.ndarray:
-    """Bytes -> (H, W, 3) uint8 BGR. Raises :class:`InputError` naming ``path``."""
-    check_complete(data, path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+def check_complete(data: bytes, path: str, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[str, int, int]:
+    """What can be refused from the header alone: empty, unknown, truncated, zero-sized or
+    too large (more than ``max_pixels``). Returns (format, width, height)."""
+    fmt, w, h = image_size(data, path)
+    if w == 0 or h == 0:
+        raise InputError(path, None, f"image header gives a size of {w}x{h}")
+    if w * h > max_pixels:
+        raise InputError(path, None, f"image is {w}x{h} = {w * h / 1e6:.1f} megapixels, above the limit of "
+                                     f"{max_pixels / 1e6:g} (a hostile or broken header?)")
+    return fmt, w, h
+
+
+class _StderrTap:
+    """Collects what C code writes to file descriptor 2 during a call (libjpeg's warnings).
+
+    Process-wide (a file descriptor), so one call at a time; converter workers decode
+    one frame at a time anyway."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.file = None
+
+    def call(self, fn, *args):
+        with self.lock:
+            try:
+                if self.file is None:
+                    self.file = tempfile.TemporaryFile()
+                saved = os.dup(2)
+            except OSError:  # no stderr to redirect (a detached daemon): decode untapped
+                return fn(*args), b""
+            self.file.seek(0)
+            self.file.truncate()
+            os.dup2(self.file.fileno(), 2)
+            try:
+                out = fn(*args)
+            finally:
+                os.dup2(saved, 2)
+                os.close(saved)
+            self.file.seek(0)
+            return out, self.file.read()
+
+
+_TAP = _StderrTap()
+
+
+def _decode(buf: np.ndarray):
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
+
+
+def decode_image(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
+    """Bytes -> (H, W, 3) uint8 BGR of a whole PNG or JPEG.
+
+    Raises :class:`InputError` naming ``path`` for an empty, unknown, truncated or corrupt
+    file and for an image above ``max_pixels`` (checked from the header, before decoding).
+    """
+    fmt, w, h = check_complete(data, path, max_pixels)
+    buf = np.frombuffer(data, np.uint8)
+    try:
+        if fmt == "jpg":
+            img, said = _TAP.call(_decode, buf)
+        else:
+            img, said = _decode(buf), b""
+    except cv2.error as e:  # e.g. OpenCV's own size limit, above a raised max_pixels
+        raise InputError(path, None, f"unreadable image ({str(e).strip().splitlines()[-1]})") from None
+    bad = [ln for ln in said.splitlines() if ln.startswith(_JPEG_CORRUPT)]
+    if said and not bad:
+        os.write(2, said)  # not libjpeg's complaint: pass it on
+    if bad:
+        raise InputError(path, None, f"incomplete or corrupt JPEG (libjpeg: {bad[0].decode('ascii', 'replace').strip()})")
     if img is None or img.size == 0:
         raise InputError(path, None, "unreadable image (decoder failed)")
     return img
 
 
-def decode_rgb(data: bytes, path: str) -> np.ndarray:
+def decode_rgb(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """Bytes -> (H, W, 3) uint8 RGB (:func:`decode_image`, then BGR -> RGB)."""
-    return cv2.cvtColor(decode_image(data, path), cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(decode_image(data, path, max_pixels=max_pixels), cv2.COLOR_BGR2RGB)
 
 
 def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_params: list[int] | None = None) -> bytes:
