@@ -59,18 +59,43 @@ def test_ap_sampling_r11_every_4th_r40_without_zero():
     assert ke.ap_r11(np.ones(41)) == pytest.approx(100.0) and ke.ap_r40(np.ones(41)) == pytest.approx(100.0)
 
 
-def test_difficulty_filter_heights_and_boundaries():
+@pytest.mark.parametrize("protocol, flags, counts", [
+    # the Python ports: exactly 40 px is not easy, exactly 25 px is ignored (height <= MIN_HEIGHT)
+    ("python-port", [[1, 1, 0, 1, 1, 1, 1], [0, 0, 0, 1, 0, 1, 1], [0, 0, 0, 1, 0, 0, 1]], [1, 4, 5]),
+    # the C++ devkit: both count (height < MIN_HEIGHT)
+    ("devkit", [[1, 0, 0, 1, 1, 1, 1], [0, 0, 0, 0, 0, 1, 1], [0, 0, 0, 0, 0, 0, 1]], [2, 5, 6]),
+])
+def test_difficulty_filter_heights_and_boundaries(protocol, flags, counts):
     gt = annos([obj(bbox=(0, 0, 50, 30)),  # 30 px: moderate and hard, not easy
-                obj(bbox=(0, 0, 50, 40)),  # exactly 40 px: not easy (devkit drops height <= 40)
+                obj(bbox=(0, 0, 50, 40)),  # exactly 40 px
                 obj(bbox=(0, 0, 50, 40.5)),  # easy
-                obj(bbox=(0, 0, 50, 25)),  # exactly 25 px: ignored everywhere
+                obj(bbox=(0, 0, 50, 25)),  # exactly 25 px
                 obj(bbox=(0, 0, 50, 60), occ=1),  # moderate (occluded 1)
                 obj(bbox=(0, 0, 50, 60), trunc=0.4),  # hard (truncated 0.4)
                 obj(bbox=(0, 0, 50, 60), trunc=0.6)])  # ignored
     empty = annos([])
-    flags = [ke.clean_data(gt, empty, "Car", d)[1].tolist() for d in range(3)]
-    assert flags == [[1, 1, 0, 1, 1, 1, 1], [0, 0, 0, 1, 0, 1, 1], [0, 0, 0, 1, 0, 0, 1]]
-    assert [ke.clean_data(gt, empty, "Car", d)[0] for d in range(3)] == [1, 4, 5]
+    assert [ke.clean_data(gt, empty, "Car", d, protocol)[1].tolist() for d in range(3)] == flags
+    assert [ke.clean_data(gt, empty, "Car", d, protocol)[0] for d in range(3)] == counts
+
+
+def test_devkit_truncates_detection_heights_to_integers():
+    # the devkit stores a detection's height in an int32_t: 39.9 px is 39, below easy's 40
+    dt = annos([obj(bbox=(0, 0, 50, 39.9), score=0.5), obj(bbox=(0, 0, 50, 40.0), score=0.5)])
+    assert ke.clean_data(annos([]), dt, "Car", 0, "devkit")[2].tolist() == [1, 0]
+    assert ke.clean_data(annos([]), dt, "Car", 0, "python-port")[2].tolist() == [1, 0]
+    dt = annos([obj(bbox=(0, 0, 50, 24.99), score=0.5)])
+    assert ke.clean_data(annos([]), dt, "Car", 1, "devkit")[2].tolist() == [1]
+    dt = annos([obj(bbox=(0, 0, 50, 25.5), score=0.5)])  # 25 in the devkit, 25.5 in the port: both kept
+    assert ke.clean_data(annos([]), dt, "Car", 1, "devkit")[2].tolist() == [0]
+
+
+def test_aos_switch_per_protocol():
+    g, d = perfect_frames(3)
+    d[1] = [replace(d[1][0], alpha=-10.0)]  # one detection without orientation, not the first
+    assert ke.default_compute_aos([annos(x) for x in d], "python-port") is True
+    assert ke.default_compute_aos([annos(x) for x in d], "devkit") is False
+    with pytest.raises(ValueError, match="protocol 'cpp' is unknown"):
+        ke.default_compute_aos([], "cpp")
 
 
 def test_neighbour_classes_and_other_classes():
@@ -131,13 +156,19 @@ def test_dontcare_absorbs_detections_for_bbox_like_the_python_port():
     fp = obj(bbox=(500, 100, 560, 160), loc=(8.0, 1.6, 30.0), score=0.9)
     g[0] = g[0] + [obj("DontCare", bbox=(490, 90, 600, 200))]
     d[0] = d[0] + [fp]
-    res = run(g, d)
-    assert res["bbox", "Car", 0.7, "moderate"][:2] == (pytest.approx(100.0), pytest.approx(100.0))
-    # the Python port uses DontCare for bbox only: bev/3d see an FP above every TP
-    assert res["bev", "Car", 0.7, "moderate"][0] < 100
-    # the C++ devkit uses it for every metric
-    res_cpp = run(g, d, dontcare_all_metrics=True)
-    assert res_cpp["bev", "Car", 0.7, "moderate"][0] == pytest.approx(100.0)
+    for protocol in ke.PROTOCOLS:
+        res = run(g, d, protocol=protocol)
+        assert res["bbox", "Car", 0.7, "moderate"][:2] == (pytest.approx(100.0), pytest.approx(100.0))
+        # bev/3d: the port skips DontCare; the devkit matches the DontCare's own 3D box,
+        # which lies elsewhere (KITTI puts it at -1000 m): either way an FP above every TP
+        assert res["bev", "Car", 0.7, "moderate"][0] < 100 and res["3d", "Car", 0.7, "moderate"][0] < 100
+    # the devkit measures a DontCare in bev by its own 3D fields: -1 x -1 is a 1 m square
+    # (its polygon), so one placed on the detection covers 1 / (l * w) of it; its height
+    # -1 leaves no vertical overlap, so 3d never absorbs
+    g[0][1] = replace(g[0][1], dimensions_hwl=(-1.0, -1.0, -1.0), location=fp.location, rotation_y=fp.rotation_y)
+    assert ke.dontcare_overlaps(annos(g[0]), annos(d[0]), 1, "devkit")[1, 0] == pytest.approx(1 / (1.6 * 3.9))
+    assert ke.dontcare_overlaps(annos(g[0]), annos(d[0]), 2, "devkit")[1, 0] == 0.0
+    assert ke.dontcare_overlaps(annos(g[0]), annos(d[0]), 1, "python-port") is None
     # without the DontCare region the detection is a plain FP
     g[0] = g[0][:1]
     assert run(g, d)["bbox", "Car", 0.7, "moderate"][0] < 100
@@ -299,7 +330,7 @@ def test_matches_reference_devkit_numbers(seed):
     gts, dts = synthetic_case(seed)
     for ci, cls in enumerate(("Car", "Pedestrian", "Cyclist")):
         for metric in range(3):
-            r = ke.eval_class(gts, dts, cls, metric, (0.3, 0.5, 0.7), compute_aos=(metric == 0))
+            r = ke.eval_class(gts, dts, cls, metric, (0.3, 0.5, 0.7), compute_aos=(metric == 0), protocol="python-port")
             got = np.stack([ke.ap_r11(r["precision"]), ke.ap_r40(r["precision"])], -1)
             np.testing.assert_allclose(got, np.array(GOLDEN[seed][ci][metric]), atol=1e-6, err_msg=f"{cls} m{metric}")
 
@@ -309,13 +340,73 @@ def test_vectorised_engine_equals_reference_control_flow(seed):
     gts, dts = synthetic_case(100 + seed, n_frames=8)
     for cls in ("Car", "Pedestrian", "Cyclist"):
         for metric in range(3):
-            kw = dict(compute_aos=True, dontcare_all_metrics=bool(seed % 2))
+            kw = dict(compute_aos=True, protocol=ke.PROTOCOLS[seed % 2])
             a = ke.eval_class(gts, dts, cls, metric, (0.1, 0.5, 0.7), **kw)
             b = ke.eval_class(gts, dts, cls, metric, (0.1, 0.5, 0.7), vectorised=False, **kw)
             np.testing.assert_allclose(a["precision"], b["precision"], atol=1e-12)
             np.testing.assert_array_equal(a["n_gt"], b["n_gt"])
             if metric == 0:
                 np.testing.assert_allclose(a["aos"], b["aos"], atol=1e-12)
+
+
+# ------------------------------------------- the devkit's own C++ evaluator (real curves)
+DEVKIT_CASE = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "kitti_devkit_case"
+_CURVE = {"bbox": "detection", "aos": "orientation", "bev": "detection_ground", "3d": "detection_3d"}
+
+
+def _devkit_case():
+    if not DEVKIT_CASE.is_dir():
+        pytest.skip("devkit reference case not present (../shared/data/kitti_devkit_case)")
+    return DEVKIT_CASE
+
+
+def _devkit_ap(case, metric, cls, difficulty):
+    """(R11, R40) from the precision curve the devkit wrote: 41 lines 'recall easy moderate hard'."""
+    curve = np.loadtxt(case / "devkit_curves" / f"{cls.lower()}_{_CURVE[metric]}.txt")
+    col = curve[:, 1 + ke.DIFFICULTIES.index(difficulty)]
+    return ke.ap_r11(col), ke.ap_r40(col)
+
+
+def _eval_case(tmp_path, protocol):
+    case = _devkit_case()
+    out = tmp_path / protocol / "results.json"
+    r = CliRunner().invoke(app, ["eval-kitti", str(case / "label_2"), str(case / "results"), "--out", str(out),
+                                 "--iou", "0.5", "--protocol", protocol])
+    assert r.exit_code == 0, r.output
+    res = json.loads(out.read_text())
+    assert res["protocol"] == protocol and res["n_frames"] == 100
+    return case, {(x["metric"], x["class"], x["difficulty"]): x for x in res["rows"] if x["iou"] == ke.OFFICIAL_OVERLAP[x["class"]]}
+
+
+def test_devkit_protocol_reproduces_the_cpp_evaluator(tmp_path):
+    # every class, metric (incl. AOS), difficulty, R11 and R40, at the devkit's overlaps;
+    # the result files carry "-1 -1" truncation/occlusion, as detectors write them
+    case, rows = _eval_case(tmp_path, "devkit")
+    assert len(rows) == 3 * 4 * 3
+    for (metric, cls, diff), row in sorted(rows.items()):
+        r11, r40 = _devkit_ap(case, metric, cls, diff)
+        assert abs(row["ap_r11"] - r11) < 0.01 and abs(row["ap_r40"] - r40) < 0.01, (metric, cls, diff, row, r11, r40)
+    # the devkit's printout agrees with its curves (R11, 6 decimals)
+    for line in (case / "devkit_stdout_ap.txt").read_text().splitlines():
+        name, _, values = line.partition(" AP: ")
+        cls, _, kind = name.partition("_")
+        metric = {v: k for k, v in _CURVE.items()}[kind]
+        for diff, v in zip(ke.DIFFICULTIES, map(float, values.split())):
+            assert abs(rows[metric, cls.capitalize(), diff]["ap_r11"] - v) < 0.01, line
+
+
+def test_python_port_protocol_differs_where_boxes_are_exactly_min_height(tmp_path):
+    # four Car GT boxes of exactly 40.00 / 25.00 px: counted by the devkit, ignored by the ports
+    case, port = _eval_case(tmp_path, "python-port")
+    assert port["bbox", "Car", "moderate"]["ap_r11"] == pytest.approx(82.59, abs=0.01)
+    assert _devkit_ap(case, "bbox", "Car", "moderate")[0] == pytest.approx(75.41, abs=0.01)
+    _, devkit = _eval_case(tmp_path, "devkit")
+    assert port["bbox", "Car", "easy"]["n_gt"] < devkit["bbox", "Car", "easy"]["n_gt"]
+    assert port["bbox", "Car", "moderate"]["n_gt"] < devkit["bbox", "Car", "moderate"]["n_gt"]
+    # Pedestrian and Cyclist have no box at either limit: the protocols agree there
+    for k in port:
+        if k[1] != "Car":
+            assert port[k]["ap_r11"] == pytest.approx(devkit[k]["ap_r11"]) and port[k]["ap_r40"] == pytest.approx(devkit[k]["ap_r40"]), k
 
 
 # ---------------------------------------------------------------- real sample labels

@@ -41,19 +41,27 @@ def _checked(classes: list[str], ious: list[float], what: str) -> None:
 def eval_kitti(
     gt_dir: Annotated[Path, typer.Argument(help="KITTI label_2 folder, or a KITTI root with training/label_2")],
     pred_dir: Annotated[Path, typer.Argument(help="Folder of <frame>.txt result files (16 fields, trailing score)")],
-    out: Annotated[Path, typer.Option("--out", dir_okay=False, help="results JSON; results.md is written beside it")] = Path("results.json"),
+    out: Annotated[Path, typer.Option("--out", help="results JSON; results.md is written beside it")] = Path("results.json"),
     iou: Annotated[str, typer.Option("--iou", help="extra IoU thresholds, comma-separated (the official ones are always included)")] = "0.5,0.75,0.9",
     classes: Annotated[str, typer.Option("--classes", help="classes, comma-separated")] = "Car,Pedestrian,Cyclist",
+    protocol: Annotated[str, typer.Option("--protocol", help="devkit: the KITTI devkit's C++ evaluator (GT boxes of exactly the minimum height count). "
+                                          "python-port: OpenPCDet/mmdetection3d, what most papers report (they do not).")] = kitti_eval.DEFAULT_PROTOCOL,
 ) -> None:
     """Evaluate KITTI result files with the official devkit's semantics (bbox, bev, 3d, aos)."""
     ious, cls = _list(iou, "--iou", float), _list(classes, "--classes", str)
     _checked(cls, ious, "--classes/--iou")
+    if protocol not in kitti_eval.PROTOCOLS:
+        raise typer.BadParameter(f"{protocol!r} is not a protocol (allowed: {', '.join(kitti_eval.PROTOCOLS)})", param_hint="'--protocol'")
     with fail():
+        if out.is_dir():  # before reading thousands of files
+            raise IsADirectoryError(f"--out {out} is a folder: give the results file, e.g. --out {out / 'results.json'}")
+        if out.with_suffix(".md").is_dir():
+            raise IsADirectoryError(f"{out.with_suffix('.md')} is a folder: results.md cannot be written beside --out {out}")
         frames, gts, dts, stray = load_frames(gt_dir, pred_dir)
-        rows = kitti_eval.evaluate(gts, dts, cls, ious)
+        rows = kitti_eval.evaluate(gts, dts, cls, ious, protocol=protocol)
         table = markdown_table(rows)
         out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(out, pretty_json({"rows": json_safe(rows), "n_frames": len(frames)}))
+        atomic_write(out, pretty_json({"protocol": protocol, "rows": json_safe(rows), "n_frames": len(frames)}))
         atomic_write(out.with_suffix(".md"), table.encode())
     if stray:
         typer.echo(f"note: {len(stray)} prediction file(s) have no label and were ignored (e.g. {stray[0]}.txt)", err=True)

@@ -17,6 +17,21 @@ Two engines compute the same statistics:
 
 Conventions (as the devkit): difficulty 0 easy, 1 moderate, 2 hard; metric 0 bbox,
 1 bev, 2 3d; AP in percent; overlaps strictly greater than the threshold match.
+
+Two protocols (``protocol=``), which differ only in the rules below; the matching is shared:
+
+- ``"devkit"`` (the default): the C++ evaluator ``evaluate_object_3d_offline.cpp``
+  (github.com/prclibo/kitti_eval 955c04c, the official devkit's evaluation). A GT box is
+  too small only when ``height < MIN_HEIGHT``; a detection's height is truncated to an
+  integer (``int32_t height = fabs(y1 - y2)``) before ``height < MIN_HEIGHT``; DontCare
+  regions are matched with each metric's own overlap (for bev/3d the DontCare's 3D box,
+  which KITTI labels give as -1 dimensions at -1000 m, so it absorbs nothing there); AOS
+  is skipped when any detection has alpha -10.
+- ``"python-port"``: OpenPCDet / mmdetection3d (what most papers report): GT ignored when
+  ``height <= MIN_HEIGHT``; float detection heights; DontCare regions for bbox only; AOS
+  skipped when the first detection has alpha -10.
+
+Reproduced on ``../shared/data/kitti_devkit_case`` (tests/test_kitti_eval.py).
 """
 
 from __future__ import annotations
@@ -40,6 +55,13 @@ N_SAMPLE_PTS = 41
 NO_DETECTION = -10000000
 # GT of a neighbouring class is "ignored" (neither TP nor FN) for the evaluated class.
 _NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}
+PROTOCOLS = ("devkit", "python-port")
+DEFAULT_PROTOCOL = "devkit"
+
+
+def check_protocol(protocol: str) -> None:
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"protocol {protocol!r} is unknown (allowed: {', '.join(PROTOCOLS)})")
 
 
 @dataclass(frozen=True)
@@ -108,24 +130,50 @@ def get_thresholds(scores: np.ndarray, num_gt: int, num_sample_pts: int = N_SAMP
     return np.array(out, dtype=np.float64)
 
 
-def clean_data(gt: Annos, dt: Annos, current_class: str, difficulty: int):
-    """Per-box ignore flags for one frame (``clean_data`` in eval.py).
+def clean_data(gt: Annos, dt: Annos, current_class: str, difficulty: int, protocol: str = DEFAULT_PROTOCOL):
+    """Per-box ignore flags for one frame (``clean_data`` in eval.py, ``cleanData`` in the devkit).
 
     Returns ``(num_valid_gt, ignored_gt (N,), ignored_dt (M,), dc_bboxes (C, 4))`` with flags
     0 = evaluated, 1 = ignored (neighbour class, too hard for this difficulty, or a
-    detection lower than the minimum height), -1 = another class.
+    detection lower than the minimum height), -1 = another class. The height rules follow
+    ``protocol`` (module docstring).
     """
+    check_protocol(protocol)
     cur = current_class.lower()
     gname = np.array([str(n).lower() for n in gt.name], dtype=object)
     height = gt.bbox[:, 3] - gt.bbox[:, 1]
     valid = np.where(gname == cur, 1, np.where(gname == _NEIGHBOUR.get(cur, "\0"), 0, -1))
-    ignore = (gt.occluded > MAX_OCCLUSION[difficulty]) | (gt.truncated > MAX_TRUNCATION[difficulty]) | (height <= MIN_HEIGHT[difficulty])
+    too_small = height < MIN_HEIGHT[difficulty] if protocol == "devkit" else height <= MIN_HEIGHT[difficulty]
+    ignore = (gt.occluded > MAX_OCCLUSION[difficulty]) | (gt.truncated > MAX_TRUNCATION[difficulty]) | too_small
     ignored_gt = np.where((valid == 1) & ~ignore, 0, np.where((valid == 0) | (ignore & (valid == 1)), 1, -1)).astype(np.int64)
     dc = gt.bbox[np.array([n == "DontCare" for n in gt.name], dtype=bool)].reshape(-1, 4)
     dname = np.array([str(n).lower() for n in dt.name], dtype=object)
     dheight = np.abs(dt.bbox[:, 3] - dt.bbox[:, 1])
+    if protocol == "devkit":
+        dheight = np.trunc(dheight)  # the devkit stores it in an int32_t
     ignored_dt = np.where(dheight < MIN_HEIGHT[difficulty], 1, np.where(dname == cur, 0, -1)).astype(np.int64)
     return int((ignored_gt == 0).sum()), ignored_gt, ignored_dt, dc
+
+
+def dontcare_overlaps(gt: Annos, dt: Annos, metric: int, protocol: str = DEFAULT_PROTOCOL) -> np.ndarray | None:
+    """(M, C) share of each detection covered by each DontCare region (criterion 0), in the
+    metric's geometry, or None where the protocol does not use DontCare for this metric.
+
+    The devkit builds the bev/3d overlap from the DontCare's own 3D fields: its polygon for
+    l = w = -1 is the same square as for 1, 1 (hence ``abs``), and its height -1 gives no
+    vertical overlap, so 3d never absorbs and bev only near the DontCare's location.
+    """
+    check_protocol(protocol)
+    dc = np.array([n == "DontCare" for n in gt.name], dtype=bool)
+    if metric == 0:
+        return _iou.box2d_overlap(dt.bbox, gt.bbox[dc].reshape(-1, 4), 0)
+    if protocol != "devkit":
+        return None
+    boxes = gt.boxes3d()[dc].reshape(-1, 7).copy()
+    boxes[:, 1:3] = np.abs(boxes[:, 1:3])
+    if metric == 1:
+        return _iou.bev_overlap(dt.boxes_bev(), _iou.boxes3d_to_bev(boxes), 0)
+    return _iou.iou3d_overlap(dt.boxes3d(), boxes, 0)
 
 
 def compute_statistics(overlaps, gt_alpha, dt_alpha, dt_score, ignored_gt, ignored_det, dc_overlaps,
@@ -243,7 +291,7 @@ class _Frame:
     score: np.ndarray  # (D,)
     dt_alpha: np.ndarray  # (D,)
     gt_alpha: np.ndarray  # (G,)
-    dc_max: np.ndarray  # (D,) max DontCare overlap (criterion 0), 0 if none
+    dc_max: dict  # metric index -> (D,) max DontCare overlap (criterion 0); absent: not used
 
 
 def _first_pass(fr: _Frame, ov: np.ndarray, min_ov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,7 +320,8 @@ def _first_pass(fr: _Frame, ov: np.ndarray, min_ov: np.ndarray) -> tuple[np.ndar
     return masks, vals
 
 
-def _second_pass(fr: _Frame, ovm: np.ndarray, min_ov: np.ndarray, thr: np.ndarray, use_dc: bool, aos: bool) -> np.ndarray:
+def _second_pass(fr: _Frame, ovm: np.ndarray, dc_max: np.ndarray | None, min_ov: np.ndarray, thr: np.ndarray,
+                 aos: bool) -> np.ndarray:
     """compute_fp=True statistics for all (difficulty, overlap, threshold): (3, K, T, 4).
 
     The last axis is tp, fp, fn, similarity, summed as ``fused_compute_statistics`` does.
@@ -305,24 +354,27 @@ def _second_pass(fr: _Frame, ovm: np.ndarray, min_ov: np.ndarray, thr: np.ndarra
             sim += np.where(hit, (1.0 + np.cos(fr.gt_alpha[g] - fr.dt_alpha[j])) / 2.0, 0.0)
         assigned |= found[..., None] & (ar == j[..., None])
     free = usable & ~assigned & is0
-    if use_dc:
-        free &= ~(fr.dc_max[None, :] > min_ov[:, None])[None, :, None, :]
+    if dc_max is not None:
+        free &= ~(dc_max[None, :] > min_ov[:, None])[None, :, None, :]
     fp = free.sum(-1)
     return np.stack([tp, fp, fn, sim], axis=-1)
 
 
-def _prepare(gts, dts, cls: str, overlaps: dict):
+def _prepare(gts, dts, cls: str, overlaps: dict, protocol: str):
     """Per frame the boxes relevant to ``cls``; overlaps: metric index -> list of (M, N)."""
     frames, num_valid = [], np.zeros(3, dtype=np.int64)
     for f, (g, d) in enumerate(zip(gts, dts)):
-        rets = [clean_data(g, d, cls, diff) for diff in range(3)]
+        rets = [clean_data(g, d, cls, diff, protocol) for diff in range(3)]
         num_valid += [r[0] for r in rets]
         ig_gt = np.stack([r[1] for r in rets]).reshape(3, len(g))
         ig_dt = np.stack([r[2] for r in rets]).reshape(3, len(d))
-        dc = rets[0][3]
         gsel = ig_gt[0] != -1  # -1 (another class) does not depend on the difficulty
         dsel = (ig_dt != -1).any(0)
-        dc_max = _iou.box2d_overlap(d.bbox[dsel], dc, 0).max(1) if len(dc) else np.zeros(int(dsel.sum()))
+        dc_max = {}
+        for m in overlaps:
+            dco = dontcare_overlaps(g, d, m, protocol)
+            if dco is not None:
+                dc_max[m] = dco[dsel].max(1) if dco.shape[1] else np.zeros(int(dsel.sum()))
         ov = {m: o[f][np.ix_(dsel, gsel)] for m, o in overlaps.items()}
         frames.append(_Frame(ov, ig_gt[:, gsel], ig_dt[:, dsel], d.score[dsel],
                              d.alpha[dsel], g.alpha[gsel], dc_max))
@@ -344,8 +396,8 @@ def _pool_empty(frames: list[_Frame]) -> tuple[list[_Frame], np.ndarray, _Frame 
     pooled = None
     if lonely:
         cat = lambda k: np.concatenate([getattr(f, k) for f in lonely], axis=-1)  # noqa: E731
-        pooled = _Frame({}, np.zeros((3, 0), np.int64), cat("ig_dt"), cat("score"),
-                        cat("dt_alpha"), np.zeros(0), cat("dc_max"))
+        pooled = _Frame({}, np.zeros((3, 0), np.int64), cat("ig_dt"), cat("score"), cat("dt_alpha"), np.zeros(0),
+                        {m: np.concatenate([f.dc_max[m] for f in lonely]) for m in lonely[0].dc_max})
     return busy, fn, pooled
 
 
@@ -365,30 +417,27 @@ def _finish(pr: np.ndarray, n_thr: np.ndarray, aos: bool):
 
 def eval_class(gts: Sequence[Annos], dts: Sequence[Annos], cls: str, metric: int, min_overlaps: Sequence[float],
                compute_aos: bool = False, overlaps: list[np.ndarray] | None = None, *,
-               dontcare_all_metrics: bool = False, vectorised: bool = True) -> dict:
-    """Precision curves for one class and metric (``eval_class`` in eval.py).
+               protocol: str = DEFAULT_PROTOCOL, vectorised: bool = True) -> dict:
+    """Precision curves for one class and metric (``eval_class`` in eval.py and the devkit).
 
     Returns ``{"precision": (3, K, 41), "aos": (3, K, 41) or None, "n_gt": (3,)}`` for the
-    difficulties easy/moderate/hard and the K ``min_overlaps``. DontCare regions are used
-    for bbox only, as in the Python port (the C++ devkit uses them for every metric:
-    ``dontcare_all_metrics=True``).
+    difficulties easy/moderate/hard and the K ``min_overlaps``, under ``protocol``
+    (module docstring).
     """
+    check_protocol(protocol)
     if len(gts) != len(dts):
         raise ValueError(f"need one prediction list per GT frame, got {len(gts)} GT and {len(dts)} prediction frames")
     if overlaps is None:
         overlaps = frame_overlaps(gts, dts, metric)
     min_ov = np.asarray(min_overlaps, dtype=np.float64)
-    K = len(min_ov)
-    use_dc = metric == 0 or dontcare_all_metrics
     aos = compute_aos and metric == 0
     if not vectorised:
-        return _eval_class_loop(gts, dts, cls, min_ov, aos, overlaps, use_dc)
-    frames, num_valid = _prepare(gts, dts, cls, {metric: overlaps})
-    return _eval_prepared(frames, num_valid, metric, min_ov, aos, use_dc)
+        return _eval_class_loop(gts, dts, cls, metric, min_ov, aos, overlaps, protocol)
+    frames, num_valid = _prepare(gts, dts, cls, {metric: overlaps}, protocol)
+    return _eval_prepared(frames, num_valid, metric, min_ov, aos)
 
 
-def _eval_prepared(frames: list[_Frame], num_valid: np.ndarray, metric: int, min_ov: np.ndarray,
-                   aos: bool, use_dc: bool) -> dict:
+def _eval_prepared(frames: list[_Frame], num_valid: np.ndarray, metric: int, min_ov: np.ndarray, aos: bool) -> dict:
     """The vectorised engine on frames from ``_prepare`` (shared by the three metrics)."""
     K = len(min_ov)
     busy, fn_empty, pooled = _pool_empty(frames)
@@ -408,24 +457,24 @@ def _eval_prepared(frames: list[_Frame], num_valid: np.ndarray, metric: int, min
                 n_thr[d, k] = len(t)
     pr = np.zeros((3, K, N_SAMPLE_PTS, 4))
     for fr in busy:
-        pr += _second_pass(fr, fr.ov[metric], min_ov, thr, use_dc, aos)
+        pr += _second_pass(fr, fr.ov[metric], fr.dc_max.get(metric), min_ov, thr, aos)
     if pooled is not None:
-        pr += _second_pass(pooled, np.zeros((len(pooled.score), 0)), min_ov, thr, use_dc, aos)
+        pr += _second_pass(pooled, np.zeros((len(pooled.score), 0)), pooled.dc_max.get(metric), min_ov, thr, aos)
     pr[..., 2] += fn_empty[:, None, None]
     prec, orient = _finish(pr, n_thr, aos)
     return {"precision": prec, "aos": orient, "n_gt": num_valid}
 
 
-def _eval_class_loop(gts, dts, cls, min_ov, aos, overlaps, use_dc) -> dict:
+def _eval_class_loop(gts, dts, cls, metric, min_ov, aos, overlaps, protocol) -> dict:
     """The reference control flow: compute_statistics per frame and threshold."""
     K = len(min_ov)
     prepared, num_valid = [], np.zeros(3, dtype=np.int64)
     for d in range(3):
         per = []
         for g, dt, ov in zip(gts, dts, overlaps):
-            nv, ig_gt, ig_dt, dc = clean_data(g, dt, cls, d)
+            nv, ig_gt, ig_dt, _ = clean_data(g, dt, cls, d, protocol)
             num_valid[d] += nv
-            dco = _iou.box2d_overlap(dt.bbox, dc, 0) if use_dc else None
+            dco = dontcare_overlaps(g, dt, metric, protocol)
             per.append((ov, g.alpha, dt.alpha, dt.score, ig_gt, ig_dt, dco))
         prepared.append(per)
     pr = np.zeros((3, K, N_SAMPLE_PTS, 4))
@@ -449,8 +498,12 @@ def _eval_class_loop(gts, dts, cls, min_ov, aos, overlaps, use_dc) -> dict:
 
 
 # --------------------------------------------------------------------------- top level
-def default_compute_aos(dts: Sequence[Annos]) -> bool:
-    """The devkit's test: the first detection of the first frame with any has alpha != -10."""
+def default_compute_aos(dts: Sequence[Annos], protocol: str = DEFAULT_PROTOCOL) -> bool:
+    """Whether orientation is evaluated: the devkit skips AOS when any detection has alpha
+    -10; the Python port looks at the first detection of the first frame with any."""
+    check_protocol(protocol)
+    if protocol == "devkit":
+        return any(len(d) for d in dts) and not any(bool((d.alpha == -10).any()) for d in dts)
     for d in dts:
         if len(d):
             return bool(d.alpha[0] != -10)
@@ -479,29 +532,30 @@ def validate_options(classes: Sequence[str], ious: Sequence[float], metrics: Seq
 def evaluate(gts: Sequence[Annos], dts: Sequence[Annos], classes: Sequence[str] = ("Car", "Pedestrian", "Cyclist"),
              ious: Sequence[float] = (0.5, 0.75, 0.9), *, official: bool = True,
              metrics: Sequence[str] = METRICS, compute_aos: bool | None = None,
-             dontcare_all_metrics: bool = False) -> list[dict]:
+             protocol: str = DEFAULT_PROTOCOL) -> list[dict]:
     """AP rows for every metric, class, IoU threshold and difficulty.
 
     gts/dts: one :class:`Annos` per frame, same order. Each row is
     ``{"metric", "class", "iou", "difficulty", "ap_r11", "ap_r40", "n_gt"}`` with AP in
     percent (NaN where the devkit's arithmetic gives 0/0); ``aos`` rows (bbox overlaps)
-    follow ``bbox`` when orientation is evaluated (``compute_aos=None``: the devkit's rule).
+    follow ``bbox`` when orientation is evaluated (``compute_aos=None``: the protocol's rule).
+    ``protocol``: "devkit" (the C++ evaluator) or "python-port" (OpenPCDet/mmdetection3d).
     Rows are ordered by metric (bbox, aos, bev, 3d), the given class order, IoU, difficulty.
     """
     validate_options(classes, ious, metrics)
+    check_protocol(protocol)
     if len(gts) != len(dts):
         raise ValueError(f"need one prediction list per GT frame, got {len(gts)} GT and {len(dts)} prediction frames")
     if compute_aos is None:
-        compute_aos = default_compute_aos(dts)
+        compute_aos = default_compute_aos(dts, protocol)
     mis = [METRICS.index(m) for m in METRICS if m in metrics]
     overlaps = {mi: frame_overlaps(gts, dts, mi) for mi in mis}
     res = {}
     for c in classes:
         thr = overlap_thresholds(c, ious, official)
-        frames, num_valid = _prepare(gts, dts, c, overlaps)
+        frames, num_valid = _prepare(gts, dts, c, overlaps, protocol)
         for mi in mis:
-            res[mi, c] = (thr, _eval_prepared(frames, num_valid, mi, np.asarray(thr), compute_aos and mi == 0,
-                                              mi == 0 or dontcare_all_metrics))
+            res[mi, c] = (thr, _eval_prepared(frames, num_valid, mi, np.asarray(thr), compute_aos and mi == 0))
     rows = []
     for mi in mis:
         names = [METRICS[mi]] + (["aos"] if mi == 0 and compute_aos else [])

@@ -23,7 +23,9 @@ CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tr
 LABELED_CLASSES = tuple(c for c in CLASSES if c != "DontCare")
 
 # KITTI devkit difficulty levels, the one table (the evaluator uses it too):
-# min box height (px, strictly above), max occlusion, max truncation.
+# min box height (px), max occlusion, max truncation. ``difficulty`` keeps a box only
+# strictly above the min height, as mmdetection3d/OpenPCDet infos do; the C++ devkit's
+# evaluator also counts a box of exactly that height (kitti_eval's protocol "devkit").
 DIFFICULTY_LEVELS = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
 
@@ -119,7 +121,8 @@ def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[floa
 def difficulty(height_px: float, occluded: int, truncated: float) -> int:
     """KITTI devkit difficulty: 0 easy, 1 moderate, 2 hard, -1 ignored.
 
-    Heights must be strictly above the minimum (the devkit drops ``height <= 40`` from easy).
+    Heights must be strictly above the minimum, as in mmdetection3d/OpenPCDet infos and
+    their evaluators (``height <= 40`` is not easy); the C++ devkit drops only ``height < 40``.
     """
     for level, (min_h, max_occ, max_trunc) in enumerate(DIFFICULTY_LEVELS):
         if height_px > min_h and occluded <= max_occ and truncated <= max_trunc:
