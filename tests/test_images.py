@@ -93,16 +93,26 @@ def test_opencv_errors_become_input_errors():
         images.decode_image(png_header_only(40000, 40000), "x", max_pixels=10**10)
 
 
-def test_stderr_is_restored_and_other_output_passed_on(capfd):
+def test_stderr_is_restored_and_other_output_passed_on(capfd, monkeypatch):
     with pytest.raises(InputError):
         images.decode_image(cut_jpeg(_jpeg()), "x")
     images.decode_image(_jpeg(), "x")
     os.write(2, b"after\n")
-    err = capfd.readouterr().err
-    assert err == "after\n"  # libjpeg's warning became the error above, not stderr noise
+    assert capfd.readouterr().err == "after\n"  # libjpeg's warning became the error above, not stderr noise
 
     def noisy(buf):
         os.write(2, b"unrelated\n")
         return _cv2(buf.tobytes())
-    tap_out, said = images._TAP.call(noisy, np.frombuffer(_jpeg(), np.uint8))
-    assert said == b"unrelated\n" and tap_out.shape == (180, 320, 3)
+    monkeypatch.setattr(images, "_decode", noisy)
+    assert images.decode_image(_jpeg(), "x").shape == (180, 320, 3)
+    assert capfd.readouterr().err == "unrelated\n"
+
+
+def test_stderr_is_restored_when_the_decoder_raises(capfd):
+    def failing(buf):
+        os.write(2, b"said before failing\n")
+        raise RuntimeError("decoder blew up")
+    with pytest.raises(RuntimeError, match="decoder blew up"):
+        images._TAP.call(failing, None)
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "said before failing\nafter\n"

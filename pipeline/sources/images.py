@@ -137,11 +137,20 @@ class _StderrTap:
             os.dup2(self.file.fileno(), 2)
             try:
                 out = fn(*args)
-            finally:
-                os.dup2(saved, 2)
-                os.close(saved)
-            self.file.seek(0)
-            return out, self.file.read()
+            except BaseException:
+                self._restore(saved)
+                os.write(2, self._said())  # nothing said meanwhile is lost
+                raise
+            self._restore(saved)
+            return out, self._said()
+
+    def _restore(self, saved: int) -> None:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+    def _said(self) -> bytes:
+        self.file.seek(0)
+        return self.file.read()
 
 
 _TAP = _StderrTap()
