@@ -494,3 +494,8 @@ def test_cli_bad_input_is_one_line_error(tmp_path):
     assert r.exit_code == 2 and "Bus" in r.output
     r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--iou", "0.5,x"])
     assert r.exit_code == 2 and "--iou" in r.output
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json"), "--protocol", "cpp"])
+    assert r.exit_code == 2 and "--protocol" in r.output
+    (tmp_path / "r.md").mkdir()
+    r = CliRunner().invoke(app, ["eval-kitti", str(gt), str(pred), "--out", str(tmp_path / "r.json")])
+    assert r.exit_code == 1 and r.output.strip() == f"error: {tmp_path / 'r.md'} is a folder: results.md cannot be written beside --out {tmp_path / 'r.json'}"
