@@ -54,7 +54,7 @@ def test_ray_executor_same_bytes(src, reference, tmp_path):
     bad.mkdir()
     (bad / "annotations.txt").write_text((src / "annotations.txt").read_text() + "000000.jpg, 1, 2\n")
     for f in src.glob("*.jpg"):
-        (bad / f.name).symlink_to(f)
+        (bad / f.name).write_bytes(f.read_bytes())  # copies: a symlink out of SRC is refused
     r = run("convert", "sav", bad, tmp_path / "ray_bad", "--shard-size", 9, "--executor", "ray")
     assert r.exit_code == 1 and r.output.strip().splitlines()[-1].endswith("annotations.txt:121: expected 14 comma-separated fields, got 3")
     assert not (tmp_path / "ray_bad/manifest.json").exists()

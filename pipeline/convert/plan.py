@@ -20,7 +20,7 @@ from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 from ... import __version__
-from ..sources import kitti
+from ..sources import fields, kitti
 from ..storage.store import Store
 
 DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
@@ -103,7 +103,7 @@ class InputStats:
         if self.src.local:
             try:
                 st = os.stat(self.src.path(rel))
-            except OSError:
+            except (OSError, ValueError):  # missing, or not a path (a NUL byte): the task says which
                 return b"missing;"
             return f"{rel}:{st.st_size}:{st.st_mtime_ns};".encode()
         folder = rel.rsplit("/", 1)[0] if "/" in rel else ""
@@ -124,7 +124,8 @@ def _count_candidates(data, allowed: set[str]) -> int:
     """Objects a label file will yield, counted cheaply (first token only)."""
     if isinstance(data, Exception):
         return 0  # the task reports the missing file, with its name
-    return sum(1 for ln in data.decode("utf-8", "replace").splitlines() if (t := ln.split()) and t[0] in allowed)
+    text = data.removeprefix(fields.UTF8_BOM).decode("utf-8", "replace")  # a count only: the task reports bad bytes
+    return sum(1 for ln in text.splitlines() if (t := ln.split()) and t[0] in allowed)
 
 
 def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512) -> list[Task]:
@@ -167,13 +168,13 @@ def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
         cur, h, frames = None, hashlib.sha256(), set()
         for raw in f:
             if raw.strip():
-                fields = raw.split(b",", 2)
-                frame = fields[0].strip()
+                parts = (raw.removeprefix(fields.UTF8_BOM) if line_no == 0 else raw).split(b",", 2)
+                frame = parts[0].strip()
                 if frame != cur:
                     if n:
                         yield (rel, start, pos, first), n, digest(h, frames)
                     start, first, n, cur, h, frames = pos, line_no, 0, frame, hashlib.sha256(), set()
-                frames.update(x.strip() for x in fields[:2])
+                frames.update(x.strip() for x in parts[:2])
                 n += 1
             h.update(raw)
             pos += len(raw)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 from ..errors import InputError
 from ..format.manifest import shard_stem
 from ..format.shards import ShardWriter
-from ..sources import crops, images, kitti, sav
+from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import Store
 from .plan import Options, Task
 from .samples import kitti_sample, sav_sample
@@ -41,13 +41,8 @@ class _Rejects:
         self.items.append({**err.to_reject(), "shard": self.stem})
 
 
-def _read(src: Store, name: str) -> bytes:
-    try:
-        return src.read_bytes(name)
-    except FileNotFoundError:
-        raise InputError(src.display(name), None, "file not found") from None
-    except OSError as e:
-        raise InputError(src.display(name), None, f"unreadable: {e}") from None
+def _read(src: Store, name: str, confined: bool = False) -> bytes:
+    return discover.read_source(src, name, confined=confined)
 
 
 def _tally(counter: Counter, sample: dict) -> None:
@@ -63,7 +58,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
     label_path = src.display(names["label"])
     objs, dontcare = [], 0
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
-    for i, line in enumerate(_read(src, names["label"]).decode("utf-8", "replace").splitlines()):
+    for i, line in enumerate(fields.text_lines(_read(src, names["label"]), label_path)):
         if not line.strip():
             continue
         try:
@@ -77,7 +72,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
             objs.append(obj)
     if not objs:
         return dontcare  # nothing to crop: no need to decode the image
-    P2 = kitti.parse_calib(_read(src, names["calib"]).decode("utf-8", "replace"), src.display(names["calib"]))["P2"]
+    P2 = kitti.parse_calib(_read(src, names["calib"]), src.display(names["calib"]))["P2"]
     img = images.decode_image(_read(src, names["image"]), src.display(names["image"]))
     h, w = img.shape[:2]
     for obj in objs:
@@ -102,7 +97,7 @@ def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts
     def frame(name: str):
         if name not in decoded:
             try:
-                decoded[name] = images.decode_image(_read(src, ann_dir + name), src.display(ann_dir + name))
+                decoded[name] = images.decode_image(_read(src, ann_dir + name, confined=True), src.display(ann_dir + name))
             except InputError as e:
                 decoded[name] = e
         return decoded[name]
@@ -134,11 +129,9 @@ def _sav_groups(src: Store, units: tuple, reject):
     for rel, start, end, first in units:
         data = src.read_range(rel, start, end)
         group: list[sav.SavObject] = []
-        for i, text in sav.iter_lines(data.splitlines(keepends=True), first):
-            try:
-                obj = sav.parse_sav_line(text, src.display(rel), i)
-            except InputError as e:
-                reject(e)
+        for i, obj in sav.parse_lines(data.splitlines(keepends=True), src.display(rel), first):
+            if isinstance(obj, InputError):
+                reject(obj)
                 continue
             if group and obj.frame != group[0].frame:
                 yield rel, group

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ..errors import InputError
-from .fields import finite_floats
+from .fields import finite_floats, text_lines
 
 # The object benchmark's layout below its root (posix, relative to SRC).
 IMAGE_DIR, LABEL_DIR, CALIB_DIR = "training/image_2", "training/label_2", "training/calib"
@@ -23,7 +23,9 @@ CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tr
 LABELED_CLASSES = tuple(c for c in CLASSES if c != "DontCare")
 
 # KITTI devkit difficulty levels, the one table (the evaluator uses it too):
-# min box height (px, strictly above), max occlusion, max truncation.
+# min box height (px), max occlusion, max truncation. ``difficulty`` keeps a box only
+# strictly above the min height, as mmdetection3d/OpenPCDet infos do; the C++ devkit's
+# evaluator also counts a box of exactly that height (kitti_eval's protocol "devkit").
 DIFFICULTY_LEVELS = ((40.0, 0, 0.15), (25.0, 1, 0.30), (25.0, 2, 0.50))
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
 
@@ -55,9 +57,11 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     """Parse one label line (``result=True``: a 16-field result line with a score).
 
     ``index`` is the 0-based line number; errors name ``path:index+1``.
-    Raises :class:`InputError` for a wrong field count, a non-numeric, NaN or infinite
-    field, an unknown class, an inverted box, or (for labeled classes) non-positive
-    dimensions, truncation outside [0, 1] or occlusion outside 0..3.
+    Raises :class:`InputError` for a wrong field count, a field that is not a finite
+    number (:mod:`.fields` grammar), an unknown class, an inverted box, or (for labeled
+    classes) non-positive dimensions, truncation outside [0, 1] or occlusion outside 0..3.
+    Result lines may give -1 for truncation and occlusion: detectors write ``-1 -1``
+    (OpenPCDet does) and the devkit ignores both fields in result files.
     """
     lineno = index + 1
     fields = line.split()
@@ -73,10 +77,12 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     if x2 < x1 or y2 < y1:
         raise InputError(path, lineno, f"inverted box ({x1}, {y1}, {x2}, {y2}): need x1 <= x2 and y1 <= y2")
     if cls != "DontCare":
-        if occ != int(occ) or not 0 <= occ <= 3:
-            raise InputError(path, lineno, f"occluded must be 0, 1, 2 or 3, got {fields[2]!r}")
-        if not 0.0 <= trunc <= 1.0:
-            raise InputError(path, lineno, f"truncated must lie in [0, 1], got {fields[1]!r}")
+        # A result line may give -1 for either: the devkit ignores both there.
+        or_unknown = " (or -1 in a result line)" if result else ""
+        if not (result and occ == -1) and (occ != int(occ) or not 0 <= occ <= 3):
+            raise InputError(path, lineno, f"occluded must be 0, 1, 2 or 3{or_unknown}, got {fields[2]!r}")
+        if not (result and trunc == -1) and not 0.0 <= trunc <= 1.0:
+            raise InputError(path, lineno, f"truncated must lie in [0, 1]{or_unknown}, got {fields[1]!r}")
         if min(h, w, l) <= 0:
             raise InputError(path, lineno, f"dimensions h w l must be positive, got ({h}, {w}, {l})")
         if x2 == x1 or y2 == y1:
@@ -88,15 +94,16 @@ def parse_label_line(line: str, path: str = "<label>", index: int = 0, *, result
     )
 
 
-def parse_label_file(text: str, path: str = "<label>", *, result: bool = False) -> list[KittiObject]:
-    """Every non-blank line of a label file (an empty file is valid: no objects)."""
-    return [parse_label_line(ln, path, i, result=result) for i, ln in enumerate(text.splitlines()) if ln.strip()]
+def parse_label_file(data: bytes | str, path: str = "<label>", *, result: bool = False) -> list[KittiObject]:
+    """Every non-blank line of a label file, its bytes as read or its text (an empty file
+    is valid: no objects). Decoding follows :func:`.fields.text_lines`."""
+    return [parse_label_line(ln, path, i, result=result) for i, ln in enumerate(text_lines(data, path)) if ln.strip()]
 
 
-def parse_calib(text: str, path: str = "<calib>") -> dict[str, list[float]]:
-    """Calib file -> {key: floats}; requires ``P2`` with 12 values (row-major 3x4)."""
+def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[float]]:
+    """Calib file (bytes or text) -> {key: floats}; requires ``P2`` with 12 values (row-major 3x4)."""
     out: dict[str, list[float]] = {}
-    for i, ln in enumerate(text.splitlines()):
+    for i, ln in enumerate(text_lines(data, path)):
         if not ln.strip():
             continue
         key, sep, rest = ln.partition(":")
@@ -114,7 +121,8 @@ def parse_calib(text: str, path: str = "<calib>") -> dict[str, list[float]]:
 def difficulty(height_px: float, occluded: int, truncated: float) -> int:
     """KITTI devkit difficulty: 0 easy, 1 moderate, 2 hard, -1 ignored.
 
-    Heights must be strictly above the minimum (the devkit drops ``height <= 40`` from easy).
+    Heights must be strictly above the minimum, as in mmdetection3d/OpenPCDet infos and
+    their evaluators (``height <= 40`` is not easy); the C++ devkit drops only ``height < 40``.
     """
     for level, (min_h, max_occ, max_trunc) in enumerate(DIFFICULTY_LEVELS):
         if height_px > min_h and occluded <= max_occ and truncated <= max_trunc:
@@ -122,14 +130,14 @@ def difficulty(height_px: float, occluded: int, truncated: float) -> int:
     return -1
 
 
-def parse_split_list(text: str, path: str = "<split>") -> list[str]:
-    """A split file: one frame id a line (e.g. ``000123``); returns the ids sorted, unique."""
+def parse_split_list(data: bytes | str, path: str = "<split>") -> list[str]:
+    """A split file (bytes or text): one frame id a line (e.g. ``000123``); returns the ids sorted, unique."""
     ids = []
-    for i, ln in enumerate(text.splitlines()):
+    for i, ln in enumerate(text_lines(data, path)):
         s = ln.strip()
         if not s:
             continue
-        if not s.isdigit():
+        if not (s.isascii() and s.isdigit()):
             raise InputError(path, i + 1, f"frame id must be digits, got {s!r}")
         ids.append(s)
     return sorted(set(ids))
