@@ -7,73 +7,124 @@ from typing import Annotated, Optional
 
 import cv2
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import typer
 
 from ..convert.frame_rows import frame_rows_from_source
 from ..format import tables
+from ..geometry import targets as T
+from ..sources import crops
 from ..sources.images import decode_rgb
 from ..viz import plots
 from .common import fail
 
+CANVAS_GREY = 96  # what no stored crop covers, in frames rebuilt from crops
+# Columns `stats` reads: the histograms' and the range report's (not the whole table).
+STATS_COLUMNS = ["class", "dataset", "location", "dimensions_hwl", "rotation_y", "yaw_deg", "distance",
+                 "front_box_px", "top_box", "top_box_frame", "target", "target_mask"]
+PRED_COLUMNS = ["key", "pred_top_box", "pred_location", "pred_dimensions_hwl", "pred_rotation_y"]
 
-def _canvas_from_crops(url: str, rows: list[dict]) -> np.ndarray:
-    """No source frame at hand: paste each stored crop back into its window on grey."""
+
+def _paste(canvas: np.ndarray, crop: np.ndarray, window) -> None:
+    x1, y1, x2, y2 = window
+    if x2 > x1 and y2 > y1:
+        canvas[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_AREA)
+
+
+def _canvas_from_crops(url: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarray | None]:
+    """No source frame at hand: each stored crop pasted back into its window on grey.
+
+    Returns (frontal (H, W, 3), SAV bird's-eye (H, W, 3) or None). The bird's-eye frame's
+    size is not stored: the canvas takes the frontal frame's (real SAV pairs are both
+    1920x1080, and so are the generator's), and each ``top`` crop goes where the
+    converter cut it, ``int(rel * size)`` of ``rel = (top_box + 1) / 2``.
+    """
     from ..format.stream import open_dataset  # torch: loaded only by the commands that read
 
     w, h = rows[0]["image_size"]
-    img = np.full((h, w, 3), 96, np.uint8)
+    front = np.full((h, w, 3), CANVAS_GREY, np.uint8)
+    sav = rows[0]["top_box_frame"] == T.SAV_TOP_FRAME
+    bev = np.full((h, w, 3), CANVAS_GREY, np.uint8) if sav else None
     want = {r["key"]: r for r in rows}
-    for item in open_dataset(url, images=("front",)):
-        r = want.get(item["__key__"])
-        if r:
-            x1, y1, x2, y2 = r["crop_window"]
-            img[y1:y2, x1:x2] = cv2.resize(item["front"], (x2 - x1, y2 - y1), interpolation=cv2.INTER_AREA)
-    return img
+    splits = {r["split"] for r in rows}
+    for item in open_dataset(url, splits.pop() if len(splits) == 1 else None, images=("front", "top") if sav else ("front",)):
+        r = want.pop(item["__key__"], None)
+        if r is None:
+            continue
+        _paste(front, item["front"], r["crop_window"])
+        if bev is not None and "top" in item and r.get("top_box") is not None:
+            _paste(bev, item["top"], crops.sav_window(T.unit_to_relative(r["top_box"]), w, h))
+        if not want:
+            break
+    return front, bev
+
+
+def read_predictions(path: Path, keys: set[str]) -> dict[str, dict]:
+    """key -> prediction row of the predictions.parquet rows for ``keys``."""
+    names = pq.read_schema(path).names
+    if "key" not in names or "pred_top_box" not in names:
+        raise ValueError(f"{path}: no key / pred_top_box columns (not a predictions.parquet from `predict`)")
+    table = pq.read_table(path, columns=[c for c in PRED_COLUMNS if c in names], filters=[("key", "in", sorted(keys))])
+    return {r["key"]: r for r in table.to_pylist()}
 
 
 def show_cmd(
     path: Annotated[str, typer.Argument(help="A shard dataset (folder/URL with manifest.json), or a KITTI root / SAV folder.")],
     frame: Annotated[str, typer.Option(help="Frame id (KITTI '000123') or SAV frontal frame path relative to SRC.")],
     out: Annotated[Path, typer.Option(dir_okay=False, help="PNG to write.")],
-    src: Annotated[Optional[str], typer.Option(help="Source folder for the full frontal frame when PATH is a shard dataset.")] = None,
-    predictions: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="predictions.parquet from `predict`: drawn in blue.")] = None,
+    src: Annotated[Optional[str], typer.Option(help="Source folder for the full frames when PATH is a shard dataset.")] = None,
+    predictions: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="predictions.parquet from `predict`: drawn in blue, tagged with the ground truth's object index.")] = None,
 ):
-    """The frontal frame with its 2D boxes beside its bird's-eye grid map (paper Figs. 6-7)."""
+    """The frontal frame with its 2D boxes beside its bird's-eye view (paper Figs. 6-7):
+    the KITTI 80 m x 100 m grid with 3D footprints, or the real SAV bird's-eye frame."""
     with fail():
+        bev, note = None, ""
         if tables.is_dataset(path):
-            rows = [r for r in tables.read_table(path).to_pylist() if r["frame"] == frame]
+            table = tables.read_table(path)
+            rows = table.filter(pc.equal(table["frame"], frame)).to_pylist()
             if not rows:
                 raise ValueError(f"{path}: no samples of frame {frame!r}")
             if src:
-                img = decode_rgb(frame_rows_from_source(src, frame)[1], f"{src} frame {frame}")
+                sf = frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None)
+                img = decode_rgb(sf.image, f"{src} frame {frame}")
+                if sf.birdseye is not None:
+                    bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
             else:
-                img = _canvas_from_crops(path, rows)
+                img, bev = _canvas_from_crops(path, rows)
+                note = "rebuilt from the stored top crops" if bev is not None else ""
         else:
-            rows, data = frame_rows_from_source(path, frame)
-            img = decode_rgb(data, f"{path} frame {frame}")
-        preds = None
-        if predictions:
-            preds = {r["key"]: r["pred_top_box"] for r in pq.read_table(predictions, columns=["key", "pred_top_box"]).to_pylist()}
-        fig = plots.frame_and_bev(img, sorted(rows, key=lambda r: r["object_index"]), preds, title=f"{path} frame {frame}")
+            sf = frame_rows_from_source(path, frame)
+            rows = sf.rows
+            img = decode_rgb(sf.image, f"{path} frame {frame}")
+            if sf.birdseye is not None:
+                bev = decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
+        rows = sorted(rows, key=lambda r: r["object_index"])
+        preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None
+        title = f"{path} frame {frame}" + ("" if src or not tables.is_dataset(path) else " (rebuilt from the stored crops)")
+        fig = plots.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note)
         out.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(out, dpi=110)
-    typer.echo(f"wrote {out} ({len(rows)} objects)")
+        fig.savefig(out)
+    typer.echo(f"wrote {out} ({len(rows)} objects" + (f", {len(preds)} predicted)" if preds is not None else ")"))
+    if preds is not None and not preds:
+        typer.echo(f"warning: {predictions} has no prediction for any object of frame {frame!r} (keys differ?)", err=True)
 
 
 def stats_cmd(
     url: Annotated[str, typer.Argument(help="A shard dataset (folder or URL with manifest.json).")],
-    plots_dir: Annotated[Optional[Path], typer.Option("--plots", file_okay=False, help="Write the Figure 4 histograms here.")] = None,
+    plots_dir: Annotated[Optional[Path], typer.Option("--plots", file_okay=False, help="Write the Figure 4 histograms (per class) here.")] = None,
     split: Annotated[Optional[str], typer.Option(help="Only this split.")] = None,
 ):
-    """Distributions of X, Y, Z, yaw, W, L, H (paper Fig. 4) and the range report."""
+    """Distributions per class (paper Fig. 4: x, y, z, yaw, w, l, h with Eq. 1's window;
+    SAV: distance, yaw) and the share of normalised values outside [-1, 1]."""
     with fail():
-        rows = tables.read_table(url, split).to_pylist()
+        rows = tables.read_table(url, split, columns=STATS_COLUMNS).to_pylist()
     typer.echo(f"{len(rows)} samples")
     typer.echo(f"{'field':8} {'known':>7} {'outside':>8} {'share':>7}   (normalised values outside [-1, 1])")
     for r in plots.range_report(rows):
         typer.echo(f"{r['field']:8} {r['known']:7d} {r['outside']:8d} {100 * r['share']:6.2f}%")
     if plots_dir:
-        plots_dir.mkdir(parents=True, exist_ok=True)
-        plots.histograms(rows).savefig(plots_dir / "histograms.png", dpi=100)
+        with fail():
+            plots_dir.mkdir(parents=True, exist_ok=True)
+            plots.histograms(rows, title=f"{url}" + (f" split {split}" if split else "")).savefig(plots_dir / "histograms.png")
         typer.echo(f"wrote {plots_dir / 'histograms.png'}")
