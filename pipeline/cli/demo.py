@@ -26,6 +26,8 @@ from ..sources.images import decode_rgb
 from ..storage.files import atomic_write, pretty_json
 from ..viz import plots
 from .common import fail
+from ..convert.frame_rows import frame_rows_from_source  # pictures(): the SAV bird's-eye frame, as `show` finds it
+from .viz import read_predictions
 
 
 def _rgb(path: Path) -> np.ndarray:
@@ -37,32 +39,32 @@ def _save(path: Path, rgb: np.ndarray) -> None:
 
 
 def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_shards: Path) -> list[Path]:
-    """Frames with 2D boxes, a bird's-eye scene with its top boxes, a contact sheet, Figs. 4 and 6."""
+    """Frames with 2D boxes, a frame beside its bird's-eye map (KITTI grid, SAV real frame),
+    a contact sheet, Fig. 4 per class for both sets. The frame/bird's-eye figures are
+    `show`'s (``plots.frame_and_bev``), drawn from the same source frames."""
     pic = out / "pictures"
     pic.mkdir(parents=True, exist_ok=True)
     written = []
     krows = tables.read_table(str(kitti_shards)).to_pylist()
     frames = sorted({r["frame"] for r in krows})
-    by_frame = {f: [r for r in krows if r["frame"] == f] for f in frames}
+    by_frame = {f: sorted((r for r in krows if r["frame"] == f), key=lambda r: r["object_index"]) for f in frames}
     busiest = sorted(frames, key=lambda f: (-len(by_frame[f]), f))[:3]
     strips = [plots.draw_boxes(_rgb(kitti_src / kitti.frame_names(f)["image"]), [r["front_box_px"] for r in by_frame[f]],
-                               [r["class"] for r in by_frame[f]]) for f in busiest]
+                               [f"{r['object_index']} {r['class']}" for r in by_frame[f]]) for f in busiest]
     _save(pic / "kitti_frames_2d_boxes.png", np.concatenate(strips, axis=0))
     written.append(pic / "kitti_frames_2d_boxes.png")
 
     fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(busiest[0])["image"]), by_frame[busiest[0]], title=f"KITTI-format frame {busiest[0]}")
-    fig.savefig(pic / "kitti_frame_and_bev.png", dpi=100)
+    fig.savefig(pic / "kitti_frame_and_bev.png")
     written.append(pic / "kitti_frame_and_bev.png")
 
     srows = tables.read_table(str(sav_shards)).to_pylist()
     sframe = max(sorted({r["frame"] for r in srows}), key=lambda f: sum(r["frame"] == f for r in srows))
-    rows = [r for r in srows if r["frame"] == sframe]
-    bev = _rgb(sav_src / (sframe.rsplit(".", 1)[0] + "_b.jpg"))  # the generator's naming: NNNNNN_b.jpg
-    h, w = bev.shape[:2]
-    boxes = [[(u + 1) / 2 * w, (v + 1) / 2 * h, (u2 + 1) / 2 * w, (v2 + 1) / 2 * h] for u, v, u2, v2 in (r["top_box"] for r in rows)]
-    bev_drawn = plots.draw_boxes(bev, boxes, [str(r["object_index"]) for r in rows])
-    front = plots.draw_boxes(_rgb(sav_src / sframe), [r["front_box_px"] for r in rows], [str(r["object_index"]) for r in rows])
-    _save(pic / "sav_front_and_birdseye.png", np.concatenate([front, bev_drawn], axis=1))
+    rows = sorted((r for r in srows if r["frame"] == sframe), key=lambda r: r["object_index"])
+    sf = frame_rows_from_source(str(sav_src), sframe, rows[0]["source"])  # the bird's-eye frame its annotation line names
+    fig = plots.frame_and_bev(decode_rgb(sf.image, sframe), rows, title=f"SAV-format frame {sframe}",
+                              birdseye=decode_rgb(sf.birdseye, sf.birdseye_path))
+    fig.savefig(pic / "sav_front_and_birdseye.png")
     written.append(pic / "sav_front_and_birdseye.png")
 
     crops, caps = [], []
@@ -77,8 +79,9 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
     _save(pic / "crops_contact_sheet.png", plots.contact_sheet(crops, cols=8, captions=caps))
     written.append(pic / "crops_contact_sheet.png")
 
-    plots.histograms(krows).savefig(pic / "kitti_histograms.png", dpi=90)
-    written.append(pic / "kitti_histograms.png")
+    for name, rs in (("kitti", krows), ("sav", srows)):
+        plots.histograms(rs, title=f"{name.upper()}-format demo set, per class").savefig(pic / f"{name}_histograms.png")
+        written.append(pic / f"{name}_histograms.png")
     return written
 
 
@@ -122,14 +125,16 @@ def train_and_evaluate(out: Path, epochs: int, echo=print) -> dict:
 
 
 def show_predictions(out: Path, kitti_src: Path) -> Path:
-    """A KITTI val frame beside its bird's-eye map: ground truth red, stage-2 predictions blue."""
-    preds = {r["key"]: r["pred_top_box"] for r in pq.read_table(out / "eval/kitti/predictions.parquet", columns=["key", "pred_top_box"]).to_pylist()}
-    rows = [r for r in tables.read_table(str(out / "shards_kitti"), "val").to_pylist() if r["key"] in preds]
+    """A KITTI val frame beside its bird's-eye map: ground truth red, stage-2 predictions blue
+    (top box and 3D footprint), each tagged with the ground truth's object index."""
+    keys = set(pq.read_table(out / "eval/kitti/predictions.parquet", columns=["key"]).column("key").to_pylist())
+    rows = [r for r in tables.read_table(str(out / "shards_kitti"), "val").to_pylist() if r["key"] in keys]
     frame = max(sorted({r["frame"] for r in rows}), key=lambda f: sum(r["frame"] == f for r in rows))
     mine = sorted((r for r in rows if r["frame"] == frame), key=lambda r: r["object_index"])
+    preds = read_predictions(out / "eval/kitti/predictions.parquet", {r["key"] for r in mine})
     fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(frame)["image"]), mine, preds, title=f"KITTI-format val frame {frame}")
     path = out / "pictures" / "kitti_val_predictions_bev.png"
-    fig.savefig(path, dpi=100)
+    fig.savefig(path)
     return path
 
 
