@@ -1,27 +1,80 @@
-"""Pictures and statistics: `show`, `stats`, the demo, and the range report's arithmetic."""
+"""Pictures and statistics: `show`, `stats`, the demo, and the range report's arithmetic.
+
+Pictures are checked the way a reader looks at them: label tags of a minimum height, clear
+of each other; prediction tags carrying the ground truth's index; the SAV bird's-eye frame
+actually drawn (pixels of the frame, not an empty grid); one colour per class; Eq. 1's
+window at its raw-unit bounds."""
+
+import json
 
 import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from builders import car, kitti_tree
-from monobev_data.pipeline.viz import plots
+from builders import car, kitti_tree, sav_folder, sav_line
 from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.convert.frame_rows import frame_rows_from_source
+from monobev_data.pipeline.format import tables
+from monobev_data.pipeline.geometry.targets import NORMALIZATION
+from monobev_data.pipeline.sources.images import decode_rgb
+from monobev_data.pipeline.viz import plots
 
 runner = CliRunner()
+MIN_LABEL_PX = 12  # a tag shorter than this is not readable in the PNG at its default size
+# The histogram panel of each Eq. 1 field, by the start of its title.
+PANEL = {"X": "x (m)", "Y": "y (m)", "Z": "z (m)", "W": "width w (m)", "L": "length l (m)", "H": "height h (m)"}
 
 
 def run(*args):
     return runner.invoke(app, [str(a) for a in args])
 
 
+def rgb_of(hex_color: str) -> tuple[int, int, int]:
+    return tuple(int(hex_color[i:i + 2], 16) for i in (1, 3, 5))
+
+
+def count_rgb(png_bgr: np.ndarray, rgb, tol: int = 0) -> int:
+    return int((np.abs(png_bgr[..., ::-1].astype(int) - np.array(rgb)).max(axis=-1) <= tol).sum())
+
+
+def tags(fig, prefix: str):
+    """{gid: text artist} of the tags whose gid starts with prefix."""
+    return {t.get_gid(): t for ax in fig.axes for t in ax.texts if (t.get_gid() or "").startswith(prefix)}
+
+
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
     d = tmp_path_factory.mktemp("viz")
-    src = kitti_tree(d / "k", {"000000": [car(5, 5, 50, 50), car(60, 10, 120, 60, z=120.0)], "000001": [car(10, 10, 40, 40)]})
+    src = kitti_tree(d / "k", {"000000": [car(5, 5, 50, 50), car(60, 10, 120, 60, z=120.0)],
+                               # a DontCare first: the objects are lines 1 and 2, so an index is not a position
+                               "000001": [car(200, 10, 220, 30, cls="DontCare"), car(10, 10, 40, 40, cls="Pedestrian"),
+                                          car(90, 20, 150, 80, cls="Truck", z=35.0)]},
+                     size=(320, 180))
     assert run("convert", "kitti", src, d / "out", "--workers", 1).exit_code == 0
     return src, d / "out"
 
+
+@pytest.fixture(scope="module")
+def sav_set(tmp_path_factory):
+    """An SAV folder whose bird's-eye frames are a solid green (easy to find in a picture),
+    named without the `_b` convention (the annotation's second field says where), and its shards."""
+    d = tmp_path_factory.mktemp("savviz")
+    lines = [sav_line("a.jpg", "top/a_view.jpg", vid=i, dist=8.0 + 6 * i, yaw=40.0 * i,
+                      front=(0.1 + 0.25 * i, 0.3, 0.3 + 0.25 * i, 0.6), top=(0.2 + 0.25 * i, 0.2 + 0.2 * i, 0.3 + 0.25 * i, 0.4 + 0.2 * i))
+             for i in range(3)]
+    src = sav_folder(d / "src", lines, size=(480, 270))
+    cv2.imwrite(str(src / "top/a_view.jpg"), np.full((270, 480, 3), (40, 200, 40), np.uint8))  # BGR green
+    assert run("convert", "sav", src, d / "out", "--workers", 1).exit_code == 0
+    return src, d / "out"
+
+
+GREEN = (40, 200, 40)
+
+
+# --- stats ---------------------------------------------------------------------------
 
 def test_stats_range_report_and_histograms(shards, tmp_path):
     _, out = shards
@@ -29,12 +82,86 @@ def test_stats_range_report_and_histograms(shards, tmp_path):
     assert r.exit_code == 0, r.output
     # z = 120 m: Z = (120 - 50) / 50 = 1.4 is outside; its top box too (v = 1 - 121.95/50 < -1)
     z_line = next(ln for ln in r.output.splitlines() if ln.startswith("Z "))
-    assert z_line.split()[1:3] == ["3", "1"]
+    assert z_line.split()[1:3] == ["4", "1"]
     top_line = next(ln for ln in r.output.splitlines() if ln.startswith("top_box"))
-    assert top_line.split()[1:3] == ["3", "1"]
+    assert top_line.split()[1:3] == ["4", "1"]
     img = cv2.imread(str(tmp_path / "p" / "histograms.png"))
     assert img is not None and img.shape[1] > 800
 
+
+def test_stats_histograms_one_colour_per_class(shards, tmp_path):
+    _, out = shards
+    assert run("stats", out, "--plots", tmp_path).exit_code == 0
+    png = cv2.imread(str(tmp_path / "histograms.png"))
+    colors = plots.class_colors(["Car", "Pedestrian", "Truck"])
+    assert len(set(colors.values())) == 3
+    # bars of each class in its own colour across the panels: far more pixels than a legend swatch holds
+    for c, hexc in colors.items():
+        assert count_rgb(png, rgb_of(hexc)) > 1000, c
+    assert len(set(plots.CLASS_COLORS.values())) == len(plots.CLASS_COLORS)
+    fig = plots.histograms(tables.read_table(str(out)).to_pylist())
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert {"Car (2)", "Pedestrian (1)", "Truck (1)"} <= set(legend)
+
+
+def test_stats_marks_the_eq1_window_in_raw_units(shards, tmp_path):
+    _, out = shards
+    rows = tables.read_table(str(out)).to_pylist()
+    fig = plots.histograms(rows)
+    fig.savefig(tmp_path / "h.png")
+    png = cv2.imread(str(tmp_path / "h.png"))
+    by_title = {ax.get_title(): ax for ax in fig.axes}
+    for name, start in PANEL.items():
+        lo, hi = NORMALIZATION[name]["offset"] - NORMALIZATION[name]["scale"], NORMALIZATION[name]["offset"] + NORMALIZATION[name]["scale"]
+        (title,) = [t for t in by_title if t.startswith(start)]
+        ax = by_title[title]
+        xs = sorted(ln.get_xdata()[0] for ln in ax.lines if ln.get_gid() == plots.WINDOW_GID)
+        assert xs == [lo, hi], name
+        a, b = ax.get_xlim()
+        assert a < lo and hi < b, name  # both bounds inside the panel, so both are seen
+        assert f"[{lo:g}, {hi:g}]" in title
+        for x in (lo, hi):  # and drawn: dark pixels down the bound's column inside the panel
+            px, _ = ax.transData.transform((x, 0))
+            bb = ax.get_window_extent()
+            col = png[int(png.shape[0] - bb.y1) + 5:int(png.shape[0] - bb.y0) - 5, int(round(px)) - 1:int(round(px)) + 2]
+            assert (col.max(axis=-1) < 80).any(axis=1).mean() > 0.3, (name, x)
+    z = next(t for t in by_title if t.startswith("z (m)"))
+    assert "1 outside" in z  # the 120 m car
+
+
+def test_stats_sav_panels_show_what_sav_has(sav_set, tmp_path):
+    _, out = sav_set
+    r = run("stats", out, "--plots", tmp_path)
+    assert r.exit_code == 0, r.output
+    assert count_rgb(cv2.imread(str(tmp_path / "histograms.png")), rgb_of(plots.CLASS_COLORS["Vehicle"])) > 1000
+    fig = plots.histograms(tables.read_table(str(out)).to_pylist())
+    titles = [ax.get_title() for ax in fig.axes if ax.get_title()]
+    assert [t.split("  ")[0] for t in titles] == ["distance (m)", "yaw (deg, as annotated)", "front-box height (px)",
+                                                 "top-box centres (u, v of the bird's-eye frame)"]
+    assert all("n=3" in t for t in titles)
+    assert not any(t.get_text() == "no data" for ax in fig.axes for t in ax.texts)
+    dist = next(ax for ax in fig.axes if ax.get_title().startswith("distance"))
+    assert sum(p.get_height() for p in dist.patches) == 3  # every object in a bar
+    centres = next(ax for ax in fig.axes if ax.get_title().startswith("top-box"))
+    assert len(centres.collections[0].get_offsets()) == 3
+
+
+def test_stats_real_samples(kitti_root, sav_root, tmp_path):
+    assert run("convert", "kitti", kitti_root, tmp_path / "k", "--workers", 1).exit_code == 0
+    assert run("convert", "sav", sav_root, tmp_path / "s", "--workers", 1).exit_code == 0
+    r = run("stats", tmp_path / "k", "--plots", tmp_path / "pk")
+    assert r.exit_code == 0, r.output
+    png = cv2.imread(str(tmp_path / "pk/histograms.png"))
+    for c in ("Car", "Pedestrian", "Truck", "Cyclist", "Misc"):  # the real frames' classes
+        assert count_rgb(png, rgb_of(plots.CLASS_COLORS[c])) > 300, c
+    r = run("stats", tmp_path / "s", "--plots", tmp_path / "ps")
+    assert r.exit_code == 0, r.output
+    fig = plots.histograms(tables.read_table(str(tmp_path / "s")).to_pylist())
+    dist = next(ax for ax in fig.axes if ax.get_title().startswith("distance"))
+    assert [p.get_x() <= 20.367 <= p.get_x() + p.get_width() for p in dist.patches if p.get_height()] == [True]
+
+
+# --- show ------------------------------------------------------------------------------
 
 def test_show_from_shards_and_from_source(shards, tmp_path):
     src, out = shards
@@ -47,10 +174,118 @@ def test_show_from_shards_and_from_source(shards, tmp_path):
     assert r.exit_code == 1 and "no samples of frame '999999'" in r.output
 
 
-def test_show_from_an_sav_source(tmp_path, sav_root):
+def _assert_readable(fig, n_objects: int):
+    """Every box has a front tag and a bird's-eye tag, each at least MIN_LABEL_PX tall,
+    inside its panel and clear of the other tags of that panel."""
+    for prefix in ("front-", "gt-"):
+        found = tags(fig, prefix)
+        assert len(found) == n_objects, prefix
+        boxes = [t.get_window_extent() for t in found.values()]
+        for t, bb in zip(found.values(), boxes):
+            assert bb.height >= MIN_LABEL_PX, (t.get_text(), bb.height)
+            ax = t.axes.get_window_extent()
+            assert ax.x0 <= bb.x0 and bb.x1 <= ax.x1 and ax.y0 <= bb.y0 and bb.y1 <= ax.y1, t.get_text()
+        assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:]), prefix
+
+
+def test_show_labels_readable_on_the_real_kitti_frame(kitti_root, tmp_path):
+    r = run("show", kitti_root, "--frame", "000001", "--out", tmp_path / "k.png")
+    assert r.exit_code == 0 and "(3 objects)" in r.output, r.output
+    sf = frame_rows_from_source(str(kitti_root), "000001")
+    fig = plots.frame_and_bev(decode_rgb(sf.image, "000001"), sf.rows)
+    png = cv2.imread(str(tmp_path / "k.png"))
+    assert png.shape[1::-1] == tuple(int(v) for v in fig.get_size_inches() * fig.dpi)  # the CLI saves at the figure's size
+    _assert_readable(fig, 3)
+    assert {t.get_text() for t in tags(fig, "front-").values()} == {"0 Truck", "1 Car", "2 Cyclist"}
+
+
+def test_show_tags_of_crowded_boxes_stay_apart():
+    """Five pedestrians side by side at 20-30 m: their tags would pile up at the default spot."""
+    rows = [{"key": f"k{i}", "object_index": i, "class": "Pedestrian", "front_box_px": [500 + 14 * i, 150, 512 + 14 * i, 200],
+             "top_box": [-0.1 + 0.03 * i, 0.5, -0.08 + 0.03 * i, 0.52], "top_box_frame": "kitti_bev_80x100m"} for i in range(5)]
+    _assert_readable(plots.frame_and_bev(np.zeros((375, 1242, 3), np.uint8), rows), 5)
+
+
+def test_draw_boxes_tags_are_tall_enough():
+    img = plots.draw_boxes(np.zeros((375, 1242, 3), np.uint8), [[600, 150, 700, 250]], ["0 Car"])
+    white = np.nonzero((img == 255).all(axis=-1).any(axis=1))[0]
+    assert white.size and white.max() < 150 and white.max() - white.min() + 1 >= MIN_LABEL_PX  # above the box
+
+
+def _write_predictions(path, rows, shift=0.05, stage2=False):
+    cols = {"key": [r["key"] for r in rows], "pred_top_box": [[u + shift, v + shift, u2 + shift, v2 + shift] for u, v, u2, v2 in (r["top_box"] for r in rows)]}
+    if stage2:
+        cols["pred_location"] = [[x + 1, y, z - 2] for x, y, z in (r["location"] for r in rows)]
+        cols["pred_dimensions_hwl"] = [r["dimensions_hwl"] for r in rows]
+        cols["pred_rotation_y"] = [r["rotation_y"] + 0.2 for r in rows]
+    pq.write_table(pa.table(cols), path)
+
+
+def test_show_predictions_carry_the_ground_truth_index(shards, tmp_path):
+    src, out = shards
+    rows = sorted((r for r in tables.read_table(str(out)).to_pylist() if r["frame"] == "000001"), key=lambda r: r["object_index"])
+    _write_predictions(tmp_path / "p.parquet", rows, stage2=True)
+    r = run("show", out, "--frame", "000001", "--src", src, "--predictions", tmp_path / "p.parquet", "--out", tmp_path / "p.png")
+    assert r.exit_code == 0 and "(2 objects, 2 predicted)" in r.output, r.output
+    png = cv2.imread(str(tmp_path / "p.png"))
+    assert count_rgb(png[:, png.shape[1] // 2:], (0, 0, 255), tol=40) > 100  # blue boxes in the bird's-eye panel
+    preds = {p["key"]: p for p in pq.read_table(tmp_path / "p.parquet").to_pylist()}
+    fig = plots.frame_and_bev(decode_rgb(frame_rows_from_source(str(src), "000001").image, "f"), rows, preds)
+    gt, pred = tags(fig, "gt-"), tags(fig, "pred-")
+    assert sorted(t.get_text() for t in pred.values()) == sorted(t.get_text() for t in gt.values()) == ["1", "2"]
+    boxes = {p.get_gid(): p.get_window_extent() for ax in fig.axes for p in ax.patches if p.get_gid()}
+    for i in ("1", "2"):  # each tag sits at its own box: within a few pixels of it
+        for kind in ("gt", "pred"):
+            t, bx = pred[f"pred-{i}"] if kind == "pred" else gt[f"gt-{i}"], boxes[f"{kind}-box-{i}"]
+            tb = t.get_window_extent()
+            gap = max(bx.x0 - tb.x1, tb.x0 - bx.x1, bx.y0 - tb.y1, tb.y0 - bx.y1, 0)
+            assert t.get_text() == i and gap < 8, (kind, i, gap)
+    assert {t.get_color() for t in pred.values()} == {plots.PRED_COLOR} and {t.get_color() for t in gt.values()} == {plots.GT_COLOR}
+    assert all(t.get_window_extent().height >= MIN_LABEL_PX for t in pred.values())
+    legend = " ".join(t.get_text() for t in fig.legends[0].get_texts())
+    assert "predicted top box, same index (2 of 2)" in legend and "predicted 3D footprint" in legend
+    # a predictions file for other data: said, not silently drawn without blue
+    _write_predictions(tmp_path / "other.parquet", [{**rows[0], "key": "nope"}])
+    r = run("show", out, "--frame", "000001", "--predictions", tmp_path / "other.parquet", "--out", tmp_path / "o.png")
+    assert r.exit_code == 0 and "(2 objects, 0 predicted)" in r.output and "no prediction for any object" in r.output
+    pq.write_table(pa.table({"key": ["x"]}), tmp_path / "bad.parquet")
+    r = run("show", out, "--frame", "000001", "--predictions", tmp_path / "bad.parquet", "--out", tmp_path / "b.png")
+    assert r.exit_code == 1 and "error:" in r.output and "pred_top_box" in r.output
+
+
+def _green_share(png: np.ndarray) -> float:
+    right = png[:, png.shape[1] // 2:]
+    return count_rgb(right, GREEN[::-1], tol=30) / (right.shape[0] * right.shape[1])
+
+
+def test_show_sav_draws_the_real_birdseye_frame(sav_set, tmp_path):
+    src, out = sav_set
+    sf = frame_rows_from_source(str(src), "a.jpg")
+    assert sf.birdseye_path == "top/a_view.jpg" and len(sf.rows) == 3  # the annotation's second field, not a guessed name
+    for name, args in (("source", (src,)), ("shards_src", (out, "--src", src))):
+        r = run("show", *args, "--frame", "a.jpg", "--out", tmp_path / f"{name}.png")
+        assert r.exit_code == 0 and "(3 objects)" in r.output, r.output
+        assert _green_share(cv2.imread(str(tmp_path / f"{name}.png"))) > 0.3, name  # the frame fills the bird's-eye panel
+    # no source: the stored top crops pasted into their windows, grey around them
+    r = run("show", out, "--frame", "a.jpg", "--out", tmp_path / "crops.png")
+    assert r.exit_code == 0, r.output
+    share = _green_share(cv2.imread(str(tmp_path / "crops.png")))
+    assert 0.005 < share < 0.2
+    fig = plots.frame_and_bev(decode_rgb(sf.image, "a"), sf.rows, birdseye=decode_rgb(sf.birdseye, "b"))
+    _assert_readable(fig, 3)
+    assert {t.get_text() for t in tags(fig, "front-").values()} == {"0", "1", "2"}
+
+
+def test_show_real_sav_pair(sav_root, tmp_path):
     r = run("show", sav_root, "--frame", "004190.jpg", "--out", tmp_path / "s.png")
     assert r.exit_code == 0 and "(1 objects)" in r.output, r.output
-    assert cv2.imread(str(tmp_path / "s.png")) is not None
+    right = cv2.imread(str(tmp_path / "s.png"))[:, 820:]
+    # the GTA bird's-eye photo, not an empty white grid: most of the panel is coloured, and varied
+    assert (right.min(axis=-1) < 200).mean() > 0.5 and right.std() > 30
+    sf = frame_rows_from_source(str(sav_root), "004190.jpg")
+    assert sf.birdseye_path == "004190_b.jpg"
+    fig = plots.frame_and_bev(decode_rgb(sf.image, "f"), sf.rows, birdseye=decode_rgb(sf.birdseye, "b"))
+    _assert_readable(fig, 1)
 
 
 def test_range_report_counts_only_known_values():
@@ -70,8 +305,13 @@ def test_demo_end_to_end(tmp_path):
     pics = sorted(p.name for p in (tmp_path / "d/pictures").iterdir())
     assert pics == ["crops_contact_sheet.png", "kitti_frame_and_bev.png", "kitti_frames_2d_boxes.png", "kitti_histograms.png",
                     "kitti_val_predictions_bev.png", "loss_kitti_stage1.png", "loss_kitti_stage2.png", "loss_sav_stage1.png",
-                    "sav_front_and_birdseye.png"]
-    res = __import__("json").loads((tmp_path / "d/eval/kitti/results.json").read_text())
+                    "sav_front_and_birdseye.png", "sav_histograms.png"]
+    res = json.loads((tmp_path / "d/eval/kitti/results.json").read_text())
     assert res["stage"] == 2 and {"top", "bev", "3d"} <= {r["metric"] for r in res["rows"]}
     for p in (tmp_path / "d/pictures").iterdir():
         assert cv2.imread(str(p)) is not None
+    # the SAV pair is `show`'s figure over the real (rendered) bird's-eye frame; predictions are blue
+    sav = cv2.imread(str(tmp_path / "d/pictures/sav_front_and_birdseye.png"))[:, 820:]
+    assert (sav.min(axis=-1) < 200).mean() > 0.5
+    val = cv2.imread(str(tmp_path / "d/pictures/kitti_val_predictions_bev.png"))
+    assert count_rgb(val[:, val.shape[1] // 2:], (0, 0, 255), tol=40) > 50
