@@ -398,7 +398,7 @@ def histograms(rows: list[dict], title: str = "", max_points: int = 20000) -> Fi
     handles = [Patch(fc=colors[c], label=f"{c} ({counts[c]})") for c in order]
     if has_3d:
         handles.append(Line2D([], [], color="k", ls="--", lw=1.2, label="Eq. 1 window: normalised target in [-1, 1]"))
-    ncol = len(handles) if len(handles) <= 7 else 5
+    ncol = max(1, len(handles)) if len(handles) <= 7 else 5
     fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=LABEL_PT, frameon=False)
     if title:
         fig.suptitle(title, fontsize=LABEL_PT + 2)
