@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 from ..sources import crops, images, kitti, sav
-from ..sources.discover import sav_source
+from ..sources.discover import read_source, sav_source
 from ..storage.store import Store
 from .samples import kitti_sample, sav_sample
 
@@ -30,9 +30,10 @@ def frame_rows_from_source(src: str, frame: str, annotation: str | None = None) 
     store = Store(src)
     if store.isdir(kitti.LABEL_DIR):
         names = kitti.frame_names(frame)
-        objs = [o for o in kitti.parse_label_file(store.read_bytes(names["label"]).decode(), store.display(names["label"])) if o.cls != "DontCare"]
-        P2 = kitti.parse_calib(store.read_bytes(names["calib"]).decode(), store.display(names["calib"]))["P2"]
-        data = store.read_bytes(names["image"])
+        objs = [o for o in kitti.parse_label_file(read_source(store, names["label"]), store.display(names["label"]))
+                if o.cls != "DontCare"]
+        P2 = kitti.parse_calib(read_source(store, names["calib"]), store.display(names["calib"]))["P2"]
+        data = read_source(store, names["image"])
         h, w = images.decode_image(data, store.display(names["image"])).shape[:2]
         rows = [kitti_sample(o, frame=frame, split="source", source=names["label"], image_size=(w, h), P2=P2,
                              window=crops.kitti_window(o.bbox, w, h)) for o in objs]
@@ -45,13 +46,13 @@ def frame_rows_from_source(src: str, frame: str, annotation: str | None = None) 
     for rel in files:
         ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
         with root.open(rel, "rb") as f:  # streamed: annotation files can hold a million lines
-            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(f)
+            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(f, path=root.display(rel))
                     if (ann_dir + t.split(",", 1)[0].strip()) == frame]
         if objs:
-            data = root.read_bytes(ann_dir + objs[0].frame)
+            data = read_source(root, ann_dir + objs[0].frame, confined=True)
             h, w = images.decode_image(data, root.display(ann_dir + objs[0].frame)).shape[:2]
             rows = [sav_sample(o, frame=frame, split="source", source=rel, image_size=(w, h),
                                window=crops.sav_window(o.front_rel, w, h)) for o in objs]
             bev_path = ann_dir + objs[0].birdseye
-            return SourceFrame(rows, data, root.read_bytes(bev_path), bev_path)
+            return SourceFrame(rows, data, read_source(root, bev_path, confined=True), bev_path)
     raise ValueError(f"{src}: no annotation names frame {frame!r}")
