@@ -207,6 +207,12 @@ CASES = {
                         ("error", r".*/image_2/000000\.png: image is 60000x60000 = 3600\.0 megapixels, above the limit of 100 .*")),
     "png-huge-header-skip": (lambda t: _png(t, lambda d: png_header_only(60000, 60000)) + ["--on-error", "skip"],
                              ("ok", {"samples": 1, "rejected": 1})),
+    "max-pixels-flag": (lambda t: _label(t, LABEL_B + b"\n") + ["--max-pixels", 10000],
+                        ("error", r".*/image_2/000000\.png: image is 160x90 = 0\.0 megapixels, above the limit of 0\.01 .*")),
+    "max-pixels-flag-skip": (lambda t: _label(t, LABEL_B + b"\n") + ["--max-pixels", 10000, "--on-error", "skip"],
+                             ("ok", {"samples": 0, "rejected": 2})),  # both frames refused
+    "sav-split-name-dotdot": (lambda t: _sav_annotations(t, "\n".join(SAV_LINES).encode() + b"\n") + ["--split", "../x"],
+                              ("error", r"split name '\.\./x' is not a plain name .*")),
     "png-truncated-skip": (lambda t: _png(t, cut_png) + ["--on-error", "skip"], ("ok", {"samples": 1, "rejected": 1})),
     "jpeg-cut-with-eoi": (lambda t: _sav_frame(t, cut_jpeg),
                           ("error", r".*/annotations\.txt:2: frontal frame b\.jpg: incomplete or corrupt JPEG \(libjpeg: Corrupt JPEG data: premature end of data segment\)")),

@@ -10,6 +10,7 @@ import typer
 
 from .. import convert as C
 from ..convert.run import Interrupted
+from ..sources.images import DEFAULT_MAX_PIXELS
 from ..sources.kitti import LABELED_CLASSES
 from ..storage.store import IO_TIMEOUT_ENV
 from .common import Quiet, Workers, default_workers, fail, quiet, report
@@ -42,6 +43,7 @@ Executor = Annotated[ExecutorChoice, typer.Option(help="local: a process pool on
 RayAddress = Annotated[Optional[str], typer.Option(help="Ray cluster address (default: RAY_ADDRESS, else a local instance).")]
 BreakLock = Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if another run's lock file is there (that run was killed).")]
 IoTimeout = Annotated[float, typer.Option(min=0.1, help="Seconds one storage operation may keep retrying connection errors before failing.")]
+MaxPixels = Annotated[int, typer.Option(min=1, help="Refuse source frames larger than this (width x height, read from the header before decoding).")]
 
 
 def _classes(text: Optional[str]):
@@ -92,13 +94,14 @@ def kitti_cmd(
     ray_address: RayAddress = None,
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
+    max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
     quiet_flag: Quiet = False,
 ):
     """Convert a KITTI object tree: one 224x224 crop and annotation per labeled object."""
     keep = _classes(classes)
     names = [s.strip() for s in split.split(",") if s.strip()] if split else None
     _convert(lambda s, o, opts, **kw: C.convert_kitti(s, o, opts, splits=names, split_files=split_file, **kw), src, out,
-             ("kitti", keep, shard_size, on_error.value, image_format.value, quality),
+             ("kitti", keep, shard_size, on_error.value, image_format.value, quality, max_pixels),
              _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)
 
 
@@ -117,9 +120,10 @@ def sav_cmd(
     ray_address: RayAddress = None,
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
+    max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
     quiet_flag: Quiet = False,
 ):
     """Convert SAV annotations: frontal and bird's-eye 224x224 crops per vehicle line."""
     _convert(lambda s, o, opts, **kw: C.convert_sav(s, o, opts, split=split, **kw), src, out,
-             ("sav", None, shard_size, on_error.value, image_format.value, quality),
+             ("sav", None, shard_size, on_error.value, image_format.value, quality, max_pixels),
              _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)

@@ -20,7 +20,7 @@ from collections import OrderedDict
 from dataclasses import asdict, dataclass
 
 from ... import __version__
-from ..sources import fields, kitti
+from ..sources import fields, images, kitti
 from ..storage.store import Store
 
 DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
@@ -36,6 +36,7 @@ class Options:
     on_error: str = "fail"  # "fail" | "skip"
     image_format: str = "jpg"
     quality: int = 95
+    max_pixels: int = images.DEFAULT_MAX_PIXELS  # larger source frames are refused, from their header
 
     def __post_init__(self):
         if self.dataset not in ("kitti", "sav"):
@@ -48,6 +49,8 @@ class Options:
             raise ValueError(f"quality {self.quality} outside 1..100")
         if self.shard_size < 1:
             raise ValueError(f"shard size {self.shard_size} must be >= 1")
+        if self.max_pixels < 1:
+            raise ValueError(f"max_pixels {self.max_pixels} must be >= 1")
         if self.classes is not None:
             bad = [c for c in self.classes if c not in kitti.LABELED_CLASSES]
             if bad:

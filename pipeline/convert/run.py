@@ -26,7 +26,7 @@ from ... import __version__
 from .. import progress as P
 from ..format import manifest as M
 from ..geometry import targets as T
-from ..sources.discover import kitti_splits, sav_source
+from ..sources.discover import check_split_name, kitti_splits, sav_source
 from ..storage.files import canonical_json, read_document, sha256_stream
 from ..storage.store import Store
 from .executors import EXECUTORS, run_local, run_ray
@@ -35,7 +35,6 @@ from .plan import Options, Task, plan_kitti, plan_sav
 from .tasks import TaskResult
 
 _TMP = re.compile(r"^\..+\.tmp-")
-_SPLIT = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$")
 _V1_NAME = re.compile(r"^.+-\d{6}\.(tar|parquet|done\.json)$")
 
 
@@ -281,7 +280,6 @@ def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **r
 
 def convert_sav(src, out, opts: Options, *, split: str = "train", **run) -> dict:
     """SAV annotation file or folder (path or URL) -> shards at ``out``. Returns the manifest."""
-    if not _SPLIT.match(split):
-        raise ValueError(f"split name {split!r} is not a plain name (letters, digits, '_', '-', '.'; it names files)")
+    check_split_name(split)
     root, files = sav_source(str(src))
     return convert("sav", root, Store(out), lambda: plan_sav(root, files, split, opts), opts, **run)

@@ -73,7 +73,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
     if not objs:
         return dontcare  # nothing to crop: no need to decode the image
     P2 = kitti.parse_calib(_read(src, names["calib"]), src.display(names["calib"]))["P2"]
-    img = images.decode_image(_read(src, names["image"]), src.display(names["image"]))
+    img = images.decode_image(_read(src, names["image"]), src.display(names["image"]), max_pixels=opts.max_pixels)
     h, w = img.shape[:2]
     for obj in objs:
         window = crops.kitti_window(obj.bbox, w, h)
@@ -97,7 +97,8 @@ def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts
     def frame(name: str):
         if name not in decoded:
             try:
-                decoded[name] = images.decode_image(_read(src, ann_dir + name, confined=True), src.display(ann_dir + name))
+                decoded[name] = images.decode_image(_read(src, ann_dir + name, confined=True), src.display(ann_dir + name),
+                                                    max_pixels=opts.max_pixels)
             except InputError as e:
                 decoded[name] = e
         return decoded[name]
