@@ -1,5 +1,7 @@
 """The streaming reader: every sample once per epoch across ranks and workers, exact resume."""
 
+import json
+
 import pytest
 import torch
 from torch.utils.data import DataLoader
@@ -113,3 +115,92 @@ def test_images_selects_members(shards):
     assert "front" in x and "top" not in x and x["json"]["key"] == x["__key__"]
     raw = next(iter(open_dataset(shards, decode=False, images=())))
     assert sorted(raw) == sorted([f"{raw['__key__']}.json", "__key__", "__stream__", "__streams__", "__workers__", "__pos__"])
+
+
+# --- the loader: any collate, exact len, next epoch after a full pass, new layouts --------
+
+def _keys_collate(items):
+    """A user's collate that keeps nothing of the stream's bookkeeping."""
+    return [it["key"] for it in items]
+
+
+def test_loader_len_is_exact_and_epochs_advance(shards):
+    ds = open_dataset(shards, shuffle=True, seed=2, buffer_size=5, transform=keep)
+    loader = ds.loader(batch_size=16, num_workers=2, collate_fn=_keys_collate)
+    batches = list(loader)
+    # 90 samples in 12 shards: 2 streams of 6 shards, each batched on its own (partial last batches)
+    assert len(batches) == len(loader) == sum(-(-ds.stream_length(i, 2) // 16) for i in range(2))
+    e0 = [k for b in batches for k in b]
+    assert sorted(e0) == sorted(set(e0)) and len(e0) == 90 and ds.epoch == 1  # a full pass moves on
+    e1 = [k for b in loader for k in b]
+    assert sorted(e1) == sorted(e0) and e1 != e0 and ds.epoch == 2
+    assert len(ds.loader(batch_size=16, num_workers=2, drop_last=True)) == sum(ds.stream_length(i, 2) // 16 for i in range(2))
+
+
+def test_loader_state_is_exact_with_any_collate(shards):
+    def make():
+        return open_dataset(shards, shuffle=True, seed=9, buffer_size=6, transform=keep)
+
+    full = [k for b in make().loader(batch_size=4, num_workers=2, collate_fn=_keys_collate) for k in b]
+    a = make()
+    la = a.loader(batch_size=4, num_workers=2, collate_fn=_keys_collate)
+    head = []
+    for i, b in enumerate(la):
+        head += b  # a yielded batch counts as consumed: use it, then stop
+        if i == 6:
+            break
+    state = la.state_dict()
+    b = make()
+    lb = b.loader(batch_size=4, num_workers=2, collate_fn=_keys_collate)
+    lb.load_state_dict(json.loads(json.dumps(state)))  # a state survives JSON (checkpoints)
+    assert head + [k for x in lb for k in x] == full
+
+
+@pytest.mark.parametrize("before, after", [(2, 0), (0, 3), (3, 2)])
+def test_resume_with_another_number_of_workers_never_repeats_or_skips(shards, before, after):
+    def make():
+        return open_dataset(shards, shuffle=True, seed=4, buffer_size=5, transform=keep)
+
+    a = make()
+    la = a.loader(batch_size=4, num_workers=before, collate_fn=_keys_collate)
+    head = []
+    for i, b in enumerate(la):
+        head += b
+        if i == 8:
+            break
+    b = make()
+    b.load_state_dict(la.state_dict())
+    lb = b.loader(batch_size=4, num_workers=after, collate_fn=_keys_collate)
+    tail = [k for x in lb for k in x]
+    assert len(head) == 36 and sorted(head + tail) == sorted(set(head + tail)) and len(head + tail) == 90
+    assert b.epoch == 1  # the resumed epoch completed
+    # a second resume, mid-way through the new layout, back to the first one
+    c = make()
+    c.load_state_dict(la.state_dict())
+    lc = c.loader(batch_size=4, num_workers=after, collate_fn=_keys_collate)
+    mid = []
+    for i, x in enumerate(lc):
+        mid += x
+        if i == 2:
+            break
+    d = make()
+    d.load_state_dict(json.loads(json.dumps(lc.state_dict())))
+    rest = [k for x in d.loader(batch_size=4, num_workers=before, collate_fn=_keys_collate) for k in x]
+    assert sorted(head + mid + rest) == sorted(set(head + mid + rest)) and len(head + mid + rest) == 90
+
+
+def test_advance_explains_a_collate_that_dropped_the_stream_fields(shards):
+    ds = open_dataset(shards, transform=keep)
+    batch = next(iter(DataLoader(ds, batch_size=4, collate_fn=_keys_collate)))
+    with pytest.raises(ValueError, match=r"__stream__.*iterate ds.loader\(\.\.\.\) instead"):
+        ds.advance({"key": batch})
+
+
+def test_to_tensors_and_collate_make_model_batches(shards):
+    from monobev_data.pipeline.format.tensors import to_tensors
+
+    ds = open_dataset(shards, transform=to_tensors, images=("front",))
+    batch = next(iter(ds.loader(batch_size=8)))
+    assert batch["image"].shape == (8, 3, 224, 224) and batch["image"].dtype == torch.float32
+    assert batch["front_box"].shape == (8, 4) and batch["top_mask"].all() and not batch["target_mask"].any()
+    assert len(batch["key"]) == 8 and batch["key"][0].startswith("sav_")

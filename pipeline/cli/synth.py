@@ -10,7 +10,7 @@ import typer
 
 from ..synth import scenes, writers
 from ..synth.writers import MIN_SIZE
-from .common import fail
+from .common import Quiet, Workers, default_workers, fail, quiet
 
 app = typer.Typer(help="Synthetic, geometry-consistent scenes written in the native KITTI or SAV layout.",
                   no_args_is_help=True, pretty_exceptions_enable=False)
@@ -19,7 +19,6 @@ Out = Annotated[Path, typer.Argument(file_okay=False, help="Output folder (creat
 Frames = Annotated[int, typer.Option(min=1, help="Number of frames (SAV: frontal/bird's-eye pairs).")]
 Seed = Annotated[int, typer.Option(help="Random seed: same seed, frames and size give the same bytes.")]
 Size = Annotated[Optional[str], typer.Option(help="Image size WxH (default: KITTI 1242x375, SAV 1920x1080).")]
-Workers = Annotated[int, typer.Option(min=1, help="Worker processes (the output does not depend on it).")]
 
 
 def _size(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
@@ -34,21 +33,23 @@ def _size(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
     return size
 
 
-def _run(writer, out: Path, frames: int, seed: int, size, workers: int) -> None:
-    with fail():
-        s = writer(out, frames, seed, size=size, workers=workers)
+def _run(writer, out: Path, frames: int, seed: int, size, workers: int | None, quiet_flag: bool) -> None:
+    with quiet(quiet_flag), fail():
+        s = writer(out, frames, seed, size=size, workers=workers or default_workers(), progress=True)
     counts = s.get("objects") or {"vehicles": s.get("vehicles", 0)}
     typer.echo(f"{s['dataset']}: {s['frames']} frames {s['size'][0]}x{s['size'][1]} -> {out} "
                f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {s['frames_per_second']} frames/s)")
 
 
 @app.command("kitti")
-def kitti_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = 1):
+def kitti_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = None,
+              quiet_flag: Quiet = False):
     """KITTI object layout: training/{image_2,label_2,calib}, ImageSets/{train,val,trainval}.txt."""
-    _run(writers.write_kitti, out, frames, seed, _size(size, scenes.KITTI_SIZE), workers)
+    _run(writers.write_kitti, out, frames, seed, _size(size, scenes.KITTI_SIZE), workers, quiet_flag)
 
 
 @app.command("sav")
-def sav_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = 1):
+def sav_cmd(out: Out, frames: Frames = 100, seed: Seed = 0, size: Size = None, workers: Workers = None,
+            quiet_flag: Quiet = False):
     """SAV layout: NNNNNN.jpg + NNNNNN_b.jpg + annotations.txt (part-KKKK/ folders from 5000 frames)."""
-    _run(writers.write_sav, out, frames, seed, _size(size, scenes.SAV_SIZE), workers)
+    _run(writers.write_sav, out, frames, seed, _size(size, scenes.SAV_SIZE), workers, quiet_flag)

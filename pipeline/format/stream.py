@@ -320,7 +320,8 @@ class _TaggedCollate:
 class StreamLoader:
     """A DataLoader over a :class:`ShardStream` that counts what it delivers, whatever the
     collate, so ``state_dict()`` is exact; ``len()`` is the exact number of batches of this
-    rank's epoch; a full pass moves the stream to the next epoch.
+    rank's epoch; a full pass moves the stream to the next epoch. As with torchdata's
+    StatefulDataLoader, a batch counts as consumed once the loader has yielded it.
 
     ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`).
     Every batch comes from one worker's stream, as with any IterableDataset DataLoader.

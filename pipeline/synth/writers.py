@@ -36,6 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import progress as P
 from ..sources import kitti
 from ..sources.images import encode_image
 from ..storage.files import atomic_open, atomic_write
@@ -155,7 +156,7 @@ def _check(frames: int, size, workers: int) -> tuple[int, int]:
 
 # --- public writers --------------------------------------------------------------------
 
-def write_kitti(out: Path, frames: int, seed: int, size=synth.KITTI_SIZE, workers: int = 1) -> dict:
+def write_kitti(out: Path, frames: int, seed: int, size=synth.KITTI_SIZE, workers: int = 1, progress: bool = False) -> dict:
     """Write ``frames`` synthetic KITTI object frames under ``out``; returns a summary
     (frames, size, seed, workers, objects per class, seconds, frames_per_second)."""
     size = _check(frames, size, workers)
@@ -166,8 +167,10 @@ def write_kitti(out: Path, frames: int, seed: int, size=synth.KITTI_SIZE, worker
     t0 = time.perf_counter()
     counts: Counter = Counter()
     tasks = [(str(out), int(seed), size, a, b, width) for a, b in _chunks(frames, workers)]
-    for c in _run_chunks(_kitti_chunk, tasks, workers):
-        counts.update(c)
+    with P.bar("synth kitti", frames, "frame", enabled=progress) as bar:
+        for (a, b), c in zip(_chunks(frames, workers), _run_chunks(_kitti_chunk, tasks, workers)):
+            counts.update(c)
+            bar.update(b - a)
     ids = [f"{i:0{width}d}" for i in range(frames)]
     for name, sel in (("train", ids[0::2]), ("val", ids[1::2]), ("trainval", ids)):
         atomic_write(out / kitti.SPLIT_DIR / f"{name}.txt", "".join(s + "\n" for s in sel).encode())
@@ -177,7 +180,7 @@ def write_kitti(out: Path, frames: int, seed: int, size=synth.KITTI_SIZE, worker
             "frames_per_second": round(frames / dt, 2) if dt > 0 else None}
 
 
-def write_sav(out: Path, frames: int, seed: int, size=synth.SAV_SIZE, workers: int = 1) -> dict:
+def write_sav(out: Path, frames: int, seed: int, size=synth.SAV_SIZE, workers: int = 1, progress: bool = False) -> dict:
     """Write ``frames`` synthetic SAV frontal/bird's-eye pairs and annotation file(s) under
     ``out`` (layout: module docstring); returns a summary (frames, vehicles, annotation
     files, bev_m_per_px, seconds, frames_per_second)."""
@@ -191,7 +194,8 @@ def write_sav(out: Path, frames: int, seed: int, size=synth.SAV_SIZE, workers: i
     tasks = [(str(out), int(seed), size, a, b, width, frames)
              for a, b in _chunks(frames, workers, SAV_PART_SIZE if n_parts > 1 else None)]
     ann_files, vehicles = [], 0
-    with contextlib.ExitStack() as part:  # the open annotation file, committed when its part ends
+    with contextlib.ExitStack() as part, P.bar("synth sav", frames, "frame", enabled=progress) as bar:
+        # part: the open annotation file, committed when its part ends
         cur_dir, fh = None, None
         for chunk in _run_chunks(_sav_chunk, tasks, workers):
             for i, lines in chunk:
@@ -202,6 +206,7 @@ def write_sav(out: Path, frames: int, seed: int, size=synth.SAV_SIZE, workers: i
                     ann_files.append(str(d / SAV_ANNOTATIONS))
                 fh.write("".join(ln + "\n" for ln in lines).encode())
                 vehicles += len(lines)
+                bar.update(1)
     dt = time.perf_counter() - t0
     return {"dataset": "sav", "out": str(out), "frames": frames, "size": list(size), "seed": int(seed),
             "workers": workers, "vehicles": vehicles, "annotation_files": ann_files,

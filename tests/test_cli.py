@@ -1,0 +1,81 @@
+"""CLI conventions of the ecosystem: -h/--help, -V/--version, python -m, choices shown,
+errors naming the flag as typed, one workers default, progress that behaves."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+import monobev_data
+from builders import car, kitti_tree
+from monobev_data.pipeline import progress as P
+from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.cli.common import default_workers
+
+runner = CliRunner()
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+def plain(text: str) -> str:
+    """Rich's help boxes without colour codes and box characters."""
+    return re.sub(r"\x1b\[[0-9;]*m|[│╭╮╰╯─]", " ", text)
+
+
+@pytest.mark.parametrize("argv", [["-h"], ["--help"], ["convert", "-h"], ["convert", "kitti", "-h"], ["train", "-h"], ["eval-kitti", "-h"]])
+def test_help_with_h_and_help(argv):
+    r = run(*argv)
+    assert r.exit_code == 0 and "Usage:" in r.output
+
+
+def test_version_three_ways():
+    assert re.fullmatch(r"\d+\.\d+\.\d+", monobev_data.__version__)
+    for flag in ("-V", "--version"):
+        r = run(flag)
+        assert r.exit_code == 0 and r.output.strip() == monobev_data.__version__
+    p = subprocess.run([sys.executable, "-m", "monobev_data", "--version"], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == monobev_data.__version__
+
+
+def test_choices_are_shown_and_a_bad_choice_names_the_flag():
+    text = " ".join(plain(run("convert", "kitti", "--help").output).split())
+    for choice in ("fail|skip", "jpg|png", "local|ray"):  # Typer 0.29 shows <fail|skip>, older [fail|skip]
+        assert choice in text, choice
+    r = run("convert", "kitti", "/nowhere", "/tmp/x", "--on-error", "ignore")
+    assert r.exit_code == 2 and "--on-error" in plain(r.output) and "'ignore' is not one of" in plain(r.output)
+    assert "on_error" not in r.output
+
+
+def test_one_workers_default(monkeypatch):
+    assert default_workers() == len(os.sched_getaffinity(0))
+    for argv in (["convert", "kitti", "--help"], ["convert", "sav", "--help"], ["synth", "kitti", "--help"], ["synth", "sav", "--help"]):
+        assert "the CPU cores this process may use" in " ".join(plain(run(*argv).output).split()), argv
+
+
+def test_progress_is_plain_lines_off_a_terminal(capsys, monkeypatch):
+    monkeypatch.setattr(P, "INTERVAL_S", 0.0)
+    with P.bar("convert kitti", 4, "obj") as b:
+        for _ in range(4):
+            b.update(1)
+    err = capsys.readouterr().err
+    assert "\r" not in err and err.splitlines()[-1].startswith("convert kitti: 4/4 obj (100%)")
+    monkeypatch.setattr(P, "QUIET", True)
+    with P.bar("x", 2) as b:
+        b.update(2)
+    assert capsys.readouterr().err == ""
+
+
+def test_quiet_and_the_summary(tmp_path, monkeypatch):
+    monkeypatch.setattr(P, "INTERVAL_S", 0.0)  # would print a line per frame
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
+    r = run("convert", "kitti", src, tmp_path / "o", "--workers", 1, "--quiet")
+    assert r.exit_code == 0 and r.output.splitlines()[0].startswith("kitti: 1 samples") and "obj/s" not in r.output
+    r = run("synth", "sav", tmp_path / "s", "--frames", 2, "--size", "160x90", "-q")
+    assert r.exit_code == 0 and "frame/s" not in r.output and r.output.startswith("sav: 2 frames")
