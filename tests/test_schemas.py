@@ -97,3 +97,24 @@ def test_shard_writer_validates_per_its_setting(tmp_path):
         w.add({**bad, "key": "first"}, {})
     w.abort()
     assert not list(tmp_path.rglob(".*tmp*"))
+
+
+def test_the_format_page_documents_every_field():
+    from conftest import ROOT
+
+    page = (ROOT / "schemas" / "README.md").read_text()
+    doc = schemas.load(schemas.SAMPLE_SCHEMA)
+    for name in list(doc["properties"]) + list(doc["x-table-columns"]):
+        assert f"| `{name}` |" in page, name
+    for name in schemas.load(schemas.MANIFEST_SCHEMA)["required"]:
+        assert f"`{name}`" in page, name
+    for formula in ("X = x / 40", "Z = (z - 50) / 50", "u = x / 40", "v = 1 - z / 50", "int(rel * size)", "floor(x1)"):
+        assert formula in page, formula
+
+
+def test_code_cites_the_format_page_not_a_file_outside_the_repository():
+    from conftest import ROOT
+
+    hits = [f"{p.relative_to(ROOT)}:{i}" for top in ("pipeline", "train", "schemas") for p in (ROOT / top).rglob("*.py")
+            for i, line in enumerate(p.read_text().splitlines(), 1) if "SPEC" in line]
+    assert not hits, hits

@@ -1,4 +1,4 @@
-"""The paper's four-branch model (SPEC section 6) and its two stage losses.
+"""The paper's four-branch model and its two stage losses.
 
     image (B,3,224,224) --BR-1 ResNet, no FC, global avg pool--> feat (B,D)   D = 2048 (resnet50), 512 (resnet18/34)
     front_box (B,4)     --BR-2 4 FC---------------------------> enc  (B,256)

@@ -1,4 +1,4 @@
-"""Normalised targets and boxes (SPEC section 3, paper Eq. 1), with exact inverses.
+"""Normalised targets and boxes (paper Eq. 1; ``schemas/README.md``, Targets), with exact inverses.
 
 Conventions, in one place:
 
@@ -135,7 +135,7 @@ def alpha_from_rotation(rotation_y: float, x: float, z: float) -> float:
     return wrap_angle(rotation_y - math.atan2(x, z))
 
 
-# --- horizontal flip (SPEC 3): applied to a sample's annotation with its crop ---------
+# --- horizontal flip (schemas/README.md, Frames and angles): with the crop, the annotation --
 
 def flip_box(box) -> list[float]:
     """Mirror a [-1, 1] box about u = 0; the corners swap so x1 < x2 still holds."""

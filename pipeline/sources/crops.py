@@ -1,4 +1,4 @@
-"""Crop windows (SPEC 4) and the crop itself: integer windows, then a bilinear 224x224 resize."""
+"""Crop windows (``schemas/README.md``, Crops) and the crop itself: integer windows, then a bilinear 224x224 resize."""
 
 from __future__ import annotations
 

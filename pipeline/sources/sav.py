@@ -1,6 +1,6 @@
 """SAV (surround vehicles awareness, GTA V) annotation lines: a pure parser and a streamer.
 
-One vehicle a line, comma separated (SPEC 2)::
+One vehicle a line, comma separated (the SAV sample line)::
 
     004190.jpg, 004190_b.jpg, 000694048, 004067225593, 20.367, 229.760,
     0.535, 0.503, 0.618, 0.544, 0.549, 0.021, 0.679, 0.190

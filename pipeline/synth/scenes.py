@@ -298,7 +298,7 @@ def sav_boxes(obj: SceneObject, P, size) -> tuple[np.ndarray, np.ndarray]:
 
 
 def sav_line(front_name: str, bev_name: str, obj: SceneObject, P, size) -> str:
-    """One SAV annotation line (14 comma-separated fields, SPEC section 2)."""
+    """One SAV annotation line (14 comma-separated fields, as ``sources.sav`` parses them)."""
     fb, bb = sav_boxes(obj, P, size)
     dist = math.hypot(obj.loc[0], obj.loc[2])
     nums = ", ".join(f"{round(float(c), 3) + 0.0:.3f}" for c in (*fb, *bb))
