@@ -2,16 +2,15 @@
 
 Version 2 rows in a shard's table hold each member's size and sha256 (first 32 hex); the
 manifest holds the table's own sha256. :func:`read_shard` streams the tar once and checks,
-as it goes: the table against the manifest, every sample's key against the table's order,
-every member it reads against the row, and at the end the sample count and the byte
-count against the manifest. Anything else raises :class:`InputError` naming the shard.
+as it goes: its size and its table against the manifest, every header's checksum, every
+sample's key against the table's order, every member it reads against the row, and at the
+end the sample count. Anything else raises :class:`InputError` naming the shard.
 Version 1 shards (no member digests) get the count and size checks.
 """
 
 from __future__ import annotations
 
 import hashlib
-import tarfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -39,91 +38,158 @@ class Shard:
         return f"{self.url}|{self.name}"
 
 
-class _Counting:
-    """A read-only file wrapper that counts the bytes read through it."""
-
-    def __init__(self, f):
-        self._f, self.n = f, 0
-
-    def read(self, size=-1):
-        b = self._f.read(size)
-        self.n += len(b)
-        return b
-
-
 def shards_of(url: str, manifest: dict, split: str | None = None) -> list[Shard]:
     """The shards a manifest lists (of one split), in manifest order."""
     return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None)
             for s in manifest["shards"] if split is None or s["split"] == split]
 
 
-def expected_members(shard: Shard) -> dict[str, dict[str, tuple[int, str]]] | None:
-    """{key: {member ext: (bytes, sha256[:32])}} in shard order, from its (checked) table;
-    None for a version 1 shard."""
+def expected_members(shard: Shard) -> dict[str, list] | None:
+    """The shard's table columns key, members, member_bytes, member_sha256 (lists in shard
+    order), from its table once that matches the manifest; None for a version 1 shard."""
     if shard.table is None:
         return None
     store = Store(shard.url)
     data = store.read_bytes(shard.table["name"])
     if len(data) != shard.table["bytes"] or hashlib.sha256(data).hexdigest() != shard.table["sha256"]:
         raise InputError(store.display(shard.table["name"]), None, "table does not match the manifest (changed or torn)")
-    t = pq.read_table(pa.BufferReader(data), columns=["key", "members", "member_bytes", "member_sha256"]).to_pydict()
-    return {k: dict(zip(m, zip(b, h))) for k, m, b, h in zip(t["key"], t["members"], t["member_bytes"], t["member_sha256"])}
+    return pq.read_table(pa.BufferReader(data), columns=["key", "members", "member_bytes", "member_sha256"]).to_pydict()
 
 
-def read_shard(shard: Shard, keep: np.ndarray | None = None, wanted: Callable[[str], bool] | None = None, *,
+class MalformedTar(ValueError):
+    """Bytes that are not a tar as this format writes it."""
+
+
+_BLOCK = 512
+_ZERO = bytes(_BLOCK)
+
+
+def _octal(field: bytes) -> int:
+    text = field.split(b"\0", 1)[0].strip()
+    try:
+        return int(text, 8) if text else 0
+    except ValueError:
+        raise MalformedTar(f"header field {field!r} is not octal") from None
+
+
+class TarStream:
+    """Sequential reads of a tar shard as the writer makes them: ustar headers (PAX ``x``
+    records for long names), regular files only, every header's checksum checked.
+    Python's tarfile accepts far more and costs ~40% of a crop's decode per sample; this
+    reads only what the format writes and refuses the rest as :class:`MalformedTar`."""
+
+    def __init__(self, f):
+        self.f, self.pos = f, 0
+        self._seek = getattr(f, "seekable", lambda: False)()
+
+    def _read(self, n: int) -> bytes:
+        b = self.f.read(n)
+        if len(b) != n:
+            raise MalformedTar(f"unexpected end of data at byte {self.pos + len(b)}")
+        self.pos += n
+        return b
+
+    def next(self) -> tuple[str, int] | None:
+        """(name, size) of the next member, or None at the end-of-archive block."""
+        name = None
+        while True:
+            at = self.pos
+            hdr = self._read(_BLOCK)
+            if hdr == _ZERO:
+                return None
+            if _octal(hdr[148:156]) != sum(hdr[:148]) + sum(hdr[156:]) + 8 * 32:
+                raise MalformedTar(f"header checksum mismatch at byte {at}")
+            size, kind = _octal(hdr[124:136]), hdr[156:157]
+            if kind == b"x":  # PAX extended header: "<len> <key>=<value>\n" records
+                for rec in self.data(size).decode("utf-8", "replace").splitlines():
+                    key, _, value = rec.partition(" ")[2].partition("=")
+                    if key == "path":
+                        name = value
+                continue
+            if kind not in (b"0", b"\0"):
+                raise MalformedTar(f"member of type {kind!r} at byte {at}: only regular files belong in a shard")
+            if name is None:
+                name = hdr[:100].split(b"\0", 1)[0].decode("utf-8", "replace")
+                prefix = hdr[345:500].split(b"\0", 1)[0]
+                if prefix:
+                    name = prefix.decode("utf-8", "replace") + "/" + name
+            return name, size
+
+    def data(self, size: int) -> bytes:
+        """The member's ``size`` bytes (its padding read with them, in one call)."""
+        pad = -size % _BLOCK
+        return self._read(size + pad)[:size] if pad else self._read(size)
+
+    def skip(self, size: int) -> None:
+        n = size + (-size % _BLOCK)
+        if self._seek:
+            self.f.seek(n, 1)
+            self.pos += n
+        else:
+            while n:
+                n -= len(self._read(min(n, 1 << 20)))
+
+
+def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, ...] | None = None, *,
                verify: bool = True) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {member name: bytes}) of the shard's samples where ``keep`` (a bool mask over
-    its samples; default all), with only the members ``wanted(name)`` accepts read (default
-    all); the rest is passed over unread. ``verify``: check members against the table."""
+    its samples; default all), with only the image members named in ``images`` (e.g.
+    ``("front",)``; default all) read, besides the JSON; the rest is passed over unread.
+    ``verify``: check every member read against its table row."""
     store = Store(shard.url)
     where = store.display(shard.name)
-    keep = np.ones(shard.samples, bool) if keep is None else keep
-    expected = expected_members(shard) if verify else None
-    order = list(expected) if expected is not None else None
-    if order is not None and len(order) != shard.samples:
-        raise InputError(where, None, f"its table has {len(order)} rows, the manifest lists {shard.samples} samples")
+    keep = [True] * shard.samples if keep is None else keep.tolist()
+    exp = expected_members(shard) if verify else None
+    if exp is not None and len(exp["key"]) != shard.samples:
+        raise InputError(where, None, f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    skip_exts = set()  # image members not wanted: known from the first sample's names
 
     def bad(reason: str) -> InputError:
         return InputError(where, None, reason)
 
-    index, key, members = -1, None, {}
+    index, key, members, take = -1, None, {}, False
     try:
-        with store.open(shard.name, "rb", block_size=1 << 22) as raw:
-            size = getattr(raw, "size", None)
+        with store.open(shard.name, "rb", block_size=1 << 22) as f:
+            size = getattr(f, "size", None)
             size = store.size(shard.name) if size is None else size
             if size != shard.bytes:
                 raise bad(f"{size} bytes, the manifest lists {shard.bytes}")
-            f = _Counting(raw)
-            with tarfile.open(fileobj=f, mode="r|") as tf:
-                for m in tf:
-                    if not m.isfile() or "." not in m.name or "/" in m.name:
-                        raise bad(f"unexpected tar member {m.name!r}")
-                    k, ext = m.name.split(".", 1)
-                    if k != key:
-                        if key is not None and keep[index]:
-                            yield key, members
-                        index, key, members = index + 1, k, {}
-                        if index >= shard.samples:
-                            raise bad(f"more than the {shard.samples} samples the manifest lists")
-                        if order is not None and order[index] != k:
-                            raise bad(f"sample {index} is {k!r}, its table says {order[index]!r}")
-                    if not keep[index] or (wanted is not None and not wanted(m.name)):
-                        continue
-                    data = tf.extractfile(m).read()
-                    if expected is not None:
-                        size_sha = expected[k].get(ext)
-                        if size_sha is None:
-                            raise bad(f"member {m.name!r} is not in its table row")
-                        if len(data) != size_sha[0] or member_digest(data) != size_sha[1]:
-                            raise bad(f"member {m.name!r} does not match its table row (changed or corrupt)")
-                    members[m.name] = data
-            if key is not None and keep[index]:
+            tar = TarStream(f)
+            while (member := tar.next()) is not None:
+                name, n = member
+                k, dot, ext = name.partition(".")
+                if not dot or "/" in name:
+                    raise bad(f"unexpected tar member {name!r}")
+                if k != key:
+                    if take:
+                        yield key, members
+                    index, key, members = index + 1, k, {}
+                    if index >= shard.samples:
+                        raise bad(f"more than the {shard.samples} samples the manifest lists")
+                    if exp is not None and exp["key"][index] != k:
+                        raise bad(f"sample {index} is {k!r}, its table says {exp['key'][index]!r}")
+                    take = keep[index]
+                if not take or ext in skip_exts:
+                    tar.skip(n)
+                    continue
+                if images is not None and ext != "json" and ext.split(".", 1)[0] not in images:
+                    skip_exts.add(ext)
+                    tar.skip(n)
+                    continue
+                data = tar.data(n)
+                if exp is not None:
+                    try:
+                        j = exp["members"][index].index(ext)
+                    except ValueError:
+                        raise bad(f"member {name!r} is not in its table row") from None
+                    if n != exp["member_bytes"][index][j] or member_digest(data) != exp["member_sha256"][index][j]:
+                        raise bad(f"member {name!r} does not match its table row (changed or corrupt)")
+                members[name] = data
+            if take:
                 yield key, members
-            while f.read(1 << 20):  # the tar's end padding
-                pass
-            if f.n != shard.bytes:
-                raise bad(f"{f.n} bytes read, the manifest lists {shard.bytes}")
-    except (tarfile.TarError, EOFError) as e:
+            if tar.pos > shard.bytes:
+                raise bad(f"{tar.pos} bytes read, the manifest lists {shard.bytes}")
+    except MalformedTar as e:
         raise bad(f"truncated or malformed tar ({e})") from None
     if index + 1 != shard.samples:
         raise bad(f"{index + 1} samples, the manifest lists {shard.samples}")

@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..sources.images import decode_rgb
+from ..sources.images import decode_crop
 from ..storage.files import check_document
 from ..storage.store import Store
 from . import manifest as M
@@ -80,7 +80,7 @@ def decode_sample(members: dict[str, bytes]) -> dict:
         if ext == "json":
             out["json"] = json.loads(data)
         elif ext.endswith(("jpg", "png")):
-            out[ext.split(".")[0]] = decode_rgb(data, name)
+            out[ext.split(".")[0]] = decode_crop(data, name)
     return out
 
 
@@ -246,14 +246,8 @@ class ShardStream(IterableDataset):
         return sum(self.stream_length(rank * w + i, world_size * w) for i in range(w))
 
     # --- reading --------------------------------------------------------------------
-    def _wanted(self, name: str) -> bool:
-        if self.images is None:
-            return True
-        ext = name.split(".", 1)[1]
-        return not ext.endswith(("jpg", "png")) or ext.split(".")[0] in self.images
-
     def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
-        return read_shard(self.shards[i], keep, self._wanted, verify=self.verify)
+        return read_shard(self.shards[i], keep, self.images, verify=self.verify)
 
     def _items(self, shard_ids: list[int], every: int, offset: int, first: int):
         """The stream's items (key, members) from item ``first`` on, in shard order; shards

@@ -190,6 +190,17 @@ def decode_rgb(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) 
     return cv2.cvtColor(decode_image(data, path, max_pixels=max_pixels), cv2.COLOR_BGR2RGB)
 
 
+def decode_crop(data: bytes, path: str) -> np.ndarray:
+    """A shard's crop member -> (H, W, 3) uint8 RGB, straight from the decoder.
+
+    For bytes the reader has checked against their table row (size and sha256), so none of
+    :func:`decode_image`'s checks of strangers' files is needed on this hot path."""
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
+    if img is None or img.size == 0:
+        raise InputError(path, None, "unreadable image (decoder failed)")
+    return img
+
+
 def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_params: list[int] | None = None) -> bytes:
     """(H, W, 3) uint8 BGR -> JPEG or PNG bytes (deterministic for the same libjpeg/libpng).
 
