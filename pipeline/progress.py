@@ -34,6 +34,7 @@ class Bar:
         self._t0 = self._last = time.monotonic()
         self._n0 = initial
         if self.enabled and sys.stderr.isatty():
+            tqdm.monitor_interval = 0  # no monitor thread: a single-threaded driver may fork its pool
             self._tqdm = tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=False, dynamic_ncols=True,
                               mininterval=0.5)
 

@@ -227,3 +227,48 @@ def test_output_that_is_a_file_or_unwritable_is_one_line(tmp_path, kitti_root, m
     r = run("convert", "kitti", kitti_root, tmp_path / "out", "--workers", 1)
     assert r.exit_code == 1 and "No space left on device" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "out/manifest.json").exists()
+
+
+def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_path, monkeypatch):
+    """Fewer shards than workers: the shard's parts run in the pool and the driver writes
+    the shard from them in order, byte for byte what one process writes."""
+    from concurrent.futures import Future
+
+    from monobev_data.pipeline.convert import executors
+
+    submitted = []
+
+    class InProcess:  # a pool that runs jobs here and records what it was given
+        def __init__(self, n, **kw):
+            self.n = n
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def submit(self, fn, *args):
+            submitted.append((fn.__name__, self.n))
+            f = Future()
+            f.set_result(fn(*args))
+            return f
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert run("convert", "kitti", kitti_root, one, "--workers", 1).exit_code == 0
+    monkeypatch.setattr(executors, "ProcessPoolExecutor", InProcess)
+    r = run("convert", "kitti", kitti_root, two, "--workers", 2)
+    assert r.exit_code == 0, r.output
+    assert tree_bytes(one) == tree_bytes(two)
+    assert {name for name, _ in submitted} == {"part_job"} and len(submitted) >= 4 and {n for _, n in submitted} == {2}
+
+
+def test_parts_partition_a_task_evenly():
+    from monobev_data.pipeline.convert.plan import MAX_PARTS, _cut
+
+    units = [(f"{i:06d}", 1 + i % 3, b"") for i in range(40)]
+    (task,) = _cut(units, "train", 10_000)
+    flat = [u for part in task.parts for u in part]
+    assert tuple(flat) == task.units and len(task.parts) == MAX_PARTS
+    sizes = [sum(1 + int(u) % 3 for u in part) for part in task.parts]
+    assert max(sizes) - min(sizes) <= 3

@@ -283,7 +283,7 @@ def test_killing_the_driver_ends_its_workers(tmp_path):
     kids: list[int] = []
     for _ in range(200):  # until the pool is up
         time.sleep(0.05)
-        kids = [k for k in _children(p.pid) if "spawn_main" in (Path("/proc") / str(k) / "cmdline").read_text()]
+        kids = _children(p.pid)  # the pool's workers (forked or spawned)
         if len(kids) >= 2 or p.poll() is not None:
             break
     assert len(kids) >= 2, "the pool never started"

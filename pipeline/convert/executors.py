@@ -7,12 +7,14 @@ send their counts back through a queue, a few times a second).
 
 Pool workers watch the driver: if it dies (kill -9), they exit within a second instead of
 running on as orphans (and so does multiprocessing's resource tracker, once they are gone).
+The pool forks where that is safe (:func:`pool_context`), else spawns.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -23,7 +25,7 @@ from ..format import manifest as M
 from ..storage.files import canonical_json
 from ..storage.store import Store
 from .plan import Options, Task
-from .tasks import TaskResult, run_task
+from .tasks import PartResult, TaskResult, assemble, run_part, run_task
 
 EXECUTORS = ("local", "ray")
 _SENTINEL = None
@@ -64,6 +66,23 @@ def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, queu
     return result.to_json()
 
 
+def part_job(src_url: str, task: Task, part: int, opts: Options) -> PartResult:
+    """One part of a task in a pool worker (progress through the worker's queue)."""
+    report = Throttle(_progress_queue.put) if _progress_queue is not None else None
+    try:
+        return run_part(src_url, task, part, opts, report)
+    finally:
+        if report is not None:
+            report.flush()
+
+
+def finish_parts(out: Store, task: Task, opts: Options, parts: list[PartResult]) -> dict:
+    """Write a task's shard from its parts (in the driver), then its sidecar."""
+    result = assemble(out.url, task, parts)
+    out.write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), sidecar_bytes(task, opts, result))
+    return result.to_json()
+
+
 def _watch_parent(parent: int) -> None:
     while True:
         time.sleep(0.5)
@@ -84,21 +103,37 @@ def _drain(queue, progress) -> None:
 
 
 def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress):
-    if workers <= 1 or len(todo) <= 1:
+    """Tasks in a pool of ``workers`` processes. With fewer tasks than workers, the tasks'
+    parts run in the pool instead and the driver writes each shard from them, in order
+    (the same bytes), so a small dataset still uses every worker."""
+    if workers <= 1 or not todo:
         for t in todo:
             result = run_task(src.url, out.url, t, opts, progress)
             out.write_bytes(M.sidecar_name(M.shard_stem(t.split, t.index)), sidecar_bytes(t, opts, result))
             done(t, result.to_json())
         return
-    # spawn, not fork: the parent may hold threads (tqdm, s3fs's event loop).
-    ctx = mp.get_context("spawn")
+    split = len(todo) < workers and sum(len(t.parts) for t in todo) > len(todo)
+    ctx = pool_context()
     queue = ctx.SimpleQueue()
+    # the drain thread starts after the pool's first submit, which forks every worker
     drain = threading.Thread(target=_drain, args=(queue, progress), daemon=True)
-    drain.start()
     try:
-        with ProcessPoolExecutor(min(workers, len(todo)), mp_context=ctx, initializer=_worker_init,
+        jobs = sum(len(t.parts) for t in todo) if split else len(todo)
+        with ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
                                  initargs=(queue, os.getpid())) as pool:
+            if split:
+                futs = {t: [pool.submit(part_job, src.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
+                drain.start()
+                try:
+                    for t, parts in futs.items():  # in order: the first bad input in order fails the run
+                        done(t, finish_parts(out, t, opts, [f.result() for f in parts]))
+                except BaseException:
+                    for f in (f for fs in futs.values() for f in fs):
+                        f.cancel()
+                    raise
+                return
             futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
+            drain.start()
             try:
                 for fut in as_completed(futs):
                     done(futs[fut], fut.result())
@@ -107,8 +142,20 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                     f.cancel()
                 raise
     finally:
-        queue.put(_SENTINEL)
-        drain.join(timeout=5)
+        if drain.is_alive():
+            queue.put(_SENTINEL)
+            drain.join(timeout=5)
+
+
+def pool_context():
+    """fork where it is safe, else spawn. A forked worker starts in milliseconds with every
+    module already imported; a spawned one imports cv2, numpy and pyarrow again (~0.3 s
+    each, measured: 1.45x -> 1.17x of the decode floor for 200 KITTI frames on 2 workers).
+    Forking is safe only from a single-threaded process (a thread's held locks would be
+    inherited) that has not loaded torch (its OpenMP pool does not survive a fork)."""
+    if sys.platform.startswith("linux") and threading.active_count() == 1 and "torch" not in sys.modules:
+        return mp.get_context("fork")
+    return mp.get_context("spawn")
 
 
 def run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress,

@@ -70,6 +70,10 @@ class Task:
     units: tuple
     planned: int  # candidate objects, for progress and balancing
     inputs: str = ""  # sha256 of what the task reads (see the module docstring)
+    # The units cut into up to MAX_PARTS consecutive runs of about equal objects, so that
+    # fewer shards than workers still keep every worker busy (see executors.run_local).
+    # They partition ``units`` and do not change the output, so the fingerprint ignores them.
+    parts: tuple = ()
 
     def fingerprint(self, opts: Options) -> str:
         """Identifies the work: a resumed run keeps a shard only if this matches."""
@@ -78,18 +82,43 @@ class Task:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _cut(units, split: str, shard_size: int) -> list[Task]:
-    """``units``: (unit, candidate objects, digest bytes of its inputs) in order -> tasks."""
-    tasks, cur, n, h = [], [], 0, hashlib.sha256()
+MAX_PARTS = 16
+
+
+def _parts(units: list, counts: list[int], merge) -> tuple:
+    """Consecutive runs of ``units`` with about equal objects (at most MAX_PARTS)."""
+    total = sum(counts)
+    k = max(1, min(MAX_PARTS, len(units)))
+    parts, cur, acc = [], [], 0
+    for unit, c in zip(units, counts):
+        cur.append(unit)
+        acc += c
+        if len(parts) < k - 1 and acc * k >= total * (len(parts) + 1):
+            parts.append(merge(tuple(cur)))
+            cur = []
+    if cur or not parts:
+        parts.append(merge(tuple(cur)))
+    return tuple(parts)
+
+
+def _cut(units, split: str, shard_size: int, merge=tuple) -> list[Task]:
+    """``units``: (unit, candidate objects, digest bytes of its inputs) in order -> tasks.
+    ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined)."""
+    tasks, cur, counts, n, h = [], [], [], 0, hashlib.sha256()
+
+    def close():
+        tasks.append(Task(split, len(tasks), merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge)))
+
     for unit, count, digest in units:
         cur.append(unit)
+        counts.append(count)
         n += count
         h.update(digest)
         if n >= shard_size:
-            tasks.append(Task(split, len(tasks), tuple(cur), n, h.hexdigest()))
-            cur, n, h = [], 0, hashlib.sha256()
+            close()
+            cur, counts, n, h = [], [], 0, hashlib.sha256()
     if cur or not tasks:
-        tasks.append(Task(split, len(tasks), tuple(cur), n, h.hexdigest()))
+        close()
     return tasks
 
 
@@ -200,4 +229,4 @@ def _merge_ranges(units: tuple) -> tuple:
 def plan_sav(src: Store, files: list[str], split: str, opts: Options) -> list[Task]:
     stats = InputStats(src)
     groups = (g for rel in files for g in sav_frame_groups(src, rel, stats))
-    return [Task(t.split, t.index, _merge_ranges(t.units), t.planned, t.inputs) for t in _cut(groups, split, opts.shard_size)]
+    return _cut(groups, split, opts.shard_size, _merge_ranges)

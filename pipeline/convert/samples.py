@@ -50,9 +50,9 @@ def kitti_sample(obj: KittiObject, *, frame: str, split: str, source: str, image
                  P2: list[float], window: tuple[int, int, int, int]) -> dict:
     """Sample dict of one labeled (non-DontCare) KITTI object; ``image_size`` = (w, h) px."""
     w, h = image_size
-    target = [float(v) for v in T.encode_target(obj.location, obj.dimensions_hwl, obj.rotation_y)]
+    target = T.encode_target(obj.location, obj.dimensions_hwl, obj.rotation_y)
     mask = [True] * 8
-    top = [float(v) for v in T.kitti_top_box(obj.location, obj.dimensions_hwl, obj.rotation_y)]
+    top = T.kitti_top_box(obj.location, obj.dimensions_hwl, obj.rotation_y)
     return {
         "key": kitti_key(frame, obj.line),
         "dataset": "kitti", "split": split, "frame": frame, "source": source,

@@ -142,8 +142,39 @@ def _sav_groups(src: Store, units: tuple, reject):
             yield rel, group
 
 
+@dataclass
+class PartResult:
+    """What one part of a task converted: its samples (sample dict, encoded members) in
+    order, with the rejects, out-of-range tally and DontCare count it met."""
+
+    samples: list = field(default_factory=list)
+    rejects: list[dict] = field(default_factory=list)
+    out_of_range: dict = field(default_factory=dict)
+    dontcare: int = 0
+
+    def add(self, sample: dict, files: dict[str, bytes]) -> None:  # a sink, like ShardWriter
+        self.samples.append((sample, files))
+
+
+def _convert(src: Store, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
+    """Convert ``units`` (frames or annotation ranges) into ``sink.add(sample, files)``,
+    in order; returns the DontCare count."""
+    dontcare = 0
+    if opts.dataset == "kitti":
+        for frame in units:
+            try:
+                dontcare += _kitti_frame(src, frame, split, opts, reject, sink, oor, report)
+            except InputError as e:
+                reject(e)
+    else:
+        for rel, group in _sav_groups(src, units, reject):
+            _sav_group(src, rel, group, split, opts, reject, sink, oor)
+            report(len(group))
+    return dontcare
+
+
 def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None) -> TaskResult:
-    """Convert one shard task: its tar into ``shards/``, its table into the staging area.
+    """Convert one shard task: its tar and its table, staged (see ``format.manifest``).
 
     Arguments are plain data (URLs, dataclasses), so this runs in any process or on Ray.
     ``report(n)``: called after each frame with the objects it held (progress).
@@ -154,20 +185,38 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None)
     src, out = Store(src_url), Store(out_url)
     reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
-    dontcare = 0
     writer = ShardWriter(out, task.split, task.index)
     try:
-        if opts.dataset == "kitti":
-            for frame in task.units:
-                try:
-                    dontcare += _kitti_frame(src, frame, task.split, opts, reject, writer, oor, report)
-                except InputError as e:
-                    reject(e)
-        else:
-            for rel, group in _sav_groups(src, task.units, reject):
-                _sav_group(src, rel, group, task.split, opts, reject, writer, oor)
-                report(len(group))
+        dontcare = _convert(src, task.units, task.split, opts, reject, writer, oor, report)
     except BaseException:
         writer.abort()
         raise
     return TaskResult(writer.close(), reject.items, dict(oor), dontcare)
+
+
+def run_part(src_url: str, task: Task, part: int, opts: Options, report=None) -> PartResult:
+    """Convert part ``part`` of a task (its ``parts[part]`` units) into memory; the driver
+    writes the parts of a shard in order (:func:`assemble`), so the bytes equal
+    :func:`run_task`'s."""
+    report = report or (lambda n: None)
+    result = PartResult()
+    reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
+    oor: Counter = Counter()
+    result.dontcare = _convert(Store(src_url), task.parts[part], task.split, opts, reject, result, oor, report)
+    result.rejects, result.out_of_range = reject.items, dict(oor)
+    return result
+
+
+def assemble(out_url: str, task: Task, parts: list[PartResult]) -> TaskResult:
+    """The shard of a task from its parts' results, in part order."""
+    writer = ShardWriter(Store(out_url), task.split, task.index)
+    oor: Counter = Counter()
+    try:
+        for p in parts:
+            for sample, files in p.samples:
+                writer.add(sample, files)
+            oor.update(p.out_of_range)
+    except BaseException:
+        writer.abort()
+        raise
+    return TaskResult(writer.close(), [r for p in parts for r in p.rejects], dict(oor), sum(p.dontcare for p in parts))

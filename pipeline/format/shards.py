@@ -10,7 +10,6 @@ and the manifest are :mod:`.manifest`'s.
 from __future__ import annotations
 
 import hashlib
-import io
 import os
 import tarfile
 import tempfile
@@ -24,6 +23,49 @@ from monobev_data import schemas
 from ..storage.files import HashingWriter, canonical_json
 from ..storage.store import Store
 from .manifest import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
+
+
+_BLOCK, _RECORD = 512, 20 * 512  # tar block; tarfile pads an archive to whole records
+_NUL = b"\0"
+
+
+def tar_header(name: str, size: int) -> bytes:
+    """The header block(s) of a regular member with the format's fixed metadata (mode 0444,
+    uid/gid 0, mtime 0, no user names): exactly what ``tarfile`` writes in PAX format.
+
+    An ASCII name of at most 100 characters gets a plain ustar header, built here (tarfile
+    costs ~6% of a conversion on headers alone); any other name goes through tarfile for
+    its PAX record (tests/test_format.py checks both against tarfile byte for byte).
+    """
+    raw = name.encode("ascii", "replace")
+    if len(raw) > 100 or not name.isascii():
+        info = tarfile.TarInfo(name)
+        info.size, info.mtime, info.mode, info.uid, info.gid, info.uname, info.gname = size, 0, 0o444, 0, 0, "", ""
+        return info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
+    buf = b"".join((raw.ljust(100, _NUL), b"0000444\0", b"0000000\0", b"0000000\0", b"%011o\0" % size,
+                    b"00000000000\0", b"        ", b"0", _NUL * 100, b"ustar\x0000", _NUL * 80, _NUL * 155)).ljust(_BLOCK, _NUL)
+    return buf[:148] + b"%06o\0" % sum(buf) + buf[155:]
+
+
+class TarWriter:
+    """A tar archive written member by member to a binary file, as tarfile would write it
+    with :func:`tar_header` (each member padded to 512 bytes; two zero blocks at the end,
+    then zeros to a whole 10240-byte record)."""
+
+    def __init__(self, f):
+        self.f, self.offset = f, 0
+
+    def add(self, name: str, data: bytes) -> None:
+        pad = -len(data) % _BLOCK
+        chunk = b"".join((tar_header(name, len(data)), data, _NUL * pad))
+        self.f.write(chunk)
+        self.offset += len(chunk)
+
+    def close(self) -> None:
+        end = 2 * _BLOCK
+        end += -(self.offset + end) % _RECORD
+        self.f.write(_NUL * end)
+        self.offset += end
 
 
 def member_digest(data: bytes) -> str:
@@ -60,17 +102,10 @@ class ShardWriter:
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
         self._hashed = HashingWriter(self._file)
-        self._tar = tarfile.open(fileobj=self._hashed, mode="w", format=tarfile.PAX_FORMAT)
+        self._tar = TarWriter(self._hashed)
         self._rows: list[dict] = []
         self._keys: set[str] = set()
         self._validate = validate
-
-    def _member(self, name: str, data: bytes) -> None:
-        info = tarfile.TarInfo(name)
-        info.size, info.mtime, info.mode = len(data), 0, 0o444
-        info.uid = info.gid = 0
-        info.uname = info.gname = ""
-        self._tar.addfile(info, io.BytesIO(data))
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
         key = sample["key"]
@@ -84,7 +119,7 @@ class ShardWriter:
         members["json"] = canonical_json(doc)
         exts = sorted(members)
         for ext in exts:
-            self._member(f"{key}.{ext}", members[ext])
+            self._tar.add(f"{key}.{ext}", members[ext])
         self._rows.append({**sample, "members": exts, "member_bytes": [len(members[e]) for e in exts],
                            "member_sha256": [member_digest(members[e]) for e in exts]})
 

@@ -34,8 +34,9 @@ NORMALIZATION = {
     "sin": {"source": "sin(rotation_y)"},
     "cos": {"source": "cos(rotation_y)"},
 }
-_OFFSET = np.array([NORMALIZATION[k]["offset"] for k in TARGET_NAMES[:6]])
-_SCALE = np.array([NORMALIZATION[k]["scale"] for k in TARGET_NAMES[:6]])
+_OFFSETS = tuple(NORMALIZATION[k]["offset"] for k in TARGET_NAMES[:6])
+_SCALES = tuple(NORMALIZATION[k]["scale"] for k in TARGET_NAMES[:6])
+_OFFSET, _SCALE = np.array(_OFFSETS), np.array(_SCALES)
 
 # The KITTI bird's-eye window of the top box: x in [-40, 40] m, z in [0, 100] m.
 BEV_HALF_WIDTH_M = 40.0
@@ -62,12 +63,13 @@ def wrap_angle(a):
     return float(w) if np.ndim(w) == 0 else w
 
 
-def encode_target(location, dimensions_hwl, rotation_y) -> np.ndarray:
-    """(x, y, z) m, (h, w, l) m, rotation_y rad -> (8,) float64 target, Eq. 1."""
+def encode_target(location, dimensions_hwl, rotation_y) -> list[float]:
+    """(x, y, z) m, (h, w, l) m, rotation_y rad -> the 8 floats of Eq. 1 (float math: the
+    per-object path of the converter; the same IEEE operations as an array version)."""
     x, y, z = location
     h, w, l = dimensions_hwl
-    lin = (np.array([x, y, z, w, l, h], dtype=np.float64) - _OFFSET) / _SCALE
-    return np.concatenate([lin, [math.sin(rotation_y), math.cos(rotation_y)]])
+    lin = [(float(v) - o) / sc for v, o, sc in zip((x, y, z, w, l, h), _OFFSETS, _SCALES)]
+    return lin + [math.sin(rotation_y), math.cos(rotation_y)]
 
 
 def decode_target(target):
@@ -117,11 +119,15 @@ def footprint_corners(location, dimensions_hwl, rotation_y) -> np.ndarray:
 
 
 def kitti_top_box(location, dimensions_hwl, rotation_y) -> list[float]:
-    """Top box (u1, v1, u2, v2) of a KITTI object in the 80 x 100 m window (frame KITTI_TOP_FRAME)."""
-    corners = footprint_corners(location, dimensions_hwl, rotation_y)
-    xmin, zmin = corners.min(axis=0)
-    xmax, zmax = corners.max(axis=0)
-    return [xmin / BEV_HALF_WIDTH_M, 1 - zmax / (BEV_DEPTH_M / 2), xmax / BEV_HALF_WIDTH_M, 1 - zmin / (BEV_DEPTH_M / 2)]
+    """Top box (u1, v1, u2, v2) of a KITTI object in the 80 x 100 m window (frame KITTI_TOP_FRAME).
+
+    The corners of :func:`footprint_corners`, in float math (the converter's per-object path)."""
+    x, _, z = location
+    _, w, l = dimensions_hwl
+    c, s = math.cos(rotation_y), math.sin(rotation_y)
+    pts = [(x + c * dx + s * dz, z - s * dx + c * dz) for dx, dz in ((l / 2, w / 2), (l / 2, -w / 2), (-l / 2, -w / 2), (-l / 2, w / 2))]
+    xs, zs = [p[0] for p in pts], [p[1] for p in pts]
+    return [min(xs) / BEV_HALF_WIDTH_M, 1 - max(zs) / (BEV_DEPTH_M / 2), max(xs) / BEV_HALF_WIDTH_M, 1 - min(zs) / (BEV_DEPTH_M / 2)]
 
 
 def top_box_to_metres(box) -> tuple[float, float, float, float]:

@@ -12,6 +12,7 @@ Directory walking and reading only (the thin I/O edge); every listing is sorted.
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 
@@ -32,6 +33,13 @@ def check_split_name(name: str, what: str = "split name") -> str:
     return name
 
 
+@functools.lru_cache(maxsize=4096)
+def _realpath(folder: str) -> str:
+    """realpath of a folder, cached: a conversion asks for the same few folders per frame
+    (realpath costs one lstat per path component, ~0.2 ms)."""
+    return os.path.realpath(folder)
+
+
 def check_inside(src: Store, name: str) -> None:
     """Raise :class:`InputError` if ``name`` resolves (symlinks followed) outside SRC.
 
@@ -40,8 +48,11 @@ def check_inside(src: Store, name: str) -> None:
     """
     if not src.local:
         return
-    root = os.path.realpath(src.root)
-    real = os.path.realpath(src.path(name))
+    root = _realpath(src.root)
+    folder, _, base = src.path(name).rpartition("/")
+    real = _realpath(folder) + "/" + base
+    if os.path.islink(real):  # the file itself a link: follow it (rare; the folders are cached)
+        real = os.path.realpath(real)
     if os.path.commonpath([root, real]) != root:
         raise InputError(src.display(name), None, f"resolves to {real}, outside the source folder {root} "
                                                   "(a symlink out of SRC is not followed)")

@@ -1,22 +1,28 @@
-"""Conversion throughput against the decode floor and a naive per-object loop (issue 7, item 1).
+"""Conversion throughput against the decode floor, the peers' writers and a naive loop.
 
     python tools/bench/convert_speed.py --frames 200 --workers 2
 
-For each of KITTI (1242x375 PNG) and SAV (1920x1080 JPEG pairs) synthetic sources:
+For each of KITTI (1242x375 PNG) and SAV (1920x1080 JPEG pairs) synthetic sources, every
+contender in the same number of processes (``--workers``), timed end to end:
 
-* ours:  ``convert_kitti`` / ``convert_sav`` (plan, decode each frame once, crop, encode,
-         write tar + Parquet + manifest), timed end to end in this process;
-* floor: every source frame the conversion decodes (KITTI: the frames with at least one
-         object; SAV: every frontal and bird's-eye frame), read and ``cv2.imdecode``d once,
-         nothing else, in a spawn process pool of the same size;
-* naive: per object, ``cv2.imread`` the frame again (SAV: both frames), crop, resize to
-         224x224 and JPEG-encode (discarded), in the same pool; at most ``--naive-objects``
-         objects (a throughput, in objects/s).
+* ours:    ``convert_kitti`` / ``convert_sav`` at the default shard size (plan, decode each
+           frame once, crop, encode, write tar + Parquet, commit the manifest);
+* floor:   every source frame the conversion decodes (KITTI: the frames with at least one
+           object; SAV: every frontal and bird's-eye frame), read and ``cv2.imdecode``d once
+           and nothing else, in a pool started the way ours is (fork where safe);
+* litdata: the same crops and JSON (our parsers, windows, encoder and sample dicts, one
+           call per source frame) written by LitData's ``optimize()`` with ``--workers``
+           workers, as its documentation runs it;
+* mds:     the same items written by MosaicML's ``MDSWriter``, one writer per worker in a
+           pool of ``--workers``, then ``merge_index`` (its documented parallel recipe);
+* naive:   per object, ``cv2.imread`` the frame again (SAV: both frames), crop, resize to
+           224x224 and JPEG-encode (discarded); at most ``--naive-objects`` objects (obj/s).
 
-Ratios: ``ours_vs_floor`` = ours time / floor time (goal <= 1.25), ``naive_vs_ours`` =
-ours objects/s / naive objects/s. Ours and the floor run ``--repeats`` times, alternately,
-and the best time of each is kept (these machines are shared). ``--profile`` adds the top functions of a one-process
-conversion under cProfile.
+Ratios: ``ours_vs_floor`` = ours time / floor time (goal <= 1.25); ``litdata_vs_ours`` and
+``mds_vs_ours`` = their time / ours (goal >= 1.0: ours at least as fast); ``naive_vs_ours``
+= ours obj/s / naive obj/s. Every contender runs ``--repeats`` times, round-robin, and the
+best time of each is kept (these machines are shared). ``--profile`` adds the top functions
+of a one-process conversion under cProfile.
 """
 
 from __future__ import annotations
@@ -77,14 +83,116 @@ def _chunks(items: list, n: int) -> list[list]:
 
 def _pool_map(fn, items: list, workers: int) -> tuple[float, int]:
     """Wall seconds (pool start included, as for the conversion) and the summed result."""
+    from monobev_data.pipeline.convert.executors import pool_context
+
     t = time.perf_counter()
     if workers <= 1:
         _init()
         r = fn(items)
     else:
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init) as pool:
+        with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
             r = sum(pool.map(fn, _chunks(items, workers * 4)))
     return time.perf_counter() - t, r
+
+
+# --- peers: the same crops and JSON through LitData's optimize() and MosaicML's MDSWriter -
+
+def _jpeg(img, window, quality=95) -> bytes:
+    from monobev_data.pipeline.sources import crops, images
+
+    return images.encode_image(crops.crop(img, window), "jpg", quality)
+
+
+def peer_items(job):
+    """One source frame -> its samples as the peers store them: {"front": JPEG bytes,
+    "json": str} (SAV: + "top"), made with this project's own parsers, windows, encoder and
+    sample dicts, so the contenders differ only in how they write."""
+    from monobev_data.pipeline.convert.samples import kitti_sample, sav_sample
+    from monobev_data.pipeline.format.shards import json_doc
+    from monobev_data.pipeline.sources import crops, images, kitti, sav
+    from monobev_data.pipeline.storage.files import canonical_json
+
+    dataset, src, unit = job
+    src = Path(src)
+    if dataset == "kitti":
+        names = kitti.frame_names(unit)
+        objs = [o for o in kitti.parse_label_file((src / names["label"]).read_bytes(), names["label"])
+                if o.cls in kitti.LABELED_CLASSES]
+        if not objs:
+            return
+        P2 = kitti.parse_calib((src / names["calib"]).read_bytes(), names["calib"])["P2"]
+        img = images.decode_image((src / names["image"]).read_bytes(), names["image"])
+        h, w = img.shape[:2]
+        for o in objs:
+            window = crops.kitti_window(o.bbox, w, h)
+            if crops.window_error(window):
+                continue
+            sample = kitti_sample(o, frame=unit, split="training", source=names["label"], image_size=(w, h), P2=P2, window=window)
+            yield {"front": _jpeg(img, window), "json": canonical_json(json_doc(sample)).decode()}
+        return
+    rel, lines = unit
+    objs = [sav.parse_sav_line(t, rel, i) for i, t in lines]
+    front = images.decode_image((src / objs[0].frame).read_bytes(), objs[0].frame)
+    top = images.decode_image((src / objs[0].birdseye).read_bytes(), objs[0].birdseye)
+    (fh, fw), (th, tw) = front.shape[:2], top.shape[:2]
+    for o in objs:
+        fwin, twin = crops.sav_window(o.front_rel, fw, fh), crops.sav_window(o.top_rel, tw, th)
+        if crops.window_error(fwin) or crops.window_error(twin):
+            continue
+        sample = sav_sample(o, frame=o.frame, split="train", source=rel, image_size=(fw, fh), window=fwin)
+        yield {"front": _jpeg(front, fwin), "top": _jpeg(top, twin), "json": canonical_json(json_doc(sample)).decode()}
+
+
+def peer_jobs(dataset: str, src: Path) -> list[tuple]:
+    """One job per source frame (KITTI: frame id; SAV: a frame's annotation lines)."""
+    from monobev_data.pipeline.sources import sav
+
+    if dataset == "kitti":
+        return [("kitti", str(src), p.stem) for p in sorted((src / "training/label_2").glob("*.txt"))]
+    groups: dict[str, list] = {}
+    for i, text in sav.iter_lines((src / "annotations.txt").read_bytes().splitlines(keepends=True)):
+        groups.setdefault(text.split(",", 1)[0].strip(), []).append((i, text))
+    return [("sav", str(src), ("annotations.txt", lines)) for lines in groups.values()]
+
+
+def _columns(dataset: str) -> dict[str, str]:
+    return {"front": "bytes", "json": "str", **({"top": "bytes"} if dataset == "sav" else {})}
+
+
+def _mds_worker(args) -> int:
+    from streaming import MDSWriter
+
+    out, dataset, jobs = args
+    n = 0
+    with MDSWriter(out=out, columns=_columns(dataset), compression=None, size_limit=1 << 26) as w:
+        for job in jobs:
+            for item in peer_items(job):
+                w.write(item)
+                n += 1
+    return n
+
+
+def run_mds(dataset: str, jobs: list[tuple], out: Path, workers: int) -> float:
+    """MosaicML's parallel recipe: one MDSWriter per worker into out/<i>, then merge_index."""
+    from streaming.base.util import merge_index
+
+    from monobev_data.pipeline.convert.executors import pool_context
+
+    t = time.perf_counter()
+    parts = [(str(out / str(i)), dataset, jobs[i::workers]) for i in range(workers)]
+    with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
+        list(pool.map(_mds_worker, parts))
+    merge_index(str(out), keep_local=True)  # the root holding one subfolder per writer
+    return time.perf_counter() - t
+
+
+def run_litdata(jobs: list[tuple], out: Path, workers: int) -> float:
+    import litdata
+
+    t = time.perf_counter()
+    litdata.optimize(fn=peer_items, inputs=jobs, output_dir=str(out), num_workers=workers, chunk_bytes="64MB",
+                     mode="overwrite", verbose=False)
+    return time.perf_counter() - t
 
 
 # --- sources and their work lists --------------------------------------------------------
@@ -134,28 +242,42 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
 
 
 def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
-              profile: bool, repeats: int = 2, seed: int = 0) -> dict:
-    from monobev_data.pipeline.synth import writers as synth_io
+              profile: bool, repeats: int = 2, seed: int = 0, peers: tuple[str, ...] = ("litdata", "mds")) -> dict:
     from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+    from monobev_data.pipeline.synth import writers as synth_io
 
-    src, out = tmp / f"{dataset}-src", tmp / f"{dataset}-out"
+    src = tmp / f"{dataset}-src"
     writer = synth_io.write_kitti if dataset == "kitti" else synth_io.write_sav
     writer(src, frames, seed, workers=max(1, workers))
     opts = Options(dataset, shard_size=shard_size)
     conv = convert_kitti if dataset == "kitti" else convert_sav
-
-    ours_s = floor_s = float("inf")
-    for _ in range(max(1, repeats)):  # alternate ours and floor; keep the best of each (shared machines)
+    jobs = peer_jobs(dataset, src)
+    best: dict[str, float] = {}
+    unavailable: dict[str, str] = {}
+    for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
+        out = tmp / f"{dataset}-out-{r}"
         t = time.perf_counter()
         manifest = conv(str(src), str(out), opts, workers=workers, progress=False)
-        ours_s = min(ours_s, time.perf_counter() - t)
-        files, jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
+        best["ours"] = min(best.get("ours", 1e9), time.perf_counter() - t)
+        files, naive_jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
         f_s, decoded = _pool_map(_decode_files, files, workers)
-        floor_s = min(floor_s, f_s)
+        best["floor"] = min(best.get("floor", 1e9), f_s)
+    for r in range(max(1, repeats)):
+        # after ours and the floor: LitData imports torch, after which this process's pools
+        # must spawn rather than fork (executors.pool_context), which would tax them alone
+        for peer in peers:
+            if peer in unavailable:
+                continue
+            try:
+                dt = run_litdata(jobs, tmp / f"{dataset}-lit-{r}", workers) if peer == "litdata" else \
+                    run_mds(dataset, jobs, tmp / f"{dataset}-mds-{r}", workers)
+                best[peer] = min(best.get(peer, 1e9), dt)
+            except Exception as e:  # noqa: BLE001 - a peer that cannot install or run is reported
+                unavailable[peer] = f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"
     objects = manifest["samples"]
-    jobs = jobs[:naive_objects] if naive_objects > 0 else jobs
-    naive_s, naive_n = _pool_map(_naive_objects, jobs, workers)
-
+    naive_jobs = naive_jobs[:naive_objects] if naive_objects > 0 else naive_jobs
+    naive_s, naive_n = _pool_map(_naive_objects, naive_jobs, workers)
+    ours_s, floor_s = best["ours"], best["floor"]
     ours_ops, naive_ops = objects / ours_s, naive_n / naive_s
     row = {
         "dataset": dataset, "frames": frames, "decoded_frames": decoded, "objects": objects,
@@ -166,6 +288,12 @@ def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: in
         "naive_vs_ours": round(ours_ops / naive_ops, 2),
     }
     row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR
+    for peer in peers:
+        if peer in best:
+            row[f"{peer}_s"] = round(best[peer], 2)
+            row[f"{peer}_vs_ours"] = round(best[peer] / ours_s, 3)
+        else:
+            row[f"{peer}_vs_ours"] = f"unavailable: {unavailable.get(peer, 'not run')}"
     if profile:
         row["profile"] = _profile(dataset, src, tmp / f"{dataset}-prof", shard_size, 15)
     return row
@@ -176,8 +304,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=200, help="synthetic source frames per dataset")
     ap.add_argument("--datasets", default="kitti,sav")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="processes for ours, floor and naive alike")
-    ap.add_argument("--shard-size", type=int, default=128,
-                    help="objects per shard: a conversion runs one process per shard, so keep shards >= workers")
+    ap.add_argument("--shard-size", type=int, default=4096, help="objects per shard (the converter's default)")
+    ap.add_argument("--peers", default="litdata,mds", help="peer writers to time (comma-separated; empty: none)")
     ap.add_argument("--naive-objects", type=int, default=400, help="objects the naive loop converts (0: all)")
     ap.add_argument("--repeats", type=int, default=2, help="runs of ours and of the floor (best of each is kept)")
     ap.add_argument("--profile", action="store_true", help="also cProfile a one-process conversion")
@@ -186,9 +314,11 @@ def main(argv=None) -> dict:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for ds in a.datasets.split(","):
-            rows.append(bench_one(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats))
+            rows.append(bench_one(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats,
+                                  peers=tuple(filter(None, a.peers.split(",")))))
     print_table(rows, ["dataset", "frames", "objects", "shards", "workers", "ours_s", "floor_s", "ours_vs_floor",
-                       "goal_vs_floor", "met", "ours_obj_per_s", "naive_obj_per_s", "naive_vs_ours"])
+                       "goal_vs_floor", "met", "litdata_s", "litdata_vs_ours", "mds_s", "mds_vs_ours",
+                       "ours_obj_per_s", "naive_obj_per_s", "naive_vs_ours"])
     for r in rows:
         for p in r.get("profile", []):
             print(f"  [{r['dataset']}] {p['share']:6.1%}  own {p['own_s']:7.3f}s  cum {p['cum_s']:7.3f}s  {p['function']}")
