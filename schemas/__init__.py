@@ -110,7 +110,7 @@ _ARROW = {
 @lru_cache(maxsize=None)
 def arrow_schema() -> pa.Schema:
     """The Parquet table schema: every sample field (sorted, nullable), then the table-only
-    columns (``shard``, ``members``, ``member_bytes``, ``member_sha256``), from ``x-arrow``."""
+    columns (``shard``, ``members``, ``member_bytes``, ``member_crc32``), from ``x-arrow``."""
     doc = load(SAMPLE_SCHEMA)
     props, extra = doc["properties"], doc["x-table-columns"]
     fields = [pa.field(k, _ARROW[props[k]["x-arrow"]], nullable=True) for k in sorted(props)]

@@ -224,7 +224,7 @@ def test_version_1_folders_are_still_read(committed, tmp_path):
     for s in m["shards"]:
         stem = f"{s['split']}-{s['index']:06d}"
         (v1 / f"{stem}.tar").write_bytes((committed / s["name"]).read_bytes())
-        t = pq.read_table(committed / s["table"]["name"]).drop_columns(["members", "member_bytes", "member_sha256"])
+        t = pq.read_table(committed / s["table"]["name"]).drop_columns(["members", "member_bytes", "member_crc32"])
         pq.write_table(t, v1 / f"{stem}.parquet")
         tb = (v1 / f"{stem}.parquet").read_bytes()
         import hashlib

@@ -25,9 +25,9 @@ def test_arrow_schema_is_derived_from_the_file():
     s = schemas.arrow_schema()
     doc = schemas.load(schemas.SAMPLE_SCHEMA)
     assert s.names == sorted(doc["properties"]) + list(doc["x-table-columns"])
-    assert s.names[-4:] == ["shard", "members", "member_bytes", "member_sha256"] == list(schemas.table_columns())
+    assert s.names[-4:] == ["shard", "members", "member_bytes", "member_crc32"] == list(schemas.table_columns())
     assert s.field("target").type == pa.list_(pa.float64()) and s.field("object_index").type == pa.int64()
-    assert s.field("member_sha256").type == pa.list_(pa.string()) and not s.field("shard").nullable
+    assert s.field("member_crc32").type == pa.list_(pa.int64()) and not s.field("shard").nullable
     assert s.metadata[b"monobev.sample_schema"] == b"monobev-sample/2"
 
 

@@ -69,6 +69,8 @@ def test_ranks_and_workers_partition_the_epoch(shards, world, workers, monkeypat
             seen += keys
         assert ds.rank_length(rank, world, workers) == sum(ds.stream_length(rank * workers + w, world * workers) for w in range(workers))
     assert sorted(seen) == sorted(set(seen)) and len(seen) == 90
+    lengths = [ds.stream_length(s, world * workers) for s in range(world * workers)]
+    assert max(lengths) - min(lengths) <= 1  # shards of 9: a partial round is shared, not left to some
 
 
 @pytest.mark.parametrize("workers, stop", [(0, 5), (2, 3), (2, 4), (2, 9)])

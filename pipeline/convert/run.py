@@ -195,7 +195,7 @@ def build_manifest(dataset: str, results: list[TaskResult], opts: Options, rejec
         "out_of_range": {k: oor.get(k, 0) for k in (*T.TARGET_NAMES[:6], "top_box", "samples")},
         "dontcare": sum(r.dontcare for r in results),
         "options": opts.to_json(),
-        "integrity": {"members": "sha256-128"},
+        "integrity": {"members": "crc32"},
     }
 
 

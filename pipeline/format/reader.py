@@ -1,6 +1,6 @@
 """Reading one shard while checking it against what the manifest promises (torch-free).
 
-Version 2 rows in a shard's table hold each member's size and sha256 (first 32 hex); the
+Version 2 rows in a shard's table hold each member's size and CRC-32; the
 manifest holds the table's own sha256. :func:`read_shard` streams the tar once and checks,
 as it goes: its size and its table against the manifest, every header's checksum, every
 sample's key against the table's order, every member it reads against the row, and at the
@@ -45,7 +45,7 @@ def shards_of(url: str, manifest: dict, split: str | None = None) -> list[Shard]
 
 
 def expected_members(shard: Shard) -> dict[str, list] | None:
-    """The shard's table columns key, members, member_bytes, member_sha256 (lists in shard
+    """The shard's table columns key, members, member_bytes, member_crc32 (lists in shard
     order), from its table once that matches the manifest; None for a version 1 shard."""
     if shard.table is None:
         return None
@@ -53,7 +53,7 @@ def expected_members(shard: Shard) -> dict[str, list] | None:
     data = store.read_bytes(shard.table["name"])
     if len(data) != shard.table["bytes"] or hashlib.sha256(data).hexdigest() != shard.table["sha256"]:
         raise InputError(store.display(shard.table["name"]), None, "table does not match the manifest (changed or torn)")
-    return pq.read_table(pa.BufferReader(data), columns=["key", "members", "member_bytes", "member_sha256"]).to_pydict()
+    return pq.read_table(pa.BufferReader(data), columns=["key", "members", "member_bytes", "member_crc32"]).to_pydict()
 
 
 class MalformedTar(ValueError):
@@ -182,7 +182,7 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
                         j = exp["members"][index].index(ext)
                     except ValueError:
                         raise bad(f"member {name!r} is not in its table row") from None
-                    if n != exp["member_bytes"][index][j] or member_digest(data) != exp["member_sha256"][index][j]:
+                    if n != exp["member_bytes"][index][j] or member_digest(data) != exp["member_crc32"][index][j]:
                         raise bad(f"member {name!r} does not match its table row (changed or corrupt)")
                 members[name] = data
             if take:

@@ -16,9 +16,10 @@ changed shard raises :class:`InputError` naming it; nothing unchecked is returne
 (``verify=False`` skips the member hashes, about 3% of read time, and keeps the rest).
 
 Order. Each epoch permutes the shards with ``seed`` and ``epoch``; the shards are dealt to
-``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin,
-so every sample is seen once per epoch (with fewer shards than streams, every stream reads
-all shards and keeps every n-th sample). Within a stream, samples are shuffled in blocks
+``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin, in
+whole rounds; the shards of a last, partial round are shared, each stream keeping every
+n-th of their samples, so every sample is seen once per epoch and the streams are within
+a shard of each other (:meth:`ShardStream.stream_plan`). Within a stream, samples are shuffled in blocks
 of ``buffer_size``: the permutation of block ``b`` depends only on (seed, epoch, stream,
 b). The order is thus a pure function of the position, so a stream resumes exactly:
 ``state_dict()`` records the samples consumed per stream, and ``load_state_dict()`` skips
@@ -205,28 +206,35 @@ class ShardStream(IterableDataset):
             np.random.default_rng([self.seed, self.epoch]).shuffle(idx)
         return idx
 
-    def stream_plan(self, stream: int, n_streams: int) -> tuple[list[int], int, int]:
-        """(shard indices, keep every k-th sample, offset) of one stream."""
-        order = self._shard_order()
-        if len(order) >= n_streams:
-            return order[stream::n_streams], 1, 0
-        return order, n_streams, stream
+    def stream_plan(self, stream: int, n_streams: int) -> list[tuple[int, int, int, int]]:
+        """(shard index, every, phase, first raw index) of each shard one stream reads.
 
-    def _kept(self, shard_ids: list[int], every: int, offset: int):
-        """Per shard of the stream: the boolean mask of its samples the stream delivers."""
+        Whole rounds of shards are dealt round-robin (every = 1: the stream keeps all of a
+        shard); the shards of the last, partial round are shared: every stream reads them
+        and keeps the samples whose raw index over those shards is its own modulo the
+        number of streams. So every stream delivers within a shard's worth of the others.
+        """
+        order = self._shard_order()
+        full = len(order) // n_streams * n_streams
+        plan = [(i, 1, 0, 0) for i in order[:full][stream::n_streams]]
         raw = 0
-        for i in shard_ids:
+        for i in order[full:]:
+            plan.append((i, n_streams, stream, raw))
+            raw += self.shards[i].samples
+        return plan
+
+    def _kept(self, plan):
+        """Per shard of a stream plan: the boolean mask of its samples the stream delivers."""
+        for i, every, phase, raw in plan:
             n = self.shards[i].samples
-            keep = (np.arange(raw, raw + n) % every) == offset
+            keep = np.ones(n, bool) if every == 1 else (np.arange(raw, raw + n) % every) == phase
             if i in self._excluded:
                 keep &= ~self._excluded[i]
-            raw += n
             yield i, keep
 
     def _stream_ids(self, stream: int, n_streams: int) -> tuple[np.ndarray, np.ndarray]:
         """(shard index, sample index) of each position of a stream, in delivery order."""
-        shard_ids, every, offset = self.stream_plan(stream, n_streams)
-        parts = [(np.full(int(k.sum()), i), np.flatnonzero(k)) for i, k in self._kept(shard_ids, every, offset)]
+        parts = [(np.full(int(k.sum()), i), np.flatnonzero(k)) for i, k in self._kept(self.stream_plan(stream, n_streams))]
         shard = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, int)
         j = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, int)
         if self.shuffle:
@@ -237,8 +245,7 @@ class ShardStream(IterableDataset):
         return shard, j
 
     def stream_length(self, stream: int, n_streams: int) -> int:
-        shard_ids, every, offset = self.stream_plan(stream, n_streams)
-        return int(sum(k.sum() for _, k in self._kept(shard_ids, every, offset)))
+        return int(sum(k.sum() for _, k in self._kept(self.stream_plan(stream, n_streams))))
 
     def rank_length(self, rank: int, world_size: int, num_workers: int = 1) -> int:
         """Samples rank ``rank`` delivers per epoch (for equal step counts across ranks)."""
@@ -249,11 +256,11 @@ class ShardStream(IterableDataset):
     def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
         return read_shard(self.shards[i], keep, self.images, verify=self.verify)
 
-    def _items(self, shard_ids: list[int], every: int, offset: int, first: int):
-        """The stream's items (key, members) from item ``first`` on, in shard order; shards
+    def _items(self, plan, first: int):
+        """The stream's items (key, members) from item ``first`` on, in plan order; shards
         before it are skipped unopened and its samples before it unread."""
         skip = first
-        for i, keep in self._kept(shard_ids, every, offset):
+        for i, keep in self._kept(plan):
             n = int(keep.sum())
             if skip >= n:
                 skip -= n
@@ -266,14 +273,14 @@ class ShardStream(IterableDataset):
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
-        shard_ids, every, offset = self.stream_plan(stream, n_streams)
+        plan = self.stream_plan(stream, n_streams)
         if not self.shuffle:
-            for pos, (key, members) in enumerate(self._items(shard_ids, every, offset, start), start=start):
+            for pos, (key, members) in enumerate(self._items(plan, start), start=start):
                 yield pos, key, members
             return
         B = self.buffer_size
         block = start // B
-        it = self._items(shard_ids, every, offset, block * B)
+        it = self._items(plan, block * B)
         while items := [x for _, x in zip(range(B), it)]:
             perm = np.random.default_rng([self.seed, self.epoch, stream, block]).permutation(len(items))
             for j, p in enumerate(perm):

@@ -1,6 +1,13 @@
-"""Samples/s delivered to a training loop: our shards against four baselines (issue 7, item 2).
+"""Reading the shards: raw reads against the decode, and a training loop against the peers.
 
     python tools/bench/stream_speed.py --frames 150 --repeat 6 --workers 2
+
+Raw (one process, no augmentation): ``open_dataset(shards, images=("front",))`` iterated
+(each front crop decoded, each JSON parsed, every member checked against its table row),
+the same with ``verify=False``, and decoding the same front JPEG bytes from memory with the
+same decoder. Ratios: ours / decode (goal <= 1.3); verified / unverified - 1 (goal <= 5%).
+
+Training loop:
 
 Source: ``--frames`` synthetic SAV frame pairs at the native 1920x1080, its annotation file
 repeated ``--repeat`` times (more samples without more rendering), converted to our shards.
@@ -35,7 +42,6 @@ import os
 import sys
 import tempfile
 import time
-import types
 from pathlib import Path
 
 import cv2
@@ -49,6 +55,8 @@ from common import print_table, profile_rows  # noqa: E402
 BATCH = 64
 GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0}  # ours / baseline >= goal
 FLOOR_GOAL = 1.3  # floor / ours <= goal
+RAW_GOAL = 1.3  # raw reads: ours time / decoding the same bytes <= goal
+VERIFY_GOAL = 0.05  # the member checks cost at most 5% of read time
 
 
 class Tensors:
@@ -68,7 +76,8 @@ class Tensors:
 
 
 def _rgb(data: bytes) -> np.ndarray:
-    return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    """The decoder every loader uses: straight to RGB, as our reader decodes crops."""
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
 
 
 # --- loaders -------------------------------------------------------------------------
@@ -136,45 +145,7 @@ def _rate(dataset, workers: int, limit: int | None = None) -> dict:
 
 # --- peers ---------------------------------------------------------------------------
 
-def _stub_transformers() -> None:
-    """mosaicml-streaming imports transformers at import time only for isinstance checks in
-    its own StreamingDataLoader (unused here); stand in for it when its install is broken."""
-    class _Batch(dict):
-        pass
-
-    mods = {"transformers": {}, "transformers.feature_extraction_utils": {"BatchFeature": _Batch},
-            "transformers.tokenization_utils_base": {"BatchEncoding": _Batch},
-            "transformers.models": {}, "transformers.models.auto": {},
-            "transformers.models.auto.tokenization_auto": {"AutoTokenizer": None}}
-    for name, attrs in mods.items():
-        m = types.ModuleType(name)
-        m.__path__ = []
-        m.__dict__.update(attrs)
-        sys.modules[name] = m
-
-
-def import_mds():
-    """(streaming module, note) or raises ImportError with the reason."""
-    try:
-        import streaming
-        return streaming, ""
-    except ImportError as e:
-        if "transformers" not in str(e) and "huggingface" not in str(e):
-            raise
-        first = str(e).splitlines()[0][:120]
-        for k in [k for k in sys.modules if k == "streaming" or k.startswith(("streaming.", "transformers"))]:
-            del sys.modules[k]
-        _stub_transformers()
-        import streaming
-        # The stand-ins stay reachable from streaming's modules but leave sys.modules, so
-        # nothing imported later in this process (datasets checks sys.modules) mistakes them
-        # for the real package.
-        for k in [k for k in sys.modules if k.startswith("transformers")]:
-            del sys.modules[k]
-        return streaming, f"transformers stubbed (its import fails: {first})"
-
-
-def _mds_dataset(streaming, local: Path, items):
+def _mds_dataset(local: Path, items):
     from streaming import MDSWriter, StreamingDataset
 
     with MDSWriter(out=str(local), columns={"front": "bytes", "top": "bytes", "json": "str"}, compression=None,
@@ -232,6 +203,29 @@ def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int
     return src
 
 
+def raw_reads(url: str, fronts: list[bytes], repeats: int) -> dict:
+    """One process, no augmentation: our reader's items (front crop decoded, JSON parsed),
+    with and without the member checks, against decoding the same front bytes from memory
+    with the same decoder. Best of ``repeats`` each, round-robin."""
+    from monobev_data.pipeline.format.stream import open_dataset
+
+    cv2.setNumThreads(1)  # as in a DataLoader worker
+    best = {"floor": 1e9, "ours": 1e9, "ours_unverified": 1e9}
+    for _ in range(max(1, repeats)):
+        t = time.perf_counter()
+        for data in fronts:
+            _rgb(data)
+        best["floor"] = min(best["floor"], time.perf_counter() - t)
+        for name, verify in (("ours", True), ("ours_unverified", False)):
+            t = time.perf_counter()
+            n = sum(1 for _ in open_dataset(url, images=("front",), verify=verify))
+            best[name] = min(best[name], time.perf_counter() - t)
+    assert n == len(fronts)
+    return {"samples": n, **{f"{k}_s": round(v, 3) for k, v in best.items()},
+            "ours_vs_floor": round(best["ours"] / best["floor"], 3),
+            "verify_cost": round(best["ours"] / best["ours_unverified"] - 1, 3)}
+
+
 def profile_ours(url: str, samples: int, top: int = 15) -> list[dict]:
     from monobev_data.pipeline.format.stream import open_dataset
 
@@ -284,13 +278,12 @@ def main(argv=None) -> dict:
             "floor": lambda: FloorDataset(floor_items),
         }
         notes: dict[str, str] = {}
-        for peer, build in (("mds", lambda: _mds_dataset(import_mds()[0], tmp / "mds", raw_items)),
+        raw = raw_reads(url, [f for f, _ in floor_items], a.repeats)
+        for peer, build in (("mds", lambda: _mds_dataset(tmp / "mds", raw_items)),
                             ("litdata", lambda: _litdata_dataset(tmp / "litdata", raw_items))):
             if peer in skip:
                 continue
             try:  # write once; a peer that cannot install/import/write is reported, not fatal
-                if peer == "mds":
-                    notes[peer] = import_mds()[1]
                 ds = build()
                 loaders[peer] = (lambda d: (lambda: d))(ds)
             except Exception as e:  # noqa: BLE001
@@ -332,12 +325,19 @@ def main(argv=None) -> dict:
                 row["ratio"] = round(r["samples_per_s"] / ours, 3)
                 row["ratio_is"] = f"{name}/ours"
         rows.append(row)
-    print(f"{manifest['samples']} samples in {len(manifest['shards'])} shards, batch {BATCH}, {a.workers} DataLoader workers")
+    raw_rows = [{"mode": "raw (1 process)", "ratio_is": "ours time / decode the same bytes", "ratio": raw["ours_vs_floor"],
+                 "goal": f"<= {RAW_GOAL}", "met": raw["ours_vs_floor"] <= RAW_GOAL},
+                {"mode": "raw (1 process)", "ratio_is": "member checks: verified / unverified - 1", "ratio": raw["verify_cost"],
+                 "goal": f"<= {VERIFY_GOAL}", "met": raw["verify_cost"] <= VERIFY_GOAL}]
+    print(f"{manifest['samples']} samples in {len(manifest['shards'])} shards")
+    print(f"raw reads: ours {raw['ours_s']} s, unverified {raw['ours_unverified_s']} s, decode from memory {raw['floor_s']} s")
+    print_table(raw_rows, ["mode", "ratio_is", "ratio", "goal", "met"])
+    print(f"training transform (augment + tensors), batch {BATCH}, {a.workers} DataLoader workers:")
     print_table(rows, ["loader", "samples", "samples_per_s", "wall_s", "ratio_is", "ratio", "goal", "met", "unavailable", "note"])
     for p in prof:
         print(f"  [ours, 1 process] {p['share']:6.1%}  own {p['own_s']:7.3f}s  cum {p['cum_s']:7.3f}s  {p['function']}")
     result = {"benchmark": "stream_speed", "samples": manifest["samples"], "shards": len(manifest["shards"]),
-              "workers": a.workers, "batch": BATCH, "rows": rows, "profile": prof}
+              "workers": a.workers, "batch": BATCH, "rows": rows, "raw": raw, "raw_rows": raw_rows, "profile": prof}
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
     return result
