@@ -266,7 +266,7 @@ def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_p
 def test_parts_partition_a_task_evenly():
     from monobev_data.pipeline.convert.plan import MAX_PARTS, _cut
 
-    units = [(f"{i:06d}", 1 + i % 3, b"") for i in range(40)]
+    units = [(f"{i:06d}", 1 + i % 3, b"", None) for i in range(40)]
     (task,) = _cut(units, "train", 10_000)
     flat = [u for part in task.parts for u in part]
     assert tuple(flat) == task.units and len(task.parts) == MAX_PARTS

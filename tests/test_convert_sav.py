@@ -120,3 +120,33 @@ def test_plan_streams_large_annotation_file_in_bounded_units(tmp_path):
     assert tasks[0].units[0][1] == 0 and tasks[-1].units[0][2] == ann.stat().st_size
     assert all(a.units[0][2] == b.units[0][1] for a, b in zip(tasks, tasks[1:]))
     assert all(t.units[0][3] % 5 == 0 for t in tasks)
+
+
+def test_every_source_file_is_read_once(tmp_path, monkeypatch):
+    """Planning reads the annotation (and KITTI label) files; the tasks get those bytes
+    from the staging area, so no source file is read twice."""
+    from collections import Counter
+
+    from builders import car, kitti_tree
+    from monobev_data.pipeline.storage.store import Store
+
+    reads: Counter = Counter()
+    for method in ("read_bytes", "read_range", "open", "read_many"):
+        orig = getattr(Store, method)
+
+        def counted(self, name, *a, _orig=orig, **kw):
+            for n in (name if isinstance(name, list) else [name]):
+                if str(tmp_path / "src") in self.path(n) or str(tmp_path / "k") in self.path(n):
+                    reads[n] += 1
+            return _orig(self, name, *a, **kw)
+
+        monkeypatch.setattr(Store, method, counted)
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(4) for v in range(3)]
+    sav_folder(tmp_path / "src", lines)
+    C.convert_sav(tmp_path / "src", tmp_path / "out", C.Options("sav", shard_size=5), workers=1, progress=False)
+    assert reads["annotations.txt"] == 1 and max(reads.values()) == 1, reads
+    reads.clear()
+    kitti_tree(tmp_path / "k", {f"{i:06d}": [car(5, 5, 50, 50)] for i in range(3)})
+    C.convert_kitti(tmp_path / "k", tmp_path / "kout", C.Options("kitti", shard_size=2), workers=1, progress=False)
+    labels = {n: c for n, c in reads.items() if "label_2" in n}
+    assert len(labels) == 3 and set(labels.values()) == {1} and max(reads.values()) == 1, reads

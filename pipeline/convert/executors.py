@@ -66,11 +66,11 @@ def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, queu
     return result.to_json()
 
 
-def part_job(src_url: str, task: Task, part: int, opts: Options) -> PartResult:
+def part_job(src_url: str, out_url: str, task: Task, part: int, opts: Options) -> PartResult:
     """One part of a task in a pool worker (progress through the worker's queue)."""
     report = Throttle(_progress_queue.put) if _progress_queue is not None else None
     try:
-        return run_part(src_url, task, part, opts, report)
+        return run_part(src_url, out_url, task, part, opts, report)
     finally:
         if report is not None:
             report.flush()
@@ -122,7 +122,7 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
         with ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
                                  initargs=(queue, os.getpid())) as pool:
             if split:
-                futs = {t: [pool.submit(part_job, src.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
+                futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
                 drain.start()
                 try:
                     for t, parts in futs.items():  # in order: the first bad input in order fails the run

@@ -74,6 +74,10 @@ class Task:
     # fewer shards than workers still keep every worker busy (see executors.run_local).
     # They partition ``units`` and do not change the output, so the fingerprint ignores them.
     parts: tuple = ()
+    # Where planning staged the label/annotation bytes it read for this task, so the task
+    # reads each source file no second time: (name relative to OUT, spans), each span
+    # (file relative to SRC, first byte, offset in the staged object, length, whole file?).
+    cache: tuple = ()
 
     def fingerprint(self, opts: Options) -> str:
         """Identifies the work: a resumed run keeps a shard only if this matches."""
@@ -101,22 +105,44 @@ def _parts(units: list, counts: list[int], merge) -> tuple:
     return tuple(parts)
 
 
-def _cut(units, split: str, shard_size: int, merge=tuple) -> list[Task]:
-    """``units``: (unit, candidate objects, digest bytes of its inputs) in order -> tasks.
-    ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined)."""
-    tasks, cur, counts, n, h = [], [], [], 0, hashlib.sha256()
+def _staged_bytes(read: list[tuple]) -> tuple[bytes, tuple]:
+    """(blob, spans) of what a task's planning read: (file, first byte, bytes, whole file?)
+    in order; adjacent pieces of one file become one span."""
+    spans, blob = [], bytearray()
+    for rel, start, data, whole in read:
+        last = spans[-1] if spans else None
+        if last and last[0] == rel and not whole and not last[4] and last[1] + last[3] == start:
+            spans[-1] = (rel, last[1], last[2], last[3] + len(data), False)
+        else:
+            spans.append((rel, start, len(blob), len(data), whole))
+        blob += data
+    return bytes(blob), tuple(spans)
+
+
+def _cut(units, split: str, shard_size: int, merge=tuple, stage=None) -> list[Task]:
+    """``units``: (unit, candidate objects, digest bytes of its inputs, what was read for
+    it as (file, first byte, bytes, whole file?) or None) in order -> tasks.
+    ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined).
+    ``stage(split, index, blob) -> name``: keeps a task's read bytes for it (see Task.cache)."""
+    tasks, cur, counts, read, n, h = [], [], [], [], 0, hashlib.sha256()
 
     def close():
-        tasks.append(Task(split, len(tasks), merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge)))
+        cache = ()
+        if stage is not None and read:
+            blob, spans = _staged_bytes(read)
+            cache = (stage(split, len(tasks), blob), spans)
+        tasks.append(Task(split, len(tasks), merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge), cache))
 
-    for unit, count, digest in units:
+    for unit, count, digest, got in units:
         cur.append(unit)
         counts.append(count)
+        if got is not None:
+            read.append(got)
         n += count
         h.update(digest)
         if n >= shard_size:
             close()
-            cur, counts, n, h = [], [], 0, hashlib.sha256()
+            cur, counts, read, n, h = [], [], [], 0, hashlib.sha256()
     if cur or not tasks:
         close()
     return tasks
@@ -160,7 +186,7 @@ def _count_candidates(data, allowed: set[str]) -> int:
     return sum(1 for ln in text.splitlines() if (t := ln.split()) and t[0] in allowed)
 
 
-def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512) -> list[Task]:
+def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512, stage=None) -> list[Task]:
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
     stats = InputStats(src)
     tasks = []
@@ -174,10 +200,12 @@ def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: i
                 for f in chunk:
                     names = kitti.frame_names(f)
                     label = got[names["label"]]
-                    digest = hashlib.sha256(label if isinstance(label, bytes) else b"missing").digest()
-                    yield f, _count_candidates(label, allowed), digest + stats(names["image"]) + stats(names["calib"])
+                    ok = isinstance(label, bytes)
+                    digest = hashlib.sha256(label if ok else b"missing").digest()
+                    yield (f, _count_candidates(label, allowed), digest + stats(names["image"]) + stats(names["calib"]),
+                           (names["label"], 0, label, True) if ok else None)
 
-        tasks += _cut(units(), split, opts.shard_size)
+        tasks += _cut(units(), split, opts.shard_size, stage=stage)
     return tasks
 
 
@@ -197,22 +225,24 @@ def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
 
     with src.open(rel, "rb", block_size=1 << 22) as f:
         start = pos = line_no = first = n = 0
-        cur, h, frames = None, hashlib.sha256(), set()
+        cur, h, frames, raws = None, hashlib.sha256(), set(), []
         for raw in f:
             if raw.strip():
                 parts = (raw.removeprefix(fields.UTF8_BOM) if line_no == 0 else raw).split(b",", 2)
                 frame = parts[0].strip()
                 if frame != cur:
                     if n:
-                        yield (rel, start, pos, first), n, digest(h, frames)
-                    start, first, n, cur, h, frames = pos, line_no, 0, frame, hashlib.sha256(), set()
+                        yield (rel, start, pos, first), n, digest(h, frames), (rel, start, b"".join(raws), False)
+                    start, first, n, cur, h, frames, raws = pos, line_no, 0, frame, hashlib.sha256(), set(), []
                 frames.update(x.strip() for x in parts[:2])
                 n += 1
+            if n:
+                raws.append(raw)
             h.update(raw)
             pos += len(raw)
             line_no += 1
         if n:
-            yield (rel, start, pos, first), n, digest(h, frames)
+            yield (rel, start, pos, first), n, digest(h, frames), (rel, start, b"".join(raws), False)
 
 
 def _merge_ranges(units: tuple) -> tuple:
@@ -226,7 +256,7 @@ def _merge_ranges(units: tuple) -> tuple:
     return tuple(out)
 
 
-def plan_sav(src: Store, files: list[str], split: str, opts: Options) -> list[Task]:
+def plan_sav(src: Store, files: list[str], split: str, opts: Options, stage=None) -> list[Task]:
     stats = InputStats(src)
     groups = (g for rel in files for g in sav_frame_groups(src, rel, stats))
-    return _cut(groups, split, opts.shard_size, _merge_ranges)
+    return _cut(groups, split, opts.shard_size, _merge_ranges, stage)

@@ -252,15 +252,26 @@ def commit(out: Store, committed: dict | None, dataset: str, results: list[TaskR
     return manifest
 
 
-def convert(dataset: str, src: Store, out: Store, plan, opts: Options, *, workers: int = 1, executor: str = "local",
-            ray_address: str | None = None, resume: bool = False, progress: bool = True, break_lock: bool = False) -> dict:
-    """Plan (``plan()`` -> tasks), run and commit a conversion into ``out``. Returns the manifest."""
+def stage_plan(out: Store):
+    """Where planning keeps each task's source bytes (``Task.cache``): the staging area."""
+    def stage(split: str, index: int, blob: bytes) -> str:
+        name = M.staged(f"plan/{M.shard_stem(split, index)}.src")
+        out.write_bytes(name, blob)
+        return name
+    return stage
+
+
+def convert(dataset: str, src: Store, out: Store, plan, splits: set[str], opts: Options, *, workers: int = 1,
+            executor: str = "local", ray_address: str | None = None, resume: bool = False, progress: bool = True,
+            break_lock: bool = False) -> dict:
+    """Plan (``plan(stage)`` -> tasks), run and commit a conversion of ``splits`` into ``out``.
+    Returns the manifest."""
     check_run(executor, workers)
-    tasks = plan()
     with writer_lock(out, break_lock=break_lock):
         committed = committed_manifest(out)
-        check_compatible(out, committed, dataset, {t.split for t in tasks})
+        check_compatible(out, committed, dataset, splits)
         clean_start(out, committed, resume)
+        tasks = plan(stage_plan(out))
         results = execute(src, out, tasks, opts, workers=workers, executor=executor, ray_address=ray_address,
                           resume=resume, progress=progress, committed=committed)
         return commit(out, committed, dataset, results, opts)
@@ -275,11 +286,12 @@ def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **r
     """
     src_s = Store(src)
     chosen = kitti_splits(src_s, splits, split_files)
-    return convert("kitti", src_s, Store(out), lambda: plan_kitti(src_s, chosen, opts), opts, **run)
+    return convert("kitti", src_s, Store(out), lambda stage: plan_kitti(src_s, chosen, opts, stage=stage), set(chosen), opts,
+                   **run)
 
 
 def convert_sav(src, out, opts: Options, *, split: str = "train", **run) -> dict:
     """SAV annotation file or folder (path or URL) -> shards at ``out``. Returns the manifest."""
     check_split_name(split)
     root, files = sav_source(str(src))
-    return convert("sav", root, Store(out), lambda: plan_sav(root, files, split, opts), opts, **run)
+    return convert("sav", root, Store(out), lambda stage: plan_sav(root, files, split, opts, stage), {split}, opts, **run)

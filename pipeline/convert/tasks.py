@@ -41,8 +41,34 @@ class _Rejects:
         self.items.append({**err.to_reject(), "shard": self.stem})
 
 
-def _read(src: Store, name: str, confined: bool = False) -> bytes:
-    return discover.read_source(src, name, confined=confined)
+class Inputs:
+    """A task's view of SRC: the label/annotation bytes its planning staged in OUT (so each
+    source file is read once: see ``Task.cache``), everything else from SRC itself."""
+
+    def __init__(self, src: Store, out_url: str | None, cache: tuple):
+        self.src, self.display = src, src.display
+        self._out, self._blob = out_url, None
+        self._name, spans = cache if cache else (None, ())
+        self._spans = {rel: (start, off, n, whole) for rel, start, off, n, whole in spans}
+
+    def _staged(self) -> bytes:
+        if self._blob is None:
+            self._blob = Store(self._out).read_bytes(self._name)
+        return self._blob
+
+    def read(self, name: str, confined: bool = False) -> bytes:
+        """A whole source file (:class:`InputError` naming it if missing or unreadable)."""
+        span = self._spans.get(name)
+        if span is not None and span[3]:
+            return self._staged()[span[1]:span[1] + span[2]]
+        return discover.read_source(self.src, name, confined=confined)
+
+    def read_range(self, name: str, start: int, end: int) -> bytes:
+        span = self._spans.get(name)
+        if span is not None and span[0] <= start and end <= span[0] + span[2]:
+            at = span[1] + start - span[0]
+            return self._staged()[at:at + end - start]
+        return self.src.read_range(name, start, end)
 
 
 def _tally(counter: Counter, sample: dict) -> None:
@@ -52,13 +78,13 @@ def _tally(counter: Counter, sample: dict) -> None:
         counter["samples"] += 1
 
 
-def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writer, oor: Counter, report) -> int:
+def _kitti_frame(src: Inputs, frame: str, split: str, opts: Options, reject, writer, oor: Counter, report) -> int:
     """Convert one KITTI frame; returns its DontCare count, reports its candidate objects."""
     names = kitti.frame_names(frame)
     label_path = src.display(names["label"])
     objs, dontcare = [], 0
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
-    for i, line in enumerate(fields.text_lines(_read(src, names["label"]), label_path)):
+    for i, line in enumerate(fields.text_lines(src.read(names["label"]), label_path)):
         if not line.strip():
             continue
         try:
@@ -72,8 +98,8 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
             objs.append(obj)
     if not objs:
         return dontcare  # nothing to crop: no need to decode the image
-    P2 = kitti.parse_calib(_read(src, names["calib"]), src.display(names["calib"]))["P2"]
-    img = images.decode_image(_read(src, names["image"]), src.display(names["image"]), max_pixels=opts.max_pixels)
+    P2 = kitti.parse_calib(src.read(names["calib"]), src.display(names["calib"]))["P2"]
+    img = images.decode_image(src.read(names["image"]), src.display(names["image"]), max_pixels=opts.max_pixels)
     h, w = img.shape[:2]
     for obj in objs:
         window = crops.kitti_window(obj.bbox, w, h)
@@ -88,7 +114,7 @@ def _kitti_frame(src: Store, frame: str, split: str, opts: Options, reject, writ
     return dontcare
 
 
-def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts: Options, reject, writer, oor: Counter) -> None:
+def _sav_group(src: Inputs, rel: str, objs: list[sav.SavObject], split: str, opts: Options, reject, writer, oor: Counter) -> None:
     """Objects of consecutive lines sharing a frontal frame: each frame is decoded once."""
     ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
     ann_path = src.display(rel)
@@ -97,7 +123,7 @@ def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts
     def frame(name: str):
         if name not in decoded:
             try:
-                decoded[name] = images.decode_image(_read(src, ann_dir + name, confined=True), src.display(ann_dir + name),
+                decoded[name] = images.decode_image(src.read(ann_dir + name, confined=True), src.display(ann_dir + name),
                                                     max_pixels=opts.max_pixels)
             except InputError as e:
                 decoded[name] = e
@@ -125,7 +151,7 @@ def _sav_group(src: Store, rel: str, objs: list[sav.SavObject], split: str, opts
         _tally(oor, sample)
 
 
-def _sav_groups(src: Store, units: tuple, reject):
+def _sav_groups(src: Inputs, units: tuple, reject):
     """Yield (rel, [SavObject]) per run of lines with the same frontal frame."""
     for rel, start, end, first in units:
         data = src.read_range(rel, start, end)
@@ -156,7 +182,7 @@ class PartResult:
         self.samples.append((sample, files))
 
 
-def _convert(src: Store, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
+def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
     """Convert ``units`` (frames or annotation ranges) into ``sink.add(sample, files)``,
     in order; returns the DontCare count."""
     dontcare = 0
@@ -182,7 +208,7 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None)
     of this shard is written.
     """
     report = report or (lambda n: None)
-    src, out = Store(src_url), Store(out_url)
+    src, out = Inputs(Store(src_url), out_url, task.cache), Store(out_url)
     reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
     writer = ShardWriter(out, task.split, task.index)
@@ -194,7 +220,7 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None)
     return TaskResult(writer.close(), reject.items, dict(oor), dontcare)
 
 
-def run_part(src_url: str, task: Task, part: int, opts: Options, report=None) -> PartResult:
+def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, report=None) -> PartResult:
     """Convert part ``part`` of a task (its ``parts[part]`` units) into memory; the driver
     writes the parts of a shard in order (:func:`assemble`), so the bytes equal
     :func:`run_task`'s."""
@@ -202,7 +228,8 @@ def run_part(src_url: str, task: Task, part: int, opts: Options, report=None) ->
     result = PartResult()
     reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
-    result.dontcare = _convert(Store(src_url), task.parts[part], task.split, opts, reject, result, oor, report)
+    result.dontcare = _convert(Inputs(Store(src_url), out_url, task.cache), task.parts[part], task.split, opts, reject,
+                               result, oor, report)
     result.rejects, result.out_of_range = reject.items, dict(oor)
     return result
 
