@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # pip on these machines warns once per missing local index folder; keep real messages
 QUIET := sed -e '/WARNING: Location .* is ignored/d' 
 
-.PHONY: demo test bench clean
+.PHONY: demo test bench bench-scale clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]' 2>&1 | $(QUIET)
 	$(PY) tools/bench/run_all.py --out bench_out
+
+# a million SAV lines to S3 (moto on loopback), local pool and Ray: ~45 min on 2 cores
+bench-scale: $(STAMP)
+	mkdir -p bench_out
+	$(PY) tools/bench/convert_scale.py --json bench_out/scale.json
 
 clean:
 	rm -rf demo_out bench_out .pytest_cache
