@@ -1,4 +1,4 @@
-"""Smoke run of every benchmark (issue 7) at minimal sizes: structure only, never timings."""
+"""Smoke run of every benchmark at minimal sizes: structure only, never timings."""
 
 from __future__ import annotations
 
@@ -44,6 +44,9 @@ def test_convert_rows(bench):
     for r in rows:
         assert r["objects"] > 0 and r["decoded_frames"] > 0
         assert _positive(r["ours_vs_floor"]) and _positive(r["naive_vs_ours"])
+        for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
+            v = r[f"{peer}_vs_ours"]
+            assert _positive(v) or (isinstance(v, str) and v.startswith("unavailable: ")), (peer, v)
 
 
 def test_stream_rows(bench):
@@ -58,6 +61,24 @@ def test_stream_rows(bench):
             assert isinstance(r["unavailable"], str)
         else:
             assert _positive(r["samples_per_s"]) and _positive(r["ratio"])
+
+
+def test_stream_raw_rows(bench):
+    raw = bench[0]["results"]["stream"]["raw"]
+    assert raw["samples"] > 0 and _positive(raw["ours_vs_floor"]) and raw["ours_s"] > 0 and raw["floor_s"] > 0
+    assert {r["ratio_is"] for r in bench[0]["results"]["stream"]["raw_rows"]} == {
+        "ours time / decode the same bytes", "member checks: verified / unverified - 1"}
+
+
+def test_convert_scale_smoke(tmp_path):
+    pytest.importorskip("moto.server")
+    r = _load("convert_scale").main(["--lines", "300", "--baseline-lines", "100", "--frames", "20", "--shard-size", "64",
+                                     "--executors", "local", "--workers", "1", "--json", str(tmp_path / "s.json")])
+    rows = {(x["executor"], x["lines"]): x for x in r["rows"]}
+    assert rows[("local", 300)]["samples"] == 300 and rows[("local", 300)]["shards"] == 5
+    assert all(_positive(x["lines_per_s"]) and _positive(x["driver_rss_mb"]) and _positive(x["requests_per_shard"])
+               for x in rows.values())
+    assert r["summary"][0]["ratio_is"].startswith("driver peak RSS")
 
 
 def test_train_cache_row(bench):

@@ -1,4 +1,4 @@
-"""Every benchmark of issue 7 in one run: one table of ratios next to their goals + bench.json.
+"""Every benchmark in one run: one table of ratios next to their goals + bench.json.
 
     python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory]
 
@@ -65,8 +65,15 @@ def summarize(results: dict) -> list[dict]:
     for r in results.get("convert", {}).get("rows", []):
         rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours time / decode floor",
                      "measured": r["ours_vs_floor"], "goal": "<= 1.25", "met": r["ours_vs_floor"] <= 1.25})
+        for peer in ("litdata", "mds"):
+            v = r.get(f"{peer}_vs_ours")
+            if v is not None:
+                rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": f"{peer} time / ours", "measured": v,
+                             "goal": ">= 1.0", "met": v >= 1.0 if isinstance(v, (int, float)) else ""})
         rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours obj/s / naive obj/s",
                      "measured": r["naive_vs_ours"], "goal": "(info)", "met": ""})
+    for r in results.get("stream", {}).get("raw_rows", []):
+        rows.append({"benchmark": "stream raw", "ratio_is": r["ratio_is"], "measured": r["ratio"], "goal": r["goal"], "met": r["met"]})
     for r in results.get("stream", {}).get("rows", []):
         if r.get("unavailable"):
             rows.append({"benchmark": "stream", "ratio_is": f"ours / {r['loader']}", "measured": f"unavailable: {r['unavailable']}",
