@@ -5,4 +5,17 @@ The package is this repository's root: ``pipeline/`` (the library and the CLI),
 ``schemas/`` (the format contract) and ``train/`` (the trainer). See README.md, "Layout".
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+# The reader's public names, loaded on first use (PEP 562): importing monobev_data, and the
+# CLI, then starts without torch.
+_LAZY = {"open_dataset": "pipeline.format.stream", "to_tensors": "pipeline.format.tensors",
+         "collate": "pipeline.format.tensors"}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -91,3 +91,16 @@ def test_every_package_folder_is_installed():
     found = {"monobev_data"} | {"monobev_data." + ".".join(p.parent.relative_to(ROOT).parts)
                                 for top in ("pipeline", "train", "schemas") for p in (ROOT / top).rglob("__init__.py")}
     assert listed == found
+
+
+def test_the_top_level_api_is_lazy():
+    """``import monobev_data`` (and so the CLI) does not load torch; its reader names do."""
+    import subprocess
+    import sys
+
+    code = ("import sys, monobev_data; assert 'torch' not in sys.modules; "
+            "from monobev_data import open_dataset, to_tensors, collate; assert 'torch' in sys.modules; "
+            "print(open_dataset.__module__, to_tensors.__module__)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["monobev_data.pipeline.format.stream", "monobev_data.pipeline.format.tensors"]
