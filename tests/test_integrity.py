@@ -254,6 +254,18 @@ def test_s3_errors_are_one_line(tmp_path, s3_bucket, kitti, monkeypatch):
         s3fs.S3FileSystem.clear_instance_cache()
     assert r.exit_code == 1 and "gave up after 1 s" in r.output and "Traceback" not in r.output, r.output
     assert not list(Path(os.environ.get("TMPDIR", "/tmp")).glob(".training-000000.tar.tmp-*"))
+    monkeypatch.undo()  # the live server again, without credentials
+    for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN"):
+        monkeypatch.delenv(k, raising=False)
+    monkeypatch.setenv("AWS_SHARED_CREDENTIALS_FILE", str(tmp_path / "none"))
+    monkeypatch.setenv("AWS_CONFIG_FILE", str(tmp_path / "none"))
+    s3fs.S3FileSystem.clear_instance_cache()
+    try:
+        r = run("convert", "kitti", kitti, f"{s3_bucket}/nocreds", "--workers", 1)
+    finally:
+        s3fs.S3FileSystem.clear_instance_cache()
+    err = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(err) == 1 and "credentials" in err[0].lower() and "Traceback" not in r.output, r.output
 
 
 def _children(pid: int) -> list[int]:

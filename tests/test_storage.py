@@ -98,3 +98,15 @@ def test_display_names_are_what_the_user_typed(tmp_path):
     assert Store(str(tmp_path)).display("x/y.txt") == f"{tmp_path}/x/y.txt"
     assert Store("memory://bucket/pre").display("a") == "memory://bucket/pre/a"
     assert storage.is_url("s3://b/p") and not storage.is_url("/data/kitti")
+
+
+def test_permission_errors_fail_at_once():
+    calls = []
+
+    def read_only():
+        calls.append(1)
+        raise PermissionError("read-only file system: /out/_lock.json")
+
+    with pytest.raises(PermissionError, match="read-only"):
+        retry(read_only, timeout=5)
+    assert len(calls) == 1

@@ -206,3 +206,29 @@ def test_to_tensors_and_collate_make_model_batches(shards):
     assert batch["image"].shape == (8, 3, 224, 224) and batch["image"].dtype == torch.float32
     assert batch["front_box"].shape == (8, 4) and batch["top_mask"].all() and not batch["target_mask"].any()
     assert len(batch["key"]) == 8 and batch["key"][0].startswith("sav_")
+
+
+def test_resume_with_another_world_size_never_repeats_or_skips(shards, monkeypatch):
+    """Two ranks stop mid-epoch; their merged state resumes on one rank (and back on three)."""
+    def make():
+        return open_dataset(shards, shuffle=True, seed=6, buffer_size=4, transform=keep)
+
+    seen, states = [], []
+    for rank in range(2):
+        monkeypatch.setattr("monobev_data.pipeline.format.stream._dist", lambda r=rank: (r, 2))
+        ds = make()
+        loader = ds.loader(batch_size=5, collate_fn=_keys_collate)
+        for i, b in enumerate(loader):
+            seen += b
+            if i == 3 + rank:
+                break
+        states.append(loader.state_dict())
+    state = merge_states(states)
+    for world in (1, 3):
+        rest = []
+        for rank in range(world):
+            monkeypatch.setattr("monobev_data.pipeline.format.stream._dist", lambda r=rank, w=world: (r, w))
+            ds = make()
+            ds.load_state_dict(state)
+            rest += [k for b in ds.loader(batch_size=5, collate_fn=_keys_collate) for k in b]
+        assert len(seen) == 5 * (4 + 5) and sorted(seen + rest) == sorted(set(seen + rest)) and len(seen + rest) == 90, world
