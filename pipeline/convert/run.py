@@ -4,15 +4,16 @@
    (:mod:`.lock`); a second writer is refused with one line.
 2. If OUT already holds a committed dataset, this run must write the same dataset and
    splits (it will replace them); anything else is refused before any work starts.
-3. Shard tasks run (locally or on Ray). A finished task has put its tar under its final,
-   content-addressed name in ``shards/`` (never the name of a committed file with other
-   bytes), its table into ``_staging/tables/`` and its sidecar into ``_staging/tasks/``.
-   ``resume=True`` keeps each staged task whose fingerprint (frames, inputs, options) still
-   matches and whose files verify, and redoes the rest.
-4. The commit: staged tables move into ``tables/``, then ``manifest.json`` is replaced in
-   one atomic write, then ``rejects.jsonl``; only then are files that the new manifest no
-   longer lists removed. A run that fails or is killed before the swap leaves the previous
-   dataset exactly as it was: readable, and clean for ``verify``.
+3. Planning reads the labels or annotation files (once: it stages each task's bytes in
+   ``_staging/plan/``). Shard tasks run (locally or on Ray); a finished task has put its
+   tar and table under their content-addressed names into the staging area (object
+   stores: the tar straight into ``shards/``, see ``format.manifest.tar_staging``) and its
+   sidecar into ``_staging/tasks/``. ``resume=True`` keeps each staged or committed shard
+   whose fingerprint (frames, inputs, options) still matches and whose files verify.
+4. The commit: staged files move into ``shards/`` and ``tables/``, then ``manifest.json``
+   is replaced in one atomic write, then ``rejects.jsonl``; only then are files that the new
+   manifest no longer lists removed. A run that fails or is killed before the swap leaves
+   the previous dataset exactly as it was: readable, and clean for ``verify``.
 """
 
 from __future__ import annotations
@@ -231,7 +232,7 @@ def clean_start(out: Store, committed: dict | None, resume: bool) -> None:
             out.rm(name)
 
 
-def commit(out: Store, committed: dict | None, dataset: str, results: list[TaskResult], opts: Options) -> dict:
+def commit(out: Store, dataset: str, results: list[TaskResult], opts: Options) -> dict:
     """Move the staged files in, swap the manifest, write the rejects, remove the old files."""
     if out.local:
         out.makedirs(M.SHARDS_DIR)
@@ -274,7 +275,7 @@ def convert(dataset: str, src: Store, out: Store, plan, splits: set[str], opts: 
         tasks = plan(stage_plan(out))
         results = execute(src, out, tasks, opts, workers=workers, executor=executor, ray_address=ray_address,
                           resume=resume, progress=progress, committed=committed)
-        return commit(out, committed, dataset, results, opts)
+        return commit(out, dataset, results, opts)
 
 
 def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **run) -> dict:

@@ -19,9 +19,10 @@ Order. Each epoch permutes the shards with ``seed`` and ``epoch``; the shards ar
 ``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin, in
 whole rounds; the shards of a last, partial round are shared, each stream keeping every
 n-th of their samples, so every sample is seen once per epoch and the streams are within
-a shard of each other (:meth:`ShardStream.stream_plan`). Within a stream, samples are shuffled in blocks
-of ``buffer_size``: the permutation of block ``b`` depends only on (seed, epoch, stream,
-b). The order is thus a pure function of the position, so a stream resumes exactly:
+a shard of each other (:meth:`ShardStream.stream_plan`). Within a stream, samples are
+shuffled in blocks of ``buffer_size``: the permutation of block ``b`` depends only on
+(seed, epoch, stream, b). The order is thus a pure function of the position, so a stream
+resumes exactly:
 ``state_dict()`` records the samples consumed per stream, and ``load_state_dict()`` skips
 whole shards and blocks without decoding them. Resumed with another number of ranks or
 workers, the samples consumed so far are worked out from the old layout's positions and
