@@ -306,3 +306,15 @@ def test_killing_the_driver_ends_its_workers(tmp_path):
             break
         time.sleep(0.1)
     assert not any(_alive(k) for k in kids)
+
+
+def test_a_changed_table_is_refused_by_every_reader(committed):
+    m = json.loads((committed / "manifest.json").read_text())
+    table = committed / m["shards"][0]["table"]["name"]
+    t = pq.read_table(table)
+    pq.write_table(t.slice(0, t.num_rows - 1), table)  # a row gone
+    for cmd in (("stats", committed), ("head", committed, "-n", 50), ("verify", committed)):
+        r = run(*cmd)
+        assert r.exit_code == 1 and "Traceback" not in r.output, (cmd, r.output)
+    r = run("stats", committed)
+    assert r.output.strip() == f"error: {table}: table does not match the manifest (changed or torn)"

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..errors import InputError
 from ..storage.store import Store
 from . import manifest as S
 
@@ -14,14 +17,18 @@ def is_dataset(url: str) -> bool:
 
 
 def read_table(url: str, split: str | None = None, columns: list[str] | None = None) -> pa.Table:
-    """Every listed shard's table, concatenated in manifest order (only what the manifest lists)."""
+    """Every listed shard's table, concatenated in manifest order (only what the manifest
+    lists, each checked against its sha256 there: a changed table raises InputError)."""
     store = Store(url)
     m = S.read_manifest(store)
     parts = []
     for s in m["shards"]:
         if split is None or s["split"] == split:
-            with store.open(s["table"]["name"], "rb") as f:
-                parts.append(pq.read_table(f, columns=columns))
+            t = s["table"]
+            data = store.read_bytes(t["name"])
+            if len(data) != t["bytes"] or hashlib.sha256(data).hexdigest() != t["sha256"]:
+                raise InputError(store.display(t["name"]), None, "table does not match the manifest (changed or torn)")
+            parts.append(pq.read_table(pa.BufferReader(data), columns=columns))
     if not parts:
         raise ValueError(f"{url}: no shards" + (f" in split {split!r}" if split else ""))
     return pa.concat_tables(parts)
