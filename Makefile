@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # pip on these machines warns once per missing local index folder; keep real messages
 QUIET := sed -e '/WARNING: Location .* is ignored/d' 
 
-.PHONY: demo test bench bench-scale clean
+.PHONY: demo test bench bench-scale bench-learn clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ bench: $(STAMP)
 bench-scale: $(STAMP)
 	mkdir -p bench_out
 	$(PY) tools/bench/convert_scale.py --json bench_out/scale.json
+
+# does the model learn from pixels? BR-1 pretraining, both stages, held-out metrics: ~35 min on 2 cores
+bench-learn: $(STAMP)
+	mkdir -p bench_out
+	$(PY) tools/bench/learn.py --out bench_out/learn --json bench_out/learn.json
 
 clean:
 	rm -rf demo_out bench_out .pytest_cache

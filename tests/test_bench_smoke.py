@@ -107,3 +107,19 @@ def test_synth_speed_smoke(capsys):
         sys.argv = argv
     rows = [ln.split() for ln in capsys.readouterr().out.splitlines()[1:]]
     assert [r[0] for r in rows] == ["kitti", "sav"] and all(float(r[5]) > 0 for r in rows)  # frames/s column
+
+
+def test_learn_smoke(tmp_path):
+    """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
+    learn = _load("learn")
+    assert learn.main(["--smoke", "--ablations", "random", "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
+    data = json.loads((tmp_path / "learn.json").read_text())
+    assert [r["run"] for r in data["rows"]] == ["main", "random_BR1"]
+    for r in data["rows"]:
+        assert set(learn.METRICS) <= set(r)
+        assert r["yaw_median_deg"] is not None and 0 <= r["yaw_median_deg"] <= 180
+        assert 0 <= r["sav_top_hit_0.5"] <= 1
+    assert [g["metric"] for g in data["goals"]][:5] == learn.METRICS
+    assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
+    assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
+    assert data["seconds"]["total_s"] > 0

@@ -85,7 +85,7 @@ def test_forward_from_features_equals_images(model):
 @pytest.mark.parametrize("stage", [1, 2])
 def test_loss_falls_on_cached_features(stage):
     torch.manual_seed(0)
-    cfg = ModelConfig(**SMALL)
+    cfg = ModelConfig(**SMALL, yaw="rotation_y")  # the labels below are no real angles: regress them as given
     net = MonoBEVNet(cfg).freeze(stage)
     gen = torch.Generator().manual_seed(0)
     n = 32
@@ -130,9 +130,9 @@ def test_stage2_masked_mse_and_depth_term():
     torch.testing.assert_close(bev_implied_xz(top), torch.tensor([[0.2, -0.4], [0.2, -0.4]]))
     out = {"top": top, "target": torch.zeros(2, 8)}
     batch = {"target": torch.full((2, 8), 0.5), "target_mask": torch.tensor([[True] * 8, [False] * 8])}
-    off = stage2_loss(out, batch, ModelConfig(depth_loss_weight=0.0))
+    off = stage2_loss(out, batch, ModelConfig(depth_loss_weight=0.0, yaw="rotation_y"))  # targets as given
     assert off.item() == pytest.approx(0.25)  # only the labelled (KITTI) row counts
-    terms = stage2_loss_terms(out, batch, ModelConfig(depth_loss_weight=0.5))
+    terms = stage2_loss_terms(out, batch, ModelConfig(depth_loss_weight=0.5, yaw="rotation_y"))
     # depth: only row 0 has X and Z: (0 - 0.2)^2 + (0 + 0.4)^2 = 0.2
     assert terms["depth"].item() == pytest.approx(0.2)
     assert terms["total"].item() == pytest.approx(0.25 + 0.5 * 0.2)

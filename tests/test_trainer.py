@@ -103,7 +103,7 @@ def test_resume_with_cache_matches_straight_run(stage1_run, shards, tmp_path):
 def test_resume_streaming_with_augmentation(shards, tmp_path):
     """No cache: BR-1 runs each step, augmentation on, the stream resumed mid-epoch."""
     sub = [shards["kitti"]]
-    common = dict(data=sub, augment=True, augment_p=0.5, batch_size=4, lr=0.001)
+    common = dict(data=sub, augment=True, augment_p=0.5, batch_size=4, lr=0.001, cache_features=False)
     train(cfg(out=str(tmp_path / "a"), epochs=2, **common))
     train(cfg(out=str(tmp_path / "b"), epochs=2, max_steps=1, **common))
     st = torch.load(tmp_path / "b" / "last.pt", weights_only=True)["resume"]
@@ -178,3 +178,20 @@ def test_cli(stage1_run, shards, tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "cli" / "config.json").read_text())["lr"] == 0.001
     assert "reusing" in r.output
+
+
+def test_progress_lines_in_predict_and_training_epochs(stage1_run, shards, tmp_path, capsys, monkeypatch):
+    """Off a terminal: plain lines (no carriage returns) for predict and the steps of an epoch; none when quiet."""
+    from monobev_data.pipeline import progress
+
+    monkeypatch.setattr(progress, "INTERVAL_S", 0.0)
+    predict(stage1_run / "best.pt", shards["sav"], tmp_path / "p", batch_size=4)
+    _copy_cache(stage1_run, tmp_path / "r")
+    train(cfg(data=[shards["sav"]], out=str(tmp_path / "r"), cache_features=True, standardize_features=True, epochs=1))
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert any(ln.startswith("predict: ") and " obj" in ln for ln in err.splitlines()), err
+    assert any(ln.startswith("stage 1 epoch 1/1: ") and " step" in ln for ln in err.splitlines()), err
+    monkeypatch.setattr(progress, "QUIET", True)
+    predict(stage1_run / "best.pt", shards["sav"], tmp_path / "q", batch_size=4)
+    assert "predict:" not in capsys.readouterr().err

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import albumentations as A
 import numpy as np
 
-from monobev_data.pipeline.geometry.targets import flip_angle, flip_box, flip_box_px, flip_target
+from monobev_data.pipeline.geometry.targets import flip_angle, flip_box, flip_box_px, flip_target, flip_yaw_deg
 
 @dataclass
 class AugmentConfig:
@@ -47,7 +47,7 @@ def hflip_annotation(ann: dict) -> dict:
     """The annotation of the horizontally flipped crop (a new dict; ``ann`` is untouched).
 
     Normalised boxes mirror about 0 with corners swapped (``flip_box``); the target's X and
-    cos change sign (``flip_target``); rotation_y and alpha become pi - angle, wrapped;
+    cos change sign (``flip_target``); rotation_y and alpha become pi - angle, wrapped, SAV's yaw_deg 180 - yaw;
     location x is negated (it is the X of the target); pixel boxes mirror in the frame's
     width. Null fields stay null; fields with no left-right meaning are kept.
     """
@@ -61,6 +61,8 @@ def hflip_annotation(ann: dict) -> dict:
     for name in ("rotation_y", "alpha"):
         if ann.get(name) is not None:
             out[name] = flip_angle(ann[name])
+    if ann.get("yaw_deg") is not None:
+        out["yaw_deg"] = flip_yaw_deg(ann["yaw_deg"])
     if ann.get("location") is not None:
         x, y, z = ann["location"]
         out["location"] = [-x, y, z]

@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import zlib
 
+import cv2
+import numpy as np
 from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import collate, sample_to_tensors
 
 from .augment import Augment, AugmentConfig
+from .backbone import appearance_tensors
 
 STREAM_FIELDS = ("__key__", "__stream__", "__streams__", "__workers__")
 
@@ -24,24 +27,40 @@ def seed_of(*parts) -> list[int]:
     return [p if isinstance(p, int) else zlib.crc32(str(p).encode()) for p in parts]
 
 
+def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
+    """(H,W,3) uint8 crop -> (size,size,3); unchanged when it already has that size.
+
+    INTER_AREA: the stored crops are 224 px and BR-1 may run smaller on CPU (``--image-size``).
+    """
+    if image.shape[0] == size and image.shape[1] == size:
+        return image
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+
+
 class SampleTransform:
     """Decoded stream item -> ``sample_to_tensors`` dict (+ the stream's "__" fields).
 
     ``keep_ann``: also return the (augmented) annotation dict, for the feature cache.
+    ``appearance``: also the BR-1 pretraining targets (``backbone.appearance_arrays``).
+    ``image_size``: BR-1's input side in px; the crop is resized before augmentation.
     ``epoch`` and ``view`` are set by the caller before the loader forks its workers.
     """
 
-    def __init__(self, seed: int, augment: bool, p: float, keep_ann: bool = False):
+    def __init__(self, seed: int, augment: bool, p: float, keep_ann: bool = False, image_size: int = 224,
+                 appearance: bool = False):
         self.seed, self.augment, self.keep_ann = seed, augment, keep_ann
+        self.image_size, self.appearance = image_size, appearance
         self.epoch, self.view = 0, 0
         self._aug = Augment(0, AugmentConfig.uniform(p)) if augment else None
 
     def __call__(self, item: dict) -> dict:
-        image, ann = item["front"], item["json"]
+        image, ann = resize_crop(item["front"], self.image_size), item["json"]
         if self.augment:
             self._aug.reseed(seed_of(self.seed, self.epoch, self.view, item["__key__"]))
             image, ann = self._aug(image, ann)
         out = sample_to_tensors(image, ann)
+        if self.appearance:
+            out.update(appearance_tensors(ann))
         if self.keep_ann:
             out["ann"] = ann
         out.update({k: item[k] for k in STREAM_FIELDS})
@@ -65,7 +84,8 @@ class StreamBatches:
 
     def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool):
         self.cfg, self.world, self.train = cfg, world, train
-        self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p)
+        self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p, image_size=cfg.image_size,
+                                         appearance=cfg.stage == 0)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
                                transform=self.transform, images=("front",))
 

@@ -44,6 +44,6 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 
 def model_from_checkpoint(ck: dict) -> MonoBEVNet:
     """The MonoBEVNet a checkpoint describes, with its weights."""
-    model = MonoBEVNet(ModelConfig(**ck["config"]["model"]))
+    model = MonoBEVNet(ModelConfig.from_saved(ck["config"]["model"]))
     model.load_state_dict(ck["model"])
     return model

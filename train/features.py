@@ -195,7 +195,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     marker = folder / f"{name}.json"
     fingerprint = {"version": CACHE_VERSION, "backbone": cfg.model.backbone, "weights": backbone_fingerprint(model),
                    "data": list(urls), "split": split, "views": views, "seed": cfg.seed,
-                   "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p}
+                   "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p, "image_size": cfg.image_size}
     if marker.exists():
         try:
             done = read_document(marker.read_bytes(), str(marker), versions=(CACHE_VERSION,))
@@ -214,7 +214,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
             os.remove(old)
     barrier()
     t0 = time.time()
-    tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True)
+    tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True, image_size=cfg.image_size)
     ds = open_dataset(urls, split=split, transform=tf, images=("front",))
     n_rows = 0
     for view in range(views):
@@ -258,7 +258,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
 
 
 def model_features(model: MonoBEVNet, images: torch.Tensor) -> torch.Tensor:
-    """BR-1 features (B, D) of images (B,3,224,224); no graph (BR-1 is frozen in both stages)."""
+    """BR-1 features (B, D) of images (B,3,S,S); no graph (BR-1 is frozen in both stages)."""
     with torch.no_grad():
         return model.backbone_features(images).float()
 

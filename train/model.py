@@ -1,6 +1,6 @@
 """The paper's four-branch model and its two stage losses.
 
-    image (B,3,224,224) --BR-1 ResNet, no FC, global avg pool--> feat (B,D)   D = 2048 (resnet50), 512 (resnet18/34)
+    image (B,3,S,S)     --BR-1 ResNet, no FC, global avg pool--> feat (B,D)   D = 2048 (resnet50), 512 (resnet18/34)
     front_box (B,4)     --BR-2 4 FC---------------------------> enc  (B,256)
     concat(feat, enc)   --BR-3 8 FC, tanh---------------------> top  (B,4)    bird's-eye box u1 v1 u2 v2 in [-1,1]
     br4_input(...)      --BR-4 8 FC, tanh---------------------> target (B,8)  X Y Z W L H sin cos (Eq. 1)
@@ -41,6 +41,8 @@ BR4_INPUTS: dict[str, tuple[str, ...]] = {
     "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
 }
 
+YAW_TARGETS = ("alpha", "rotation_y")
+
 RANDOM_INIT_WARNING = (
     "WARNING: BR-1 (the ResNet backbone) is RANDOMLY INITIALISED. No local ImageNet weights "
     "file was given, and nothing is downloaded on these machines. The paper's results need "
@@ -61,13 +63,20 @@ class ModelConfig:
     target_hidden: int = 1024  # BR-4 hidden width (paper: unstated)
     target_layers: int = 8  # BR-4 depth incl. the 8-d output layer (paper: 8)
     dropout: float = 0.25  # after every FC layer but a head's output layer (paper)
-    # What BR-3 sees. "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding). "enc"
-    # (front box only) is for runs without ImageNet weights: a random-init BR-1 gives
-    # noise features the heads memorise (measured: 7-9% of held-out SAV top boxes at
-    # IoU > 0.5 with "feat+enc" vs ~90% with "enc"; README, Training).
+    # What BR-3 sees. "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding); "enc"
+    # (front box only) is an ablation: with a random BR-1 it was the only input that learned,
+    # a BR-1 pretrained by `train backbone` makes "feat+enc" learn (README, Training).
     br3_input: str = "feat+enc"
     br4_input: str = "feat+top"  # a key of BR4_INPUTS: what BR-4 sees
     depth_loss_weight: float = 0.1  # weight of the depth-aware term in stage2_loss; 0 turns it off
+    # What BR-4's sin/cos regress. "rotation_y" is the paper's; "alpha" (the observation angle,
+    # what a crop shows) is converted back with BR-4's own position: ry = alpha + atan2(x, z).
+    yaw: str = "alpha"
+
+    @classmethod
+    def from_saved(cls, saved: dict) -> ModelConfig:
+        """The config of a checkpoint; one saved before ``yaw`` existed regressed rotation_y."""
+        return cls(**{"yaw": "rotation_y", **saved})
 
     def __post_init__(self):
         if self.backbone not in BACKBONES:
@@ -78,6 +87,8 @@ class ModelConfig:
             raise ValueError(f"br4_input {self.br4_input!r} is not one of {sorted(BR4_INPUTS)}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.yaw not in YAW_TARGETS:
+            raise ValueError(f"yaw {self.yaw!r} is not one of {list(YAW_TARGETS)}")
         if self.depth_loss_weight < 0:
             raise ValueError(f"depth_loss_weight must be >= 0, got {self.depth_loss_weight}")
         if min(self.box_layers, self.top_layers, self.target_layers) < 1:
@@ -209,6 +220,34 @@ class MonoBEVNet(nn.Module):
         return [p for p in self.parameters() if p.requires_grad]
 
 
+# Residual blocks per layer of each depth, and whether they are bottlenecks (conv3 present).
+_RESNET_LAYOUT = {(2, 2, 2, 2, False): "resnet18", (3, 4, 6, 3, False): "resnet34", (3, 4, 6, 3, True): "resnet50",
+                  (3, 4, 23, 3, True): "resnet101", (3, 8, 36, 3, True): "resnet152"}
+
+
+def _read_state(path: str) -> dict[str, torch.Tensor]:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"backbone weights file not found: {path}")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as e:  # corrupt file, or a pickle of something other than tensors
+        raise ValueError(f"{path}: not a weights-only torch state dict ({type(e).__name__}: {e})") from e
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise ValueError(f"{path}: expected a state dict (name -> tensor), got {type(state).__name__}")
+    return state
+
+
+def backbone_of_file(path: str | os.PathLike) -> str:
+    """The ResNet depth (a key of BACKBONES) whose state dict the file ``path`` holds."""
+    path = os.fspath(path)
+    state = _read_state(path)
+    blocks = tuple(len({k.split(".")[1] for k in state if k.startswith(f"layer{i}.")}) for i in range(1, 5))
+    name = _RESNET_LAYOUT.get((*blocks, "layer1.0.conv3.weight" in state))
+    if name is None:
+        raise ValueError(f"{path}: not a torchvision ResNet state dict (blocks per layer {blocks}); give --backbone")
+    return name
+
+
 def load_backbone_weights(model: nn.Module, path: str | os.PathLike) -> None:
     """Load a torchvision ResNet state dict from the local file ``path`` into BR-1.
 
@@ -219,15 +258,7 @@ def load_backbone_weights(model: nn.Module, path: str | os.PathLike) -> None:
     """
     path = os.fspath(path)
     backbone = getattr(model, "backbone", model)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f"backbone weights file not found: {path}")
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as e:  # corrupt file, or a pickle of something other than tensors
-        raise ValueError(f"{path}: not a weights-only torch state dict ({type(e).__name__}: {e})") from e
-    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
-        raise ValueError(f"{path}: expected a state dict (name -> tensor), got {type(state).__name__}")
-    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    state = {k: v for k, v in _read_state(path).items() if not k.startswith("fc.")}
     own = backbone.state_dict()
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -273,18 +304,47 @@ def bev_implied_xz(top: torch.Tensor) -> torch.Tensor:
     return torch.stack([u_c, -v_c], dim=1)
 
 
+def _xz_metres(target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(x, z) in metres of (B,8) Eq. 1 targets: x = 40 X, z = 50 Z + 50."""
+    return 40.0 * target[:, 0], 50.0 * target[:, 2] + 50.0
+
+
+def _with_angle(target: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    out = target.clone()
+    out[:, 6], out[:, 7] = torch.sin(angle), torch.cos(angle)
+    return out
+
+
+def yaw_to_alpha(target: torch.Tensor) -> torch.Tensor:
+    """(B,8) targets with sin/cos of rotation_y -> sin/cos of alpha = rotation_y - atan2(x, z)."""
+    x, z = _xz_metres(target)
+    return _with_angle(target, torch.atan2(target[:, 6], target[:, 7]) - torch.atan2(x, z))
+
+
+def alpha_to_yaw(target: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`yaw_to_alpha`, with the (predicted) X and Z of the same rows."""
+    x, z = _xz_metres(target)
+    return _with_angle(target, torch.atan2(target[:, 6], target[:, 7]) + torch.atan2(x, z))
+
+
 def stage2_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                       config: ModelConfig) -> dict[str, torch.Tensor]:
     """The parts of :func:`stage2_loss`, for logging: ``mse``, ``depth``, ``total`` (scalars).
 
-    mse   = masked MSE of BR-4's 8 targets over the entries of ``target_mask``.
+    mse   = masked MSE of BR-4's 8 targets over the entries of ``target_mask`` (with
+            ``config.yaw == "alpha"``, sin/cos of alpha, :func:`yaw_to_alpha`).
     depth = mean over samples with X and Z labelled (KITTI: the only top-box frame that is
             metric) of (X_hat - u_c)^2 + (Z_hat + v_c)^2, where (u_c, v_c) is the centre of
             BR-3's *estimated* top box (``bev_implied_xz``), detached: it pulls BR-4 toward
             the bird's-eye estimate, never BR-3 toward BR-4.
     total = mse + config.depth_loss_weight * depth.
     """
-    mse = _masked_mse(out["target"], batch["target"], batch["target_mask"])
+    target, mask = batch["target"], batch["target_mask"]
+    if config.yaw == "alpha":  # alpha needs the object's x and z: mask sin/cos where they are unknown
+        target = yaw_to_alpha(target.to(out["target"].dtype))
+        mask = mask.clone()
+        mask[:, 6:] &= mask[:, [0, 2]].all(dim=1, keepdim=True)
+    mse = _masked_mse(out["target"], target, mask)
     xz_hat = out["target"][:, [0, 2]]
     xz_bev = bev_implied_xz(out["top"].detach())
     has_xz = batch["target_mask"][:, [0, 2]].all(dim=1, keepdim=True).expand_as(xz_hat)

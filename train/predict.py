@@ -4,7 +4,8 @@
 object_index, class, top_box_frame, pred_top_box (4, normalised), pred_top_box_m (4,
 (xmin, zmin, xmax, zmax) metres; only for the metric KITTI top-box frame, else null),
 gt_top_box (null where unlabelled), top_iou (axis-aligned IoU of pred vs gt top box, null
-where gt is null), and for stage-2 checkpoints pred_target (8), pred_location (x, y, z m),
+where gt is null), and for stage-2 checkpoints pred_target (8, Eq. 1 with sin/cos of rotation_y;
+a BR-4 that regresses alpha is converted with its own X and Z), pred_location (x, y, z m),
 pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 
 ``OUT/kitti/<frame>.txt`` for KITTI data (stage-2 checkpoints), the 16-field result format:
@@ -30,6 +31,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader
 
+from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
 from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
@@ -38,7 +40,9 @@ from monobev_data.pipeline.storage.files import atomic_write
 
 from .checkpoint import load_checkpoint, model_from_checkpoint
 from .distributed import resolve_device
+from .batches import resize_crop
 from .features import normalize_features
+from .model import alpha_to_yaw
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
         "truncated", "occluded")
@@ -46,11 +50,18 @@ MIN_DIM_M = 0.01  # a saturated tanh decodes to a zero size; KITTI files need po
 SCORE = 1.0
 
 
-def _transform(item: dict) -> dict:
-    ann = item["json"]
-    arr = annotation_arrays(ann)
-    return {"image": image_tensor(item["front"]), "front_box": torch.from_numpy(arr["front_box"]),
-            "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
+class _Transform:
+    """Stream item -> BR-1's input at the run's image size, the front box, what the files need."""
+
+    def __init__(self, image_size: int):
+        self.image_size = image_size
+
+    def __call__(self, item: dict) -> dict:
+        ann = item["json"]
+        arr = annotation_arrays(ann)
+        return {"image": image_tensor(resize_crop(item["front"], self.image_size)),
+                "front_box": torch.from_numpy(arr["front_box"]),
+                "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
 
 
 def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hwl, xyz, ry: float,
@@ -67,21 +78,26 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     docstring lists. Returns {objects, frames, stage, parquet, kitti_dir or None}."""
     ck = load_checkpoint(checkpoint)
     stage = int(ck["config"]["stage"])
+    if stage == 0:
+        raise ValueError(f"{checkpoint}: a stage-0 (BR-1 pretraining) checkpoint predicts no boxes; give its "
+                         "backbone.pt to `train stage1 --backbone-weights`")
     dev = resolve_device(device)
     model = model_from_checkpoint(ck).to(dev).eval()
     norm = ck.get("feature_norm")
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
-    ds = open_dataset(urls, split=split, transform=_transform, images=("front",))
+    ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",))
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
-    with torch.no_grad():
+    with torch.no_grad(), progress.bar("predict", len(ds), "obj") as bar:
         for b in loader:
+            bar.update(len(b["meta"]))
             feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)
             o = model(front_box=b["front_box"].to(dev), features=feat)
+            t = o["target"].double()
             top.append(o["top"].cpu().double().numpy())
-            target.append(o["target"].cpu().double().numpy())
+            target.append((alpha_to_yaw(t) if model.config.yaw == "alpha" else t).cpu().numpy())
             meta += b["meta"]
             gt += b["gt_top_box"]
     n = len(meta)

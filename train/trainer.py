@@ -1,11 +1,16 @@
-"""Two-stage training of MonoBEVNet from streamed shards (the paper's recipe), nanoGPT-shaped.
+"""Training of MonoBEVNet from streamed shards: BR-1 pretraining, then the paper's two stages, nanoGPT-shaped.
 
 One process (CPU or one GPU)::
 
-    monobev-data train stage1 --data shards/sav --val-data shards/sav_val --out runs/s1 \\
-        --backbone resnet18 --cache-features --epochs 50
+    monobev-data train backbone --data shards/kitti --data shards/sav --out runs/bb --image-size 64
+    monobev-data train stage1 --data shards/sav --backbone-weights runs/bb/backbone.pt --image-size 64 --out runs/s1
     monobev-data train stage2 --init runs/s1/best.pt --data shards/kitti --split train \\
-        --val-data shards/kitti --val-split val --out runs/s2 --cache-features
+        --val-data shards/kitti --val-split val --out runs/s2
+
+Stage 0 (``train backbone``, ``backbone.py``) trains BR-1 end to end on what a crop's
+appearance determines and writes ``RUN_DIR/backbone.pt``; stages 1 and 2 are the paper's,
+with BR-1 frozen. Every option left unset takes the value of the run's recipe (RECIPES:
+``learn``, what learns here, or ``paper``, the paper's exact recipe).
 
 Distributed data parallel (gloo on CPU, nccl on GPU; one node, RUN_DIR shared by all ranks)::
 
@@ -14,11 +19,13 @@ Distributed data parallel (gloo on CPU, nccl on GPU; one node, RUN_DIR shared by
     torchrun --nproc_per_node 2 -m monobev_data train stage1 ...
 
 What :func:`train` does, top to bottom: :func:`setup` (process group, RUN_DIR) ->
-:func:`build` (the model: stage 1 BR-1 from ``--backbone-weights`` or random, stage 2
-everything from ``--init``; freeze; SGD + StepLR) -> :func:`restore` (``--resume`` from
-``last.pt``) -> :func:`make_data` (streamed crops, or the BR-1 feature cache) -> per epoch
-:func:`train_epoch`, :func:`validate`, :func:`end_epoch` (``last.pt``/``best.pt``,
-``metrics.jsonl``, ``loss.png``). Logging and checkpoints happen on rank 0 only.
+:func:`build` (the model: stage 0 a ResNet with the appearance head, stage 1 BR-1 from
+``--backbone-weights`` or random, stage 2 everything from ``--init``; freeze; SGD or AdamW,
+step or cosine schedule) -> :func:`restore` (``--resume`` from ``last.pt``) ->
+:func:`make_data` (streamed crops, or the BR-1 feature cache) -> per epoch
+:func:`train_epoch`, :func:`validate`, :func:`end_epoch` (``metrics.jsonl``; at save points
+``last.pt``/``best.pt``/``backbone.pt`` and ``loss.png``). Logging and checkpoints happen on
+rank 0 only.
 
 Determinism. Every random choice is a pure function of (seed, epoch, step, rank, sample key):
 the shard stream's order is a function of its position (``pipeline/format/stream.py``); the
@@ -42,6 +49,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import merge_states
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json
 from monobev_data.pipeline.viz.plots import loss_curves
@@ -49,43 +57,72 @@ from monobev_data.pipeline.viz.plots import loss_curves
 from . import distributed as D
 from .batches import StreamBatches
 from .checkpoint import load_checkpoint, save_checkpoint
+from .backbone import BackboneNet, backbone_loss
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
-from .model import RANDOM_INIT_WARNING, ModelConfig, MonoBEVNet, load_backbone_weights, stage1_loss, stage2_loss
+from .model import (RANDOM_INIT_WARNING, ModelConfig, MonoBEVNet, backbone_of_file, load_backbone_weights, stage1_loss,
+                    stage2_loss)
 
 RESUME_VERSION = 1
-DEFAULT_EPOCHS = {1: 400, 2: 120}  # paper: 400 epochs of stage 1 (SAV), 120 of stage 2 (KITTI)
 # settings a --resume must share with the run it continues
 RESUME_KEYS = ("stage", "data", "split", "batch_size", "seed", "backbone", "cache_features", "views", "augment",
-               "standardize_features")
+               "standardize_features", "image_size", "recipe", "optimizer", "schedule")
+
+# The paper's recipe: SGD lr 0.01 momentum 0.9, lr / 10 every 100 epochs, dropout 0.25 after
+# every FC layer, the five augmentations at p = 0.25, no clipping, BR-1 images every step.
+PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
+             dropout=0.25, cache_features=False, standardize_features=False)
+PAPER_EPOCHS = {0: 30, 1: 400, 2: 120}  # the paper: 400 epochs of stage 1, 120 of stage 2 (stage 0 is ours)
+# What learns here, from a BR-1 pretrained on synthetic crops (README, Training: the changes
+# are ablation rows of `make bench-learn`). Stages 1-2: AdamW with a cosine schedule, no
+# dropout (0.25 took the held-out SAV hit rate from 0.89 to 0.07), clipping at 1, features
+# cached once and used as they are (standardising them: 0.52), no augmentation (a frozen
+# BR-1 with one cached view per crop sees none anyway), fewer epochs (AdamW converges in
+# them; a 1024-wide 8-layer head is the CPU's cost). Stage 0: AdamW, cosine, the paper's
+# augmentation (flips teach alpha's left-right symmetry).
+LEARN_HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
+                   augment=False, dropout=0.0, cache_features=True, standardize_features=False)
+LEARN_BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
+                      augment=True, dropout=0.0, cache_features=False, standardize_features=False)
+LEARN_EPOCHS = {0: 30, 1: 60, 2: 40}
+RECIPES = {"learn": {0: {**LEARN_BACKBONE, "epochs": LEARN_EPOCHS[0]}, 1: {**LEARN_HEADS, "epochs": LEARN_EPOCHS[1]},
+                     2: {**LEARN_HEADS, "epochs": LEARN_EPOCHS[2]}},
+           "paper": {k: {**PAPER, "epochs": v} for k, v in PAPER_EPOCHS.items()}}
+OPTIMIZERS = ("sgd", "adamw")
+SCHEDULES = ("step", "cosine")
 
 
 @dataclass
 class TrainConfig:
     """Everything a run depends on; saved as ``RUN_DIR/config.json`` and in every checkpoint."""
 
-    stage: int = 1  # 1: BR-2 + BR-3 on top boxes; 2: BR-4 on the 8 targets (needs init)
+    stage: int = 1  # 0: BR-1 pretraining (backbone.py); 1: BR-2 + BR-3 on top boxes; 2: BR-4 (needs init)
+    recipe: str = "learn"  # fills every option left None: "learn" (learns here) or "paper" (RECIPES)
     data: list[str] = field(default_factory=list)  # shard dataset URLs (folders, file://, s3://)
     split: str | None = None  # manifest split to train on (None: every split)
     val_data: list[str] = field(default_factory=list)  # validation URLs; empty: best.pt by train loss
     val_split: str | None = None
     out: str = "runs/train"  # RUN_DIR
-    epochs: int | None = None  # None: the paper's 400 (stage 1) / 120 (stage 2)
+    epochs: int | None = None  # None: the recipe's (paper: 400 stage 1, 120 stage 2; learn: 60, 40; stage 0: 30)
     batch_size: int = 64  # per rank (paper: unstated; 64 is a common V100 choice)
-    lr: float = 0.01  # paper
-    lr_step: int = 100  # epochs between divisions of the lr by 10 (paper: 100)
+    optimizer: str | None = None  # sgd (paper) | adamw
+    lr: float | None = None  # paper: 0.01 (SGD)
+    schedule: str | None = None  # step: lr x lr_gamma every lr_step epochs (paper) | cosine: to 0 over the epochs
+    lr_step: int | None = None  # epochs between divisions of the lr by 10 (paper: 100)
     lr_gamma: float = 0.1  # paper: divided by 10
-    momentum: float = 0.9  # paper
-    weight_decay: float = 0.0  # paper: unstated
-    grad_clip: float = 0.0  # max global grad norm (0: off; paper: none). Deep tanh heads can blow up at lr 0.01
-    backbone: str = "resnet50"  # BR-1 (paper); "resnet18" for CPU work. Overrides model.backbone
+    momentum: float = 0.9  # SGD momentum (paper)
+    weight_decay: float | None = None  # paper: unstated (0)
+    grad_clip: float | None = None  # max global grad norm (0: off; paper: none). Deep tanh heads can blow up at lr 0.01
+    dropout: float | None = None  # after every FC layer of BR-2..BR-4 (paper: 0.25); overrides model.dropout
+    backbone: str | None = None  # BR-1; None: read from backbone_weights, else resnet18 (stage 0) / resnet50 (paper)
     backbone_weights: str | None = None  # local torchvision state dict; None: random init (warned)
+    image_size: int = 224  # BR-1's input side (px); crops are stored at 224 and resized. Stage 2: from --init
     init: str | None = None  # stage 2: the stage-1 checkpoint to start from
-    cache_features: bool = False  # compute BR-1 features once into RUN_DIR/features/, train heads on them
+    cache_features: bool | None = None  # compute BR-1 features once into RUN_DIR/features/, train heads on them
     views: int = 1  # K cached views per crop: view 0 un-augmented, 1..K-1 augmented; epoch e uses view e % K
-    standardize_features: bool = False  # cache only: (f - mean) / std per dimension, stats from the
+    standardize_features: bool | None = None  # cache only: (f - mean) / std per dimension, stats from the
     # training cache, saved in the checkpoint and applied at predict time. A random-init ResNet's
-    # pooled features are huge and saturate BR-3's tanh; ImageNet features do not need it.
-    augment: bool = True  # paper: flip, brightness, contrast, hue/saturation, noise
+    # pooled features are huge and saturate BR-3's tanh.
+    augment: bool | None = None  # paper: flip, brightness, contrast, hue/saturation, noise
     augment_p: float = 0.25  # probability of each augmentation (paper)
     shuffle_buffer: int = 1000  # block size of the stream's shuffle
     workers: int = 0  # DataLoader workers per rank
@@ -93,17 +130,34 @@ class TrainConfig:
     resume: bool = False  # continue from RUN_DIR/last.pt at its epoch and step
     max_steps: int = 0  # stop (and save last.pt) after this many steps in all; 0: no limit
     save_every: int = 0  # also save last.pt every N steps (mid-epoch resume); 0: epoch ends only
+    save_epochs: int = 0  # epochs between epoch-end saves of last.pt/best.pt (and the last epoch); 0: ~20 per run
     device: str = "auto"  # auto: cuda if available, else cpu
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):
         if isinstance(self.model, dict):
-            self.model = ModelConfig(**self.model)
+            self.model = ModelConfig.from_saved(self.model)
         self.data, self.val_data = [str(u) for u in self.data], [str(u) for u in self.val_data]
-        if self.stage not in (1, 2):
-            raise ValueError(f"stage must be 1 or 2, got {self.stage}")
-        if self.epochs is None:
-            self.epochs = DEFAULT_EPOCHS[self.stage]
+        if self.stage not in (0, 1, 2):
+            raise ValueError(f"stage must be 0, 1 or 2, got {self.stage}")
+        if self.recipe not in RECIPES:
+            raise ValueError(f"recipe {self.recipe!r} is not one of {sorted(RECIPES)}")
+        filled = [k for k in RECIPES[self.recipe][self.stage] if getattr(self, k) is None]
+        for k in filled:
+            setattr(self, k, RECIPES[self.recipe][self.stage][k])
+        if "standardize_features" in filled and not self.cache_features:
+            self.standardize_features = False  # the recipe's choice needs the cache's statistics
+        if self.optimizer not in OPTIMIZERS:
+            raise ValueError(f"optimizer {self.optimizer!r} is not one of {list(OPTIMIZERS)}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule {self.schedule!r} is not one of {list(SCHEDULES)}")
+        if not 32 <= self.image_size <= 1024:
+            raise ValueError(f"image_size must be 32..1024 px, got {self.image_size}")
+        if self.stage == 0 and self.cache_features:
+            raise ValueError("stage 0 trains BR-1 itself: its features cannot be cached (cache_features=False)")
+        if self.backbone is None:
+            self.backbone = backbone_of_file(self.backbone_weights) if self.backbone_weights else \
+                ("resnet18" if self.stage == 0 else "resnet50")
         if not self.data:
             raise ValueError("no training data: give at least one --data URL")
         if self.stage == 2 and not self.init:
@@ -113,11 +167,18 @@ class TrainConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or not 0 <= self.momentum < 1:
             raise ValueError(f"need lr > 0 and momentum in [0, 1), got lr={self.lr} momentum={self.momentum}")
+        if self.save_epochs < 0:
+            raise ValueError(f"save_epochs must be >= 0, got {self.save_epochs}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if self.standardize_features and not self.cache_features:
             raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
-        self.model = dataclasses.replace(self.model, backbone=self.backbone)
+        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout)
+
+    @property
+    def every_epochs(self) -> int:
+        """Epochs between epoch-end checkpoints (``save_epochs``, or ~20 per run)."""
+        return self.save_epochs or max(1, self.epochs // 20)
 
 
 @dataclass
@@ -142,7 +203,7 @@ class Run:
     """What the steps share: the resolved config, the model and its optimiser, the process."""
 
     cfg: TrainConfig  # as resolved by build() (stage 2: the architecture of --init)
-    model: MonoBEVNet
+    model: MonoBEVNet | BackboneNet  # BackboneNet in stage 0
     net: torch.nn.Module  # model, or its DDP wrapper
     opt: torch.optim.Optimizer
     sched: torch.optim.lr_scheduler.LRScheduler
@@ -151,12 +212,15 @@ class Run:
     world: int
     device: torch.device
     out: Path
+    best: dict | None = None  # rank 0: weights of the best epoch since the last save point
 
     @property
     def master(self) -> bool:
         return self.rank == 0
 
     def loss(self, o: dict, b: dict) -> torch.Tensor:
+        if self.cfg.stage == 0:
+            return backbone_loss(o, b)
         return stage1_loss(o, b) if self.cfg.stage == 1 else stage2_loss(o, b, self.cfg.model)
 
 
@@ -193,36 +257,49 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
     ck = load_checkpoint(cfg.init)
     if ck["config"]["stage"] != 1:
         raise ValueError(f"{cfg.init}: a stage-{ck['config']['stage']} checkpoint; stage 2 starts from stage 1")
-    saved = ck["config"]["model"]
-    m = {**saved, "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight}
-    if cfg.model.br4_input != saved["br4_input"]:
+    saved = ModelConfig.from_saved(ck["config"]["model"])
+    m = {**asdict(saved), "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight,
+         "yaw": cfg.model.yaw}
+    if cfg.model.br4_input != saved.br4_input:
         m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
     resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"],
                                    backbone_weights=ck["config"]["backbone_weights"],
+                                   image_size=ck["config"].get("image_size", 224),
                                    standardize_features=ck.get("feature_norm") is not None)
     return resolved, ck
 
 
 def build(cfg: TrainConfig, rank: int, world: int, device: torch.device, out: Path) -> Run:
-    """The model (frozen as its stage trains it), its DDP wrapper, SGD and StepLR."""
+    """The model (frozen as its stage trains it), its DDP wrapper, the optimiser and schedule."""
     cfg, init = resolve_config(cfg)
     # Seeded first: every rank (and a rerun) builds the same random init, so a random-init
     # BR-1 has the same weights fingerprint and its feature cache can be reused.
     torch.manual_seed(cfg.seed)
-    model = MonoBEVNet(cfg.model)
-    if init is not None:
-        keep_br4 = cfg.model.br4_input == init["config"]["model"]["br4_input"]
-        model.load_state_dict({k: v for k, v in init["model"].items() if keep_br4 or not k.startswith("target_head.")},
-                              strict=False)
-    elif cfg.backbone_weights:
-        load_backbone_weights(model, cfg.backbone_weights)
-    if cfg.backbone_weights is None and rank == 0:
-        print(f"\n{'!' * 100}\n{RANDOM_INIT_WARNING}\n{'!' * 100}\n", file=sys.stderr, flush=True)
-    model.freeze(cfg.stage).to(device)
+    if cfg.stage == 0:
+        model = BackboneNet(cfg.backbone)
+        if cfg.backbone_weights:  # continue from another file (ImageNet's, or an earlier backbone.pt)
+            load_backbone_weights(model.resnet, cfg.backbone_weights)
+    else:
+        model = MonoBEVNet(cfg.model)
+        if init is not None:
+            keep_br4 = cfg.model.br4_input == init["config"]["model"]["br4_input"]
+            model.load_state_dict({k: v for k, v in init["model"].items() if keep_br4 or not k.startswith("target_head.")},
+                                  strict=False)
+        elif cfg.backbone_weights:
+            load_backbone_weights(model, cfg.backbone_weights)
+        if cfg.backbone_weights is None and rank == 0:
+            print(f"\n{'!' * 100}\n{RANDOM_INIT_WARNING}\n{'!' * 100}\n", file=sys.stderr, flush=True)
+        model.freeze(cfg.stage)
+    model.to(device)
     net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None) \
         if D.is_ddp() else model
-    opt = torch.optim.SGD(model.trainable_parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma)
+    params = model.trainable_parameters()
+    if cfg.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step, gamma=cfg.lr_gamma) if cfg.schedule == "step" \
+        else torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, cfg.epochs))
     return Run(cfg, model, net, opt, sched, init.get("feature_norm") if init else None, rank, world, device, out)
 
 
@@ -273,7 +350,11 @@ def make_data(run: Run):
 
 
 def forward(run: Run, module: torch.nn.Module, batch: dict) -> tuple[dict, dict]:
-    """(model outputs, the batch's tensors on the device): from cached features or images."""
+    """(model outputs, the batch's tensors on the device): from cached features or images
+    (stage 0: through BR-1, with its graph)."""
+    if run.cfg.stage == 0:
+        b = {k: v.to(run.device) for k, v in batch.items() if isinstance(v, torch.Tensor) and k != "image"}
+        return module(batch["image"].to(run.device)), b
     feat = batch.get("features")
     feat = model_features(run.model, batch["image"].to(run.device)) if feat is None else feat.to(run.device)
     b = {k: v.to(run.device) for k, v in batch.items() if isinstance(v, torch.Tensor) and k not in ("image", "features")}
@@ -282,10 +363,12 @@ def forward(run: Run, module: torch.nn.Module, batch: dict) -> tuple[dict, dict]
 
 # --- one epoch, validation, saving ------------------------------------------------------------
 
-def save(run: Run, prog: Progress, path: Path) -> None:
-    """A checkpoint of the run at ``prog`` (rank 0 calls this)."""
-    save_checkpoint({"model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
-                     "scheduler": run.sched.state_dict(), "epoch": prog.epoch, "step": prog.step,
+def save(run: Run, prog: Progress, path: Path, best: dict | None = None) -> None:
+    """A checkpoint of the run at ``prog`` (rank 0 calls this); with ``best`` (a snapshot of
+    model, epoch, step) the weights and position are the snapshot's."""
+    snap = best or {"model": run.model.state_dict(), "epoch": prog.epoch, "step": prog.step}
+    save_checkpoint({"model": snap["model"], "optimizer": run.opt.state_dict(),
+                     "scheduler": run.sched.state_dict(), "epoch": snap["epoch"], "step": snap["step"],
                      "config": asdict(run.cfg), "best_loss": prog.best_loss, "feature_norm": run.feature_norm,
                      "resume": prog.resume_state()}, path)
 
@@ -302,6 +385,14 @@ def train_epoch(run: Run, data, prog: Progress, n_steps: int) -> bool:
     (``last.pt`` then holds the position)."""
     cfg = run.cfg
     run.net.train()
+    # steps inside an epoch: a bar on a terminal, a line every 10 s in a log (stage 0 epochs take minutes on CPU)
+    with progress.bar(f"stage {cfg.stage} epoch {prog.epoch + 1}/{cfg.epochs}", n_steps, "step", enabled=run.master,
+                      initial=prog.epoch_step) as bar:
+        return _train_steps(run, data, prog, n_steps, bar)
+
+
+def _train_steps(run: Run, data, prog: Progress, n_steps: int, bar) -> bool:
+    cfg = run.cfg
     for batch in data.batches(prog.epoch, prog.epoch_step, prog.stream):
         torch.manual_seed(step_seed(cfg.seed, run.rank, prog.step))
         o, b = forward(run, run.net, batch)
@@ -314,6 +405,7 @@ def train_epoch(run: Run, data, prog: Progress, n_steps: int) -> bool:
         n = len(b["front_box"])
         prog.step, prog.epoch_step = prog.step + 1, prog.epoch_step + 1
         prog.loss_sum, prog.seen = prog.loss_sum + loss.item() * n, prog.seen + n
+        bar.update(1)
         stop = bool(cfg.max_steps and prog.step >= cfg.max_steps)
         if (cfg.save_every and prog.step % cfg.save_every == 0 or stop) and prog.epoch_step < n_steps:
             prog.stream = stream_state(data)
@@ -339,25 +431,36 @@ def validate(run: Run, data, epoch: int) -> float | None:
     return total / count if count else None
 
 
-def end_epoch(run: Run, data, prog: Progress, train_loss: float, val_loss: float | None, record: dict,
+def end_epoch(run: Run, prog: Progress, train_loss: float, val_loss: float | None, record: dict,
               metrics: list[dict]) -> None:
     """Save ``last.pt`` (and ``best.pt`` when the score improved), log the epoch's record."""
     score = val_loss if val_loss is not None else train_loss
     improved = score < prog.best_loss
     prog.best_loss = min(prog.best_loss, score)
     prog.epoch, prog.epoch_step, prog.loss_sum, prog.seen = prog.epoch + 1, 0, 0.0, 0
-    prog.stream = stream_state(data)
+    # the next epoch starts at its beginning: a mid-epoch position (save_every) must not carry over
+    prog.stream = None
     if not run.master:
         return
-    save(run, prog, run.out / "last.pt")
-    if improved:
-        atomic_write(run.out / "best.pt", (run.out / "last.pt").read_bytes())
+    cfg = run.cfg
+    if improved:  # kept in memory until the next save point
+        run.best = {"model": {k: v.detach().cpu().clone() for k, v in run.model.state_dict().items()},
+                    "epoch": prog.epoch, "step": prog.step}
     metrics.append(record)
     with open(run.out / "metrics.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
-    cfg = run.cfg
     last = prog.epoch == cfg.epochs or bool(cfg.max_steps and prog.step >= cfg.max_steps)
-    if last or prog.epoch % max(1, cfg.epochs // 20) == 0:  # a plot costs ~0.5 s: ~20 per run
+    # A checkpoint of a stage-1 model is ~150 MB: saving every epoch of a 400-epoch head run
+    # cost more than training it. Save points: every_epochs (default ~20 per run) and the last
+    # epoch; a resume continues from the latest and replays the rest exactly.
+    if last or prog.epoch % cfg.every_epochs == 0:
+        save(run, prog, run.out / "last.pt")
+        if run.best is not None:
+            save(run, prog, run.out / "best.pt", best=run.best)
+            if cfg.stage == 0:  # the plain torchvision ResNet of best.pt, for --backbone-weights
+                state = {k[len("resnet."):]: v for k, v in run.best["model"].items()}
+                atomic_write(run.out / "backbone.pt", write=lambda f: torch.save(state, f))
+            run.best = None
         loss_curves(metrics).savefig(run.out / "loss.png")
     vl = f"{val_loss:.5f}" if val_loss is not None else "-"
     print(f"stage {cfg.stage} epoch {prog.epoch}/{cfg.epochs} step {prog.step} train {train_loss:.5f} val {vl} "
@@ -391,6 +494,8 @@ def train(cfg: TrainConfig) -> dict:
         raise ValueError(f"fewer samples per rank than one batch of {run.cfg.batch_size}: lower --batch-size")
     metrics = open_metrics(run, prog)
     summary = {"last": str(out / "last.pt"), "best": str(out / "best.pt"), "rank": rank, "world_size": world}
+    if run.cfg.stage == 0:
+        summary["backbone"] = str(out / "backbone.pt")
     while prog.epoch < run.cfg.epochs:
         n_steps = train_data.steps(prog.epoch)
         t0 = time.time()
@@ -406,7 +511,7 @@ def train(cfg: TrainConfig) -> dict:
         record = {"epoch": prog.epoch, "stage": run.cfg.stage, "train_loss": train_loss, "val_loss": val_loss, "lr": lr,
                   "samples_per_s": round(count / dt, 1) if dt > 0 else None, "steps": prog.step,
                   "epoch_steps": int(n_steps), "world_size": world, "seconds": round(dt, 3)}
-        end_epoch(run, train_data, prog, train_loss, val_loss, record, metrics)
+        end_epoch(run, prog, train_loss, val_loss, record, metrics)
         if run.cfg.max_steps and prog.step >= run.cfg.max_steps:
             break
     D.barrier()

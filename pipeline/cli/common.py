@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+from enum import Enum
 from typing import Annotated, Optional
 
 import typer
@@ -29,6 +30,17 @@ def default_workers() -> int:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
         return os.cpu_count() or 1
+
+
+def choices(name: str, *values: str) -> type[Enum]:
+    """A str Enum of option values for Typer (which shows them as ``[a|b]`` and refuses others)."""
+    return Enum(name, {v: v for v in values}, type=str)
+
+
+def default_loader_workers() -> int:
+    """--workers of the torch commands (DataLoader processes per rank): the same policy, the
+    cores shared among the ranks torchrun starts on this node."""
+    return max(1, default_workers() // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
 
 
 Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: the CPU cores this process may use).")]

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-from enum import Enum
 from typing import Annotated, Optional
 
 import typer
@@ -13,24 +12,14 @@ from ..convert.run import Interrupted
 from ..sources.images import DEFAULT_MAX_PIXELS
 from ..sources.kitti import LABELED_CLASSES
 from ..storage.store import IO_TIMEOUT_ENV
-from .common import Quiet, Workers, default_workers, fail, quiet, report
+from .common import Quiet, Workers, choices, default_workers, fail, quiet, report
 
 app = typer.Typer(help="Convert a native dataset (KITTI, SAV) into monobev shards.", no_args_is_help=True)
 
 
-class OnErrorChoice(str, Enum):
-    fail = "fail"
-    skip = "skip"
-
-
-class ImageFormatChoice(str, Enum):
-    jpg = "jpg"
-    png = "png"
-
-
-class ExecutorChoice(str, Enum):
-    local = "local"
-    ray = "ray"
+OnErrorChoice = choices("OnErrorChoice", "fail", "skip")
+ImageFormatChoice = choices("ImageFormatChoice", "jpg", "png")
+ExecutorChoice = choices("ExecutorChoice", "local", "ray")
 
 
 ShardSize = Annotated[int, typer.Option(min=1, help="Samples (objects) per shard; frames are never split.")]

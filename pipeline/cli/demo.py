@@ -85,33 +85,44 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
     return written
 
 
-def train_and_evaluate(out: Path, epochs: int, echo=print) -> dict:
-    """Both stages briefly on the demo's shards (resnet18, cached features), then `eval`.
+DEMO_IMAGE_SIZE = 64  # BR-1's input side in the demo: small enough to pretrain on 2 CPU cores in a minute
+
+
+def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int = 4) -> dict:
+    """The bench-learn path at a tiny size: pretrain BR-1 on the demo's training crops (both
+    formats), then the paper's stages on top of it with the trainer's defaults (BR-3 sees
+    ``feat+enc``), then `eval` on the held-out frames.
 
     Stage 1 on SAV (held-out SAV frames give the top-view hit rate), stage 1 and stage 2
-    on KITTI train (its val split gives the KITTI metrics). No ImageNet weights exist on
-    these machines, so BR-1 is random and BR-3 sees the front box only (br3_input="enc").
+    on KITTI train (its val split gives the KITTI metrics and the stage-2 errors).
     """
     from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when the demo trains
-    from monobev_data.train.model import ModelConfig
     from monobev_data.train.trainer import TrainConfig, train
 
     runs, pic = out / "runs", out / "pictures"
-    head = ModelConfig(backbone="resnet18", br3_input="enc", dropout=0.0, top_hidden=512, target_hidden=512)
-    common = dict(backbone="resnet18", cache_features=True, augment=False, grad_clip=1.0, lr_step=max(1, epochs * 3 // 4), model=head)
     results = {}
+
+    def batch(data: str, split: str | None) -> int:
+        m = read_manifest(Store(data))
+        return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
+
+    echo(f"pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
+    train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
+                      out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16))
+    weights = str(runs / "backbone" / "backbone.pt")
     jobs = [
-        ("sav_stage1", dict(stage=1, data=[str(out / "shards_sav")], val_data=[str(out / "shards_sav_val")])),
-        ("kitti_stage1", dict(stage=1, data=[str(out / "shards_kitti")], split="train", val_data=[str(out / "shards_kitti")], val_split="val")),
+        ("sav_stage1", dict(stage=1, data=[str(out / "shards_sav")], backbone_weights=weights, image_size=DEMO_IMAGE_SIZE,
+                            val_data=[str(out / "shards_sav_val")])),
+        ("kitti_stage1", dict(stage=1, data=[str(out / "shards_kitti")], split="train", backbone_weights=weights,
+                              image_size=DEMO_IMAGE_SIZE, val_data=[str(out / "shards_kitti")], val_split="val")),
         ("kitti_stage2", dict(stage=2, init=str(runs / "kitti_stage1" / "best.pt"), data=[str(out / "shards_kitti")], split="train",
                               val_data=[str(out / "shards_kitti")], val_split="val")),
     ]
     for name, kw in jobs:
         echo(f"training {name} ({epochs} epochs) ...")
-        m = read_manifest(Store(kw["data"][0]))
-        n = m["splits"][kw["split"]]["samples"] if kw.get("split") else m["samples"]
-        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=max(1, min(16, n)), **common, **kw))
+        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")), **kw))
         atomic_write(pic / f"loss_{name}.png", (runs / name / "loss.png").read_bytes())
+    atomic_write(pic / "loss_backbone.png", (runs / "backbone" / "loss.png").read_bytes())
     for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
         res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
         atomic_write(out / "eval" / name / "results.json", pretty_json(res))
@@ -119,7 +130,8 @@ def train_and_evaluate(out: Path, epochs: int, echo=print) -> dict:
         results[name] = res
         echo(f"\nevaluation, {name} held-out ({ck}):")
         short = [r for r in res["rows"] if (r["metric"] == "top" and r["class"] == "all" and r["difficulty"] in ("all", "moderate"))
-                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] in (0.5, 0.7))]
+                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] in (0.5, 0.7))
+                 or (r["metric"] == "aos" and r["class"] == "Car")]
         echo(top_view.markdown({**res, "rows": short}) + f"(all rows: {out / 'eval' / name / 'results.md'})")
     return results
 
@@ -159,6 +171,7 @@ def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 
     if train:
         ev = train_and_evaluate(out, epochs, echo)
         summary["eval"] = {k: [r for r in v["rows"] if r["metric"] == "top" and r["class"] == "all"] for k, v in ev.items()}
+        summary["stage2_errors"] = ev["kitti"].get("errors")
         pics += sorted((out / "pictures").glob("loss_*.png"))
         pics.append(show_predictions(out, ks))
     echo("pictures:")

@@ -17,7 +17,7 @@ import typer
 from ..eval import kitti_eval, top_view
 from ..eval.kitti_files import json_safe, load_frames, markdown_table
 from ..storage.files import atomic_write, pretty_json
-from .common import fail
+from .common import Quiet, default_loader_workers, fail, quiet
 
 
 def _list(text: str, what: str, conv) -> list:
@@ -72,22 +72,24 @@ def eval_kitti(
 
 
 def eval_cmd(
-    checkpoint: Annotated[Path, typer.Option("--checkpoint", exists=True, dir_okay=False, help="A trainer checkpoint (last.pt/best.pt).")],
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
     data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to evaluate on (repeatable).")],
     out: Annotated[Path, typer.Option("--out", file_okay=False, help="Folder for predictions and results.json / results.md.")],
     split: Annotated[Optional[str], typer.Option(help="Only this split (e.g. val).")] = None,
     kitti_gt: Annotated[Optional[Path], typer.Option(help="KITTI label_2 folder or root for the devkit metrics (with DontCare); default: labels rebuilt from the shards.")] = None,
     iou: Annotated[str, typer.Option("--iou", help="IoU thresholds, comma-separated.")] = "0.5,0.75,0.9",
     batch_size: Annotated[int, typer.Option(min=1)] = 64,
-    workers: Annotated[int, typer.Option(min=0, help="DataLoader workers.")] = 0,
+    workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
+    quiet_: Quiet = False,
 ) -> None:
     """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
     from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when this command runs
 
     ious = _list(iou, "--iou", float)
     _checked(["Car"], ious, "--iou")
-    with fail():
-        result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, workers=workers, split=split)
+    with fail(), quiet(quiet_):
+        result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
+                              workers=default_loader_workers() if workers is None else workers)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())

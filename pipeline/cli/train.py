@@ -1,102 +1,150 @@
-"""``monobev-data train stage1|stage2`` and ``monobev-data predict``: thin wrappers over
+"""``monobev-data train backbone|stage1|stage2`` and ``monobev-data predict``: thin wrappers over
 ``monobev_data.train.trainer.train`` and ``monobev_data.train.predict.predict``.
 
-The trainer is imported inside each command (torch loads only when a command trains)."""
+Options left unset take the value of ``--recipe`` (``learn``: what learns here; ``paper``:
+the paper's recipe; ``train/trainer.py``, RECIPES). The trainer is imported inside each
+command (torch loads only when a command trains)."""
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from .common import fail
+from .common import Quiet, choices, default_loader_workers, fail, quiet
 
-app = typer.Typer(help="Train the paper's model on shards (stage 1: top boxes; stage 2: 3D targets).",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
+app = typer.Typer(help="Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; "
+                       "stage 2: 3D targets).", no_args_is_help=True, pretty_exceptions_enable=False,
+                  context_settings={"help_option_names": ["-h", "--help"]})
 
-Data = Annotated[list[str], typer.Option("--data", help="Training shard dataset URL (repeatable).")]
+
+RecipeChoice = choices("RecipeChoice", "learn", "paper")
+BackboneChoice = choices("BackboneChoice", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
+OptimizerChoice = choices("OptimizerChoice", "sgd", "adamw")
+ScheduleChoice = choices("ScheduleChoice", "step", "cosine")
+Br3Choice = choices("Br3Choice", "feat+enc", "enc")
+Br4Choice = choices("Br4Choice", "feat+top", "feat", "feat+enc", "feat+top+box")
+YawChoice = choices("YawChoice", "alpha", "rotation_y")
+
+
+Data = Annotated[list[str], typer.Option("--data", help="Shard dataset URL to train on (repeatable; folder, file://, s3://).")]
 Out = Annotated[Path, typer.Option("--out", help="RUN_DIR: checkpoints, metrics, loss curves, feature cache.")]
-Epochs = Annotated[Optional[int], typer.Option(help="Epochs (default: the paper's 400 for stage 1, 120 for stage 2).")]
-BatchSize = Annotated[int, typer.Option(help="Batch size per rank.")]
-Lr = Annotated[float, typer.Option(help="SGD learning rate.")]
-LrStep = Annotated[int, typer.Option(help="Epochs between divisions of the lr by 10.")]
-Momentum = Annotated[float, typer.Option(help="SGD momentum.")]
-Backbone = Annotated[str, typer.Option(help="BR-1: resnet18|resnet34|resnet50|resnet101|resnet152.")]
-Weights = Annotated[Optional[Path], typer.Option(help="Local torchvision ResNet state dict (none: random init).")]
+Recipe = Annotated[RecipeChoice, typer.Option(help="Defaults of every option left unset: learn (learns here) or paper.")]
+Epochs = Annotated[Optional[int], typer.Option(min=1, help="Epochs (default: the recipe's; learn: 30 backbone, 60 stage 1, 40 stage 2; paper: 400 stage 1, 120 stage 2).")]
+BatchSize = Annotated[int, typer.Option(min=1, help="Batch size per rank.")]
+Optimizer = Annotated[Optional[OptimizerChoice], typer.Option(help="Optimiser (default: the recipe's; paper: sgd).")]
+Lr = Annotated[Optional[float], typer.Option(min=1e-12, help="Learning rate (default: the recipe's; paper: 0.01).")]
+Schedule = Annotated[Optional[ScheduleChoice], typer.Option(help="lr schedule: step (/10 every --lr-step epochs) or cosine.")]
+LrStep = Annotated[Optional[int], typer.Option(min=1, help="Epochs between divisions of the lr by 10 (paper: 100).")]
+Momentum = Annotated[float, typer.Option(min=0.0, max=0.999, help="SGD momentum.")]
+WeightDecay = Annotated[Optional[float], typer.Option(min=0.0, help="Weight decay (default: the recipe's).")]
+GradClip = Annotated[Optional[float], typer.Option(min=0.0, help="Max global gradient norm, 0 off (default: the recipe's).")]
+Dropout = Annotated[Optional[float], typer.Option(min=0.0, max=0.95, help="Dropout after each FC layer (paper: 0.25).")]
+Backbone = Annotated[Optional[BackboneChoice], typer.Option(help="BR-1 (default: read from --backbone-weights, else resnet50).")]
+Weights = Annotated[Optional[Path], typer.Option(help="Local torchvision ResNet state dict: ImageNet's, or a `train backbone` RUN_DIR/backbone.pt (none: random init).")]
+ImageSize = Annotated[int, typer.Option(min=32, max=1024, help="BR-1 input side in px (crops are 224; smaller is faster on CPU). Use the backbone's.")]
 ValData = Annotated[Optional[list[str]], typer.Option("--val-data", help="Validation shard dataset URL (repeatable).")]
-Cache = Annotated[bool, typer.Option(help="Cache BR-1 features once under RUN_DIR/features and train the heads on them.")]
-Views = Annotated[int, typer.Option(help="Cached views per crop (view 0 un-augmented).")]
-Standardize = Annotated[bool, typer.Option(help="With --cache-features: standardise features per dimension.")]
-Augment = Annotated[bool, typer.Option(help="The paper's augmentation: flip, brightness, contrast, hue/saturation, noise (each p = 0.25).")]
-Workers = Annotated[int, typer.Option(help="DataLoader workers per rank.")]
+Cache = Annotated[Optional[bool], typer.Option(help="Cache BR-1 features once under RUN_DIR/features and train the heads on them (default: the recipe's).")]
+Views = Annotated[int, typer.Option(min=1, help="Cached views per crop (view 0 un-augmented).")]
+Standardize = Annotated[Optional[bool], typer.Option(help="With the feature cache: standardise features per dimension (default: the recipe's).")]
+Augment = Annotated[Optional[bool], typer.Option(help="The paper's augmentation: flip, brightness, contrast, hue/saturation, noise, each p = 0.25 (default: the recipe's).")]
+Workers = Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes per rank (default: the CPU cores, shared among torchrun's ranks; 0: load in the training process).")]
 Resume = Annotated[bool, typer.Option("--resume", help="Continue from RUN_DIR/last.pt.")]
 Seed = Annotated[int, typer.Option(help="Seed of every random choice.")]
-Split = Annotated[Optional[str], typer.Option(help="Manifest split to train on (default: all).")]
+Split = Annotated[Optional[str], typer.Option(help="Manifest split to use (default: all).")]
 ValSplit = Annotated[Optional[str], typer.Option(help="Manifest split of --val-data (default: all).")]
-MaxSteps = Annotated[int, typer.Option(help="Stop after this many steps (0: no limit).")]
+MaxSteps = Annotated[int, typer.Option(min=0, help="Stop after this many steps (0: no limit).")]
 Device = Annotated[str, typer.Option(help="auto|cpu|cuda.")]
 
 
-def _run(**kw) -> None:
+def _run(q: bool, model: dict | None = None, **kw) -> None:
     from monobev_data.train import distributed, trainer
+    from monobev_data.train.model import ModelConfig
 
-    with fail():
+    kw = {k: (v.value if isinstance(v, Enum) else v) for k, v in kw.items()}
+    kw["workers"] = default_loader_workers() if kw["workers"] is None else kw["workers"]
+    with fail(), quiet(q):
+        cfg = trainer.TrainConfig(model=ModelConfig(**{k: (v.value if isinstance(v, Enum) else v) for k, v in (model or {}).items()}),
+                                  **kw)
         try:
-            trainer.train(trainer.TrainConfig(**kw))
+            trainer.train(cfg)
         finally:
             distributed.shutdown()
 
 
-@app.command("stage1")
-def stage1(data: Data, out: Out, epochs: Epochs = None, batch_size: BatchSize = 64, lr: Lr = 0.01,
-           lr_step: LrStep = 100, momentum: Momentum = 0.9, backbone: Backbone = "resnet50",
-           backbone_weights: Weights = None, val_data: ValData = None, cache_features: Cache = False,
-           views: Views = 1, standardize_features: Standardize = False, augment: Augment = True,
-           workers: Workers = 0, resume: Resume = False, seed: Seed = 0, split: Split = None,
-           val_split: ValSplit = None, max_steps: MaxSteps = 0, device: Device = "auto",
-           br3_input: Annotated[str, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only, for random-init backbones).")] = "feat+enc",
-           dropout: Annotated[float, typer.Option(help="Dropout after each FC layer (paper: 0.25).")] = 0.25,
-           grad_clip: Annotated[float, typer.Option(help="Max global gradient norm (0: off).")] = 0.0):
-    """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
-    from monobev_data.train.model import ModelConfig
+def _common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay, val_data,
+            augment, workers, resume, seed, split, val_split, max_steps, device) -> dict:
+    return dict(data=data, out=str(out), recipe=recipe, epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr,
+                schedule=schedule, lr_step=lr_step, momentum=momentum, weight_decay=weight_decay,
+                val_data=val_data or [], augment=augment, workers=workers, resume=resume, seed=seed, split=split,
+                val_split=val_split, max_steps=max_steps, device=device)
 
-    with fail():
-        model = ModelConfig(br3_input=br3_input, dropout=dropout)
-    _run(stage=1, model=model, grad_clip=grad_clip, data=data, out=str(out), epochs=epochs, batch_size=batch_size, lr=lr, lr_step=lr_step,
-         momentum=momentum, backbone=backbone, backbone_weights=str(backbone_weights) if backbone_weights else None,
-         val_data=val_data or [], cache_features=cache_features, views=views,
-         standardize_features=standardize_features, augment=augment, workers=workers, resume=resume, seed=seed,
-         split=split, val_split=val_split, max_steps=max_steps, device=device)
+
+@app.command("backbone")
+def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
+             backbone: Annotated[BackboneChoice, typer.Option(help="BR-1 to pretrain.")] = BackboneChoice["resnet18"],
+             backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
+             batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
+             lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
+             grad_clip: GradClip = None, val_data: ValData = None, augment: Augment = None, workers: Workers = None,
+             resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
+             max_steps: MaxSteps = 0, device: Device = "auto", quiet_: Quiet = False):
+    """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
+    _run(quiet_, stage=0, backbone=backbone, image_size=image_size, grad_clip=grad_clip,
+         backbone_weights=str(backbone_weights) if backbone_weights else None,
+         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
+
+
+@app.command("stage1")
+def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbone: Backbone = None,
+           backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
+           batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
+           lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
+           grad_clip: GradClip = None, dropout: Dropout = None, val_data: ValData = None, cache_features: Cache = None,
+           views: Views = 1, standardize_features: Standardize = None, augment: Augment = None, workers: Workers = None,
+           resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
+           max_steps: MaxSteps = 0, device: Device = "auto",
+           br3_input: Annotated[Br3Choice, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).")] = Br3Choice["feat+enc"],
+           quiet_: Quiet = False):
+    """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
+    _run(quiet_, model={"br3_input": br3_input}, stage=1, backbone=backbone, image_size=image_size,
+         backbone_weights=str(backbone_weights) if backbone_weights else None, grad_clip=grad_clip, dropout=dropout,
+         cache_features=cache_features, views=views, standardize_features=standardize_features,
+         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
 
 
 @app.command("stage2")
 def stage2(data: Data, out: Out,
            init: Annotated[Path, typer.Option("--init", help="The stage-1 checkpoint to start from.")],
-           epochs: Epochs = None, batch_size: BatchSize = 64, lr: Lr = 0.01, lr_step: LrStep = 100,
-           momentum: Momentum = 0.9, val_data: ValData = None, cache_features: Cache = False, views: Views = 1,
-           augment: Augment = True, workers: Workers = 0, resume: Resume = False, seed: Seed = 0,
-           split: Split = None, val_split: ValSplit = None, max_steps: MaxSteps = 0, device: Device = "auto",
-           br4_input: Annotated[str, typer.Option(help="What BR-4 sees (model.BR4_INPUTS).")] = "feat+top",
-           depth_loss_weight: Annotated[float, typer.Option(help="Weight of the depth-aware term.")] = 0.1):
-    """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. The backbone comes from --init."""
-    from monobev_data.train.model import ModelConfig
+           recipe: Recipe = RecipeChoice["learn"], epochs: Epochs = None, batch_size: BatchSize = 64,
+           optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None, lr_step: LrStep = None,
+           momentum: Momentum = 0.9, weight_decay: WeightDecay = None, grad_clip: GradClip = None,
+           dropout: Dropout = None, val_data: ValData = None, cache_features: Cache = None, views: Views = 1,
+           augment: Augment = None, workers: Workers = None, resume: Resume = False, seed: Seed = 0, split: Split = None,
+           val_split: ValSplit = None, max_steps: MaxSteps = 0, device: Device = "auto",
+           br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
+           yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: alpha (converted with its own position) or rotation_y (paper).")] = YawChoice["alpha"],
+           depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
+           quiet_: Quiet = False):
+    """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
+    _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight}, stage=2,
+         init=str(init), grad_clip=grad_clip, dropout=dropout, cache_features=cache_features, views=views,
+         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
 
-    with fail():
-        model = ModelConfig(br4_input=br4_input, depth_loss_weight=depth_loss_weight)
-    _run(stage=2, data=data, out=str(out), init=str(init), epochs=epochs, batch_size=batch_size, lr=lr,
-         lr_step=lr_step, momentum=momentum, val_data=val_data or [], cache_features=cache_features, views=views,
-         augment=augment, workers=workers, resume=resume, seed=seed, split=split, val_split=val_split,
-         max_steps=max_steps, device=device, model=model)
 
-
-def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A trainer checkpoint (last.pt/best.pt).")],
-                data: Data,
-                out: Annotated[Path, typer.Option("--out", help="Writes predictions.parquet (and kitti/<frame>.txt).")],
-                batch_size: BatchSize = 64, workers: Workers = 0, split: Split = None):
+def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
+                data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to predict on (repeatable).")],
+                out: Annotated[Path, typer.Option("--out", file_okay=False, help="Writes predictions.parquet (and kitti/<frame>.txt).")],
+                batch_size: BatchSize = 64, workers: Workers = None, split: Split = None, quiet_: Quiet = False):
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
 
-    with fail():
-        summary = predict(checkpoint, data, out, batch_size=batch_size, workers=workers, split=split)
+    with fail(), quiet(quiet_):
+        summary = predict(checkpoint, data, out, batch_size=batch_size, split=split,
+                          workers=default_loader_workers() if workers is None else workers)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")

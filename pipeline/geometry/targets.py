@@ -141,6 +141,44 @@ def alpha_from_rotation(rotation_y: float, x: float, z: float) -> float:
     return wrap_angle(rotation_y - math.atan2(x, z))
 
 
+def rotation_from_alpha(alpha: float, x: float, z: float) -> float:
+    """Inverse of :func:`alpha_from_rotation`: rotation_y = alpha + atan2(x, z), wrapped."""
+    return wrap_angle(alpha + math.atan2(x, z))
+
+
+def sav_bearing(top_box, image_size) -> float | None:
+    """atan2(x, z) of a SAV object's bird's-eye box centre, radians; None if unknown.
+
+    top_box: (4,) ``sav_birdseye`` box in [-1, 1]; image_size: (W, H) px of the bird's-eye
+    frame, which has square pixels and the ego at its bottom centre (SAV's frames and the
+    synthetic ones share the frontal frame's size). x = (u_c / 2) W px right of the ego,
+    z = ((1 - v_c) / 2) H px ahead of it.
+    """
+    if top_box is None or image_size is None:
+        return None
+    u_c = (top_box[0] + top_box[2]) / 2
+    v_c = (top_box[1] + top_box[3]) / 2
+    return math.atan2(u_c * image_size[0], (1 - v_c) * image_size[1])
+
+
+def sav_alpha(yaw_deg: float | None, top_box, image_size) -> float | None:
+    """SAV's observation angle: radians(yaw) - bearing (:func:`sav_bearing`), wrapped; None if unknown.
+
+    SAV's yaw is rotation_y in degrees (``pipeline/synth/scenes.py``: 0 faces +x, 90 faces
+    the ego camera), so this is KITTI's ``alpha`` for the SAV camera.
+    """
+    bearing = sav_bearing(top_box, image_size)
+    if yaw_deg is None or bearing is None:
+        return None
+    return wrap_angle(math.radians(yaw_deg) - bearing)
+
+
+def flip_yaw_deg(yaw_deg: float) -> float:
+    """SAV yaw (degrees, [0, 360)) under a horizontal flip: 180 - yaw, mod 360."""
+    y = (180.0 - yaw_deg) % 360.0
+    return 0.0 if y >= 360.0 else y
+
+
 # --- horizontal flip (schemas/README.md, Frames and angles): with the crop, the annotation --
 
 def flip_box(box) -> list[float]:

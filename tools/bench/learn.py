@@ -1,0 +1,221 @@
+"""Does the paper's model learn from pixels here? ``make bench-learn``: one run, one table.
+
+Synthesizes separate training and held-out sets in both formats (seeds never shared),
+converts them, pretrains BR-1 (``train backbone``) on the training crops of both, then runs
+the paper's stages on top of it with every option at its default but data and output:
+stage 1 on SAV-format crops (held-out top-view hit rate), stage 1 then stage 2 on
+KITTI-format crops (held-out yaw error, AOS, depth error, bev AP). Ablation rows in the
+same run: random BR-1, BR-3 input ``enc``, BR-4 regressing rotation_y, the depth term off,
+the paper's recipe (on cached features: the paper streams images through BR-1 every step,
+which a CPU cannot afford; a frozen BR-1 makes them the same computation without
+augmentation). Writes ``OUT/learn.json``.
+
+Default size: ~30-40 min on a 2-core CPU. A GPU run would use ``--kitti-frames 3000
+--sav-frames 3000 --image-size 224 --backbone-epochs 30 --backbone resnet50`` (hours on
+CPU). ``--smoke`` is the tiny size the tests run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import print_table  # noqa: E402
+
+GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r40_moderate": (">=", 95.0),
+         "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
+METRICS = list(GOALS)
+
+
+def met(name: str, value) -> str:
+    if value is None:
+        return "-"
+    op, goal = GOALS[name]
+    return "met" if (value >= goal if op == ">=" else value <= goal) else "not met"
+
+
+def finished(run_dir: Path, cfg) -> bool:
+    """True if RUN_DIR holds a completed run of the same config (its last epoch logged)."""
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())
+        last = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[-1])
+    except (OSError, ValueError, IndexError):
+        return False
+    from dataclasses import asdict
+
+    want = json.loads(json.dumps(asdict(cfg)))
+    keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size"]
+    keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []  # stage 2 takes them from --init
+    same = all(saved.get(k) == want[k] for k in keys) and all(
+        saved["model"].get(k) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight"))
+    return same and last["epoch"] == cfg.epochs - 1 and (run_dir / "best.pt").exists()
+
+
+def kitti_metrics(res: dict, pred_dir: Path, val_shards: list[str]) -> dict:
+    """The goals' KITTI numbers for class Car: AOS and bev AP (R40, moderate) from the eval rows,
+    median yaw and depth errors over the held-out Car objects."""
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from monobev_data.pipeline.format import tables
+    from monobev_data.pipeline.geometry.targets import wrap_angle
+
+    def row(metric, iou):
+        for r in res["rows"]:
+            if r["metric"] == metric and r["class"] == "Car" and r["difficulty"] == "moderate" and (iou is None or r["iou"] == iou):
+                return r["ap_r40"]
+        return None
+    gt = {r["key"]: r for u in val_shards for r in tables.read_table(u).to_pylist()}
+    cars = [(p, gt[p["key"]]) for p in pq.read_table(pred_dir / "predictions.parquet").to_pylist() if p["class"] == "Car"]
+    yaw = [abs(wrap_angle(p["pred_rotation_y"] - g["rotation_y"])) for p, g in cars]
+    depth = [abs(p["pred_location"][2] - g["location"][2]) for p, g in cars]
+    return {"yaw_median_deg": float(np.degrees(np.median(yaw))) if cars else None, "aos_r40_moderate": row("aos", None),
+            "depth_median_m": float(np.median(depth)) if cars else None, "bev_ap_0.5_r40_moderate": row("bev", 0.5),
+            "cars": len(cars)}
+
+
+def sav_metrics(res: dict) -> dict:
+    hit = [r["hit_rate"] for r in res["rows"] if r["metric"] == "top" and r["class"] == "all" and r["difficulty"] == "all"
+           and r["iou"] == 0.5]
+    return {"sav_top_hit_0.5": hit[0] if hit else None}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="bench_out/learn")
+    ap.add_argument("--json", default="bench_out/learn.json")
+    ap.add_argument("--kitti-frames", type=int, default=500, help="KITTI-format training frames (held out: a quarter)")
+    ap.add_argument("--sav-frames", type=int, default=400, help="SAV-format training pairs (held out: a quarter)")
+    ap.add_argument("--sav-size", default="960x540")
+    ap.add_argument("--image-size", type=int, default=64, help="BR-1 input side (px)")
+    ap.add_argument("--backbone", default="resnet18")
+    ap.add_argument("--backbone-epochs", type=int, default=10)
+    ap.add_argument("--stage1-epochs", type=int, default=None, help="default: the recipe's")
+    ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    ap.add_argument("--ablations", default="random,enc,rotation_y,no_depth,paper",
+                    help="comma list of random, enc, rotation_y, no_depth, paper ('' for none)")
+    ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
+    a = ap.parse_args(argv)
+    if a.smoke:
+        a.kitti_frames, a.sav_frames, a.sav_size, a.image_size = 12, 10, "480x270", 32
+        a.backbone_epochs, a.stage1_epochs, a.stage2_epochs, a.batch_size = 1, 2, 2, 8
+
+    from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+    from monobev_data.pipeline.synth.writers import write_kitti, write_sav
+    from monobev_data.train.evaluate import evaluate_run
+    from monobev_data.train.trainer import LEARN_EPOCHS, TrainConfig, train
+
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.time()
+    times: dict[str, float] = {}
+    size = tuple(int(v) for v in a.sav_size.lower().split("x"))
+    held = lambda n: max(2, n // 4)  # noqa: E731
+    # seeds never shared between a training set and its held-out set
+    sets = {"kitti": ("kitti", a.kitti_frames, 101), "kitti_val": ("kitti", held(a.kitti_frames), 202),
+            "sav": ("sav", a.sav_frames, 303), "sav_val": ("sav", held(a.sav_frames), 404)}
+    t = time.time()
+    shards = {}
+    for name, (fmt, n, seed) in sets.items():
+        src, dst = out / f"src_{name}", out / f"shards_{name}"
+        if not (dst / "manifest.json").exists():
+            if fmt == "kitti":
+                write_kitti(src, n, seed, workers=a.workers)
+                convert_kitti(src, dst, Options("kitti"), workers=a.workers, progress=False)
+            else:
+                write_sav(src, n, seed, size=size, workers=a.workers)
+                convert_sav(src, dst, Options("sav"), workers=a.workers, progress=False)
+        shards[name] = [str(dst)]
+    times["data_s"] = round(time.time() - t, 1)
+
+    def run(name: str, **kw) -> Path:
+        t = time.time()
+        rd = out / "runs" / name
+        cfg = TrainConfig(out=str(rd), **{"workers": 0, "batch_size": a.batch_size, **kw})
+        if finished(rd, cfg):  # a rerun of the benchmark re-scores finished runs, never retrains them
+            print(f"[{time.time() - t_start:6.0f}s] {name}: finished before, kept", flush=True)
+            return rd
+        print(f"[{time.time() - t_start:6.0f}s] training {name} ...", flush=True)
+        train(cfg)
+        times[f"{name}_s"] = round(time.time() - t, 1)
+        return rd
+
+    t = time.time()
+    bb = run("backbone", stage=0, data=shards["kitti"] + shards["sav"], backbone=a.backbone, image_size=a.image_size,
+             epochs=a.backbone_epochs, workers=a.workers)
+    weights = str(bb / "backbone.pt")
+    common = dict(image_size=a.image_size)
+
+    def variant(label: str, weights: str | None, stage1: dict, stage2: dict, reuse_kitti_s1: Path | None = None,
+                sav: bool = True, kitti: bool = True) -> dict:
+        base = dict(common, backbone=a.backbone, backbone_weights=weights)
+        stage1, stage2 = {"epochs": a.stage1_epochs, **stage1}, {"epochs": a.stage2_epochs, **stage2}
+        row = {"run": label}
+        if sav:
+            s1 = run(f"{label}-sav-s1", stage=1, data=shards["sav"], **base, **stage1)
+            row.update(sav_metrics(evaluate_run(s1 / "best.pt", shards["sav_val"], out / "eval" / f"{label}-sav")))
+        if not kitti:
+            return row
+        k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1)
+        k2 = run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
+        ev = out / "eval" / f"{label}-kitti"
+        row.update(kitti_metrics(evaluate_run(k2 / "best.pt", shards["kitti_val"], ev), ev, shards["kitti_val"]))
+        row["_kitti_s1"] = str(k1)
+        return row
+
+    from monobev_data.train.model import ModelConfig
+
+    rows = [variant("main", weights, {}, {})]
+    main_k1 = Path(rows[0]["_kitti_s1"])
+    abl = [x for x in a.ablations.split(",") if x]
+    if "random" in abl:
+        rows.append(variant("random_BR1", None, {}, {}))
+    if "enc" in abl:
+        # BR-3's input is a stage-1 question: measured on the SAV-format top boxes only
+        rows.append(variant("br3_enc", weights, {"model": ModelConfig(br3_input="enc")}, {}, kitti=False))
+    if "rotation_y" in abl:
+        rows.append(variant("yaw_rotation_y", weights, {}, {"model": ModelConfig(yaw="rotation_y")}, reuse_kitti_s1=main_k1, sav=False))
+    if "no_depth" in abl:
+        rows.append(variant("depth_term_off", weights, {}, {"model": ModelConfig(depth_loss_weight=0.0)}, reuse_kitti_s1=main_k1, sav=False))
+    if "paper" in abl:
+        # the paper's recipe at the learn recipe's epoch counts (its 400 + 120 epochs would take
+        # this run's whole budget; the lr step at epoch 100 then never comes)
+        paper = {"recipe": "paper", "cache_features": True}
+        rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or LEARN_EPOCHS[1]},
+                            {**paper, "epochs": a.stage2_epochs or LEARN_EPOCHS[2]}))
+    for r in rows:
+        r.pop("_kitti_s1", None)
+        for m in METRICS:
+            r.setdefault(m, None)
+
+    main_row = rows[0]
+    goals = [{"metric": m, "goal": f"{GOALS[m][0]} {GOALS[m][1]:g}", "value": main_row.get(m), "status": met(m, main_row.get(m))}
+             for m in METRICS]
+    rnd = next((r for r in rows if r["run"] == "random_BR1"), None)
+    if rnd is not None:
+        better = [(main_row[m] is not None and rnd[m] is not None and
+                   (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in METRICS]
+        goals.append({"metric": "pretrained beats random on every metric", "goal": "yes", "value": all(better),
+                      "status": "met" if all(better) else "not met"})
+    times["total_s"] = round(time.time() - t_start, 1)
+    result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times,
+              "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
+    Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+    Path(a.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
+    fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
+    print_table([{k: fmt(v) for k, v in r.items()} for r in rows], ["run"] + METRICS)
+    print()
+    print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
+    print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
