@@ -157,6 +157,8 @@ def test_backbone_pt_loads_strictly_into_torchvision_and_changes_features(backbo
     assert {"config.json", "metrics.jsonl", "loss.png", "last.pt", "best.pt", "backbone.pt"} <= files
     m = [json.loads(ln) for ln in (backbone_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["stage"] for r in m] == [0, 0] and all(r["train_loss"] > 0 for r in m)
+    # a streamed second epoch runs in full (it once started from the first epoch's end state)
+    assert m[1]["steps"] == 2 * m[0]["epoch_steps"] == 2 * m[0]["steps"] > 0
 
 
 def test_backbone_resume_is_exact(shards, tmp_path, backbone_run):

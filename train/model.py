@@ -71,7 +71,9 @@ class ModelConfig:
     depth_loss_weight: float = 0.1  # weight of the depth-aware term in stage2_loss; 0 turns it off
     # What BR-4's sin/cos regress. "rotation_y" is the paper's; "alpha" (the observation angle,
     # what a crop shows) is converted back with BR-4's own position: ry = alpha + atan2(x, z).
-    yaw: str = "alpha"
+    # Measured on held-out frames (README, Training): rotation_y 3.07 deg median Car yaw error,
+    # alpha 3.23, AOS 99.26 vs 99.28; rotation_y stays the default, alpha is one switch away.
+    yaw: str = "rotation_y"
 
     @classmethod
     def from_saved(cls, saved: dict) -> ModelConfig:

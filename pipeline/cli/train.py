@@ -127,7 +127,7 @@ def stage2(data: Data, out: Out,
            augment: Augment = None, workers: Workers = None, resume: Resume = False, seed: Seed = 0, split: Split = None,
            val_split: ValSplit = None, max_steps: MaxSteps = 0, device: Device = "auto",
            br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
-           yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: alpha (converted with its own position) or rotation_y (paper).")] = YawChoice["alpha"],
+           yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
            depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
            quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""

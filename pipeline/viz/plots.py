@@ -491,7 +491,9 @@ def loss_curves(metrics: list[dict]) -> Figure:
     if val:
         ax.plot(*zip(*val), label="validation")
     stage = metrics[-1]["stage"] if metrics else "?"
-    ax.set(xlabel="epoch", ylabel="MSE loss", title=f"stage {stage}")
+    # stage 0 (BR-1 pretraining) adds a cross-entropy term to its masked MSE (train/backbone.py)
+    ax.set(xlabel="epoch", ylabel="masked MSE + weighted cross-entropy" if stage == 0 else "MSE loss",
+           title="stage 0 (BR-1 pretraining)" if stage == 0 else f"stage {stage}")
     if all(m["train_loss"] > 0 for m in metrics) and all(v > 0 for _, v in val):
         ax.set_yscale("log")
     ax.grid(alpha=0.3)

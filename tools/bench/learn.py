@@ -5,12 +5,14 @@ converts them, pretrains BR-1 (``train backbone``) on the training crops of both
 the paper's stages on top of it with every option at its default but data and output:
 stage 1 on SAV-format crops (held-out top-view hit rate), stage 1 then stage 2 on
 KITTI-format crops (held-out yaw error, AOS, depth error, bev AP). Ablation rows in the
-same run: random BR-1, BR-3 input ``enc``, BR-4 regressing rotation_y, the depth term off,
+same run: random BR-1, BR-3 input ``enc`` (SAV stage 1), BR-4 regressing the other yaw
+reading (alpha: the default is the paper's rotation_y), the depth term off,
 the paper's recipe (on cached features: the paper streams images through BR-1 every step,
 which a CPU cannot afford; a frozen BR-1 makes them the same computation without
 augmentation). Writes ``OUT/learn.json``.
 
-Default size: ~30-40 min on a 2-core CPU. A GPU run would use ``--kitti-frames 3000
+Default size: about 40 minutes on a 2-core CPU (the sum of the stage times of the README's
+run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s). A GPU run would use ``--kitti-frames 3000
 --sav-frames 3000 --image-size 224 --backbone-epochs 30 --backbone resnet50`` (hours on
 CPU). ``--smoke`` is the tiny size the tests run.
 """
@@ -99,8 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,rotation_y,no_depth,paper",
-                    help="comma list of random, enc, rotation_y, no_depth, paper ('' for none)")
+    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper",
+                    help="comma list of random, enc, yaw, no_depth, paper ('' for none)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
     if a.smoke:
@@ -180,8 +182,9 @@ def main(argv=None) -> int:
     if "enc" in abl:
         # BR-3's input is a stage-1 question: measured on the SAV-format top boxes only
         rows.append(variant("br3_enc", weights, {"model": ModelConfig(br3_input="enc")}, {}, kitti=False))
-    if "rotation_y" in abl:
-        rows.append(variant("yaw_rotation_y", weights, {}, {"model": ModelConfig(yaw="rotation_y")}, reuse_kitti_s1=main_k1, sav=False))
+    if "yaw" in abl:  # the other reading of BR-4's sin/cos than the default
+        other = "alpha" if ModelConfig().yaw == "rotation_y" else "rotation_y"
+        rows.append(variant(f"yaw_{other}", weights, {}, {"model": ModelConfig(yaw=other)}, reuse_kitti_s1=main_k1, sav=False))
     if "no_depth" in abl:
         rows.append(variant("depth_term_off", weights, {}, {"model": ModelConfig(depth_loss_weight=0.0)}, reuse_kitti_s1=main_k1, sav=False))
     if "paper" in abl:

@@ -52,7 +52,7 @@ def main(argv=None) -> dict:
 
         batch = min(BATCH, a.samples)  # the smoke run's few samples still make one batch
         common = dict(stage=1, data=[url], backbone=a.backbone, batch_size=batch, workers=a.workers, augment=True, lr=1e-3)
-        train(TrainConfig(out=str(tmp / "stream"), epochs=1, **common))
+        train(TrainConfig(out=str(tmp / "stream"), epochs=1, cache_features=False, **common))
         stream = epochs(tmp / "stream")
         steps, stream_epoch = stream[0]["epoch_steps"], stream[0]["seconds"]
         train(TrainConfig(out=str(tmp / "cache"), epochs=max(1, a.cache_epochs), cache_features=True, **common))
