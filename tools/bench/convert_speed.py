@@ -31,6 +31,7 @@ import argparse
 import cProfile
 import json
 import multiprocessing as mp
+import multiprocessing
 import os
 import sys
 import tempfile
@@ -189,9 +190,15 @@ def run_mds(dataset: str, jobs: list[tuple], out: Path, workers: int) -> float:
 def run_litdata(jobs: list[tuple], out: Path, workers: int) -> float:
     import litdata
 
+    start = multiprocessing.get_start_method(allow_none=True)
     t = time.perf_counter()
-    litdata.optimize(fn=peer_items, inputs=jobs, output_dir=str(out), num_workers=workers, chunk_bytes="64MB",
-                     mode="overwrite", verbose=False)
+    try:
+        litdata.optimize(fn=peer_items, inputs=jobs, output_dir=str(out), num_workers=workers, chunk_bytes="64MB",
+                         mode="overwrite", verbose=False)
+    finally:
+        # optimize() sets the process-wide start method (force=True); every later pool and
+        # DataLoader of this run would spawn, unlike the same benchmark run alone
+        multiprocessing.set_start_method(start, force=True)
     return time.perf_counter() - t
 
 
