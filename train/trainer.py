@@ -312,6 +312,8 @@ def restore(run: Run, resume: bool) -> Progress:
         log(run, f"--resume: no {path} yet, starting fresh")
         return Progress()
     ck = load_checkpoint(path)
+    if "recipe" not in ck["config"]:  # its optimiser and schedule were SGD/step whatever the options said
+        raise ValueError(f"--resume: {path} was written before recipes existed (0.2.0 dev); start that run afresh")
     saved = TrainConfig(**ck["config"])
     changed = [k for k in RESUME_KEYS if getattr(saved, k) != getattr(run.cfg, k)]
     if changed:
