@@ -120,8 +120,8 @@ class TrainConfig:
     cache_features: bool | None = None  # compute BR-1 features once into RUN_DIR/features/, train heads on them
     views: int = 1  # K cached views per crop: view 0 un-augmented, 1..K-1 augmented; epoch e uses view e % K
     standardize_features: bool | None = None  # cache only: (f - mean) / std per dimension, stats from the
-    # training cache, saved in the checkpoint and applied at predict time. A random-init ResNet's
-    # pooled features are huge and saturate BR-3's tanh.
+    # training cache, saved in the checkpoint and applied at predict time. Off in both recipes:
+    # on a pretrained BR-1 it amplified the unused feature dimensions (README, Training).
     augment: bool | None = None  # paper: flip, brightness, contrast, hue/saturation, noise
     augment_p: float = 0.25  # probability of each augmentation (paper)
     shuffle_buffer: int = 1000  # block size of the stream's shuffle
