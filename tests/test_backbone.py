@@ -12,7 +12,7 @@ import torch
 import torchvision
 
 from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
-from monobev_data.pipeline.geometry.targets import alpha_from_rotation, flip_angle, rotation_from_alpha, sav_alpha, wrap_angle
+from monobev_data.pipeline.geometry.targets import alpha_from_rotation, flip_angle, sav_alpha, wrap_angle
 from monobev_data.pipeline.synth import scenes
 from monobev_data.train.augment import hflip_annotation
 from monobev_data.train.backbone import APPEARANCE_CLASSES, appearance_arrays, backbone_loss, backbone_loss_terms
@@ -109,7 +109,6 @@ def test_alpha_rotation_round_trip_with_wrap(ry, xz):
     x, z = xz
     a = alpha_from_rotation(ry, x, z)
     assert -math.pi <= a < math.pi
-    assert abs(wrap_angle(rotation_from_alpha(a, x, z) - ry)) < 1e-9
     t = torch.tensor([[x / 40, 0.0, (z - 50) / 50, 0, 0, 0, math.sin(ry), math.cos(ry)]], dtype=torch.float64)
     ta = yaw_to_alpha(t)
     assert abs(wrap_angle(math.atan2(ta[0, 6], ta[0, 7]) - a)) < 1e-9

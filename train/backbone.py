@@ -85,7 +85,6 @@ class BackboneNet(nn.Module):
 
     def __init__(self, name: str):
         super().__init__()
-        self.name = name
         self.resnet = build_backbone_net(name)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -95,9 +94,11 @@ class BackboneNet(nn.Module):
     def trainable_parameters(self) -> list[nn.Parameter]:
         return list(self.parameters())
 
-    def resnet_state(self) -> dict[str, torch.Tensor]:
-        """The plain torchvision state dict written as ``backbone.pt`` (CPU tensors)."""
-        return {k: v.detach().cpu().clone() for k, v in self.resnet.state_dict().items()}
+
+
+def resnet_state(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A BackboneNet state dict -> the plain torchvision state dict written as ``backbone.pt``."""
+    return {k[len("resnet."):]: v for k, v in state.items() if k.startswith("resnet.")}
 
 
 def backbone_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

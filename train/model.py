@@ -26,6 +26,8 @@ import torch
 import torch.nn as nn
 import torchvision
 
+from monobev_data.pipeline.geometry.targets import NORMALIZATION
+
 # Feature width D of each supported BR-1 backbone (after global average pooling).
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048, "resnet152": 2048}
 
@@ -307,8 +309,9 @@ def bev_implied_xz(top: torch.Tensor) -> torch.Tensor:
 
 
 def _xz_metres(target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(x, z) in metres of (B,8) Eq. 1 targets: x = 40 X, z = 50 Z + 50."""
-    return 40.0 * target[:, 0], 50.0 * target[:, 2] + 50.0
+    """(x, z) in metres of (B,8) Eq. 1 targets: x = 40 X, z = 50 Z + 50 (``NORMALIZATION``)."""
+    nx, nz = NORMALIZATION["X"], NORMALIZATION["Z"]
+    return nx["scale"] * target[:, 0] + nx["offset"], nz["scale"] * target[:, 2] + nz["offset"]
 
 
 def _with_angle(target: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:

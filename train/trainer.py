@@ -57,7 +57,7 @@ from monobev_data.pipeline.viz.plots import loss_curves
 from . import distributed as D
 from .batches import StreamBatches
 from .checkpoint import load_checkpoint, save_checkpoint
-from .backbone import BackboneNet, backbone_loss
+from .backbone import BackboneNet, backbone_loss, resnet_state
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
 from .model import (RANDOM_INIT_WARNING, ModelConfig, MonoBEVNet, backbone_of_file, load_backbone_weights, stage1_loss,
                     stage2_loss)
@@ -460,7 +460,7 @@ def end_epoch(run: Run, prog: Progress, train_loss: float, val_loss: float | Non
         if run.best is not None:
             save(run, prog, run.out / "best.pt", best=run.best)
             if cfg.stage == 0:  # the plain torchvision ResNet of best.pt, for --backbone-weights
-                state = {k[len("resnet."):]: v for k, v in run.best["model"].items()}
+                state = resnet_state(run.best["model"])
                 atomic_write(run.out / "backbone.pt", write=lambda f: torch.save(state, f))
             run.best = None
         loss_curves(metrics).savefig(run.out / "loss.png")

@@ -63,11 +63,13 @@ def _run(q: bool, model: dict | None = None, **kw) -> None:
     from monobev_data.train import distributed, trainer
     from monobev_data.train.model import ModelConfig
 
-    kw = {k: (v.value if isinstance(v, Enum) else v) for k, v in kw.items()}
+    def plain(d: dict) -> dict:
+        return {k: (v.value if isinstance(v, Enum) else v) for k, v in d.items()}
+
+    kw = plain(kw)
     kw["workers"] = default_loader_workers() if kw["workers"] is None else kw["workers"]
     with fail(), quiet(q):
-        cfg = trainer.TrainConfig(model=ModelConfig(**{k: (v.value if isinstance(v, Enum) else v) for k, v in (model or {}).items()}),
-                                  **kw)
+        cfg = trainer.TrainConfig(model=ModelConfig(**plain(model or {})), **kw)
         try:
             trainer.train(cfg)
         finally:

@@ -141,11 +141,6 @@ def alpha_from_rotation(rotation_y: float, x: float, z: float) -> float:
     return wrap_angle(rotation_y - math.atan2(x, z))
 
 
-def rotation_from_alpha(alpha: float, x: float, z: float) -> float:
-    """Inverse of :func:`alpha_from_rotation`: rotation_y = alpha + atan2(x, z), wrapped."""
-    return wrap_angle(alpha + math.atan2(x, z))
-
-
 def sav_bearing(top_box, image_size) -> float | None:
     """atan2(x, z) of a SAV object's bird's-eye box centre, radians; None if unknown.
 

@@ -31,7 +31,6 @@ import argparse
 import cProfile
 import json
 import multiprocessing as mp
-import multiprocessing
 import os
 import sys
 import tempfile
@@ -190,7 +189,7 @@ def run_mds(dataset: str, jobs: list[tuple], out: Path, workers: int) -> float:
 def run_litdata(jobs: list[tuple], out: Path, workers: int) -> float:
     import litdata
 
-    start = multiprocessing.get_start_method(allow_none=True)
+    start = mp.get_start_method(allow_none=True)
     t = time.perf_counter()
     try:
         litdata.optimize(fn=peer_items, inputs=jobs, output_dir=str(out), num_workers=workers, chunk_bytes="64MB",
@@ -198,7 +197,7 @@ def run_litdata(jobs: list[tuple], out: Path, workers: int) -> float:
     finally:
         # optimize() sets the process-wide start method (force=True); every later pool and
         # DataLoader of this run would spawn, unlike the same benchmark run alone
-        multiprocessing.set_start_method(start, force=True)
+        mp.set_start_method(start, force=True)
     return time.perf_counter() - t
 
 
