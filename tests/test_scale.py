@@ -60,6 +60,23 @@ def test_ray_executor_same_bytes(src, reference, tmp_path):
     assert not (tmp_path / "ray_bad/manifest.json").exists()
 
 
+def test_ray_progress_counts_every_object_once(src, tmp_path):
+    """Ray tasks report progress to a counter actor without waiting on it (a task that waits
+    is "blocked" to Ray, which then starts more workers than CPUs); every object is counted."""
+    pytest.importorskip("ray")
+    from monobev_data.pipeline.convert import executors as E, plan as PL
+    from monobev_data.pipeline.sources.discover import sav_source
+    from monobev_data.pipeline.storage.store import Store
+
+    root, names = sav_source(str(src))
+    opts = C.Options("sav", shard_size=9)
+    tasks = PL.plan_sav(root, names, "train", opts)
+    seen, done = [], {}
+    E.run_ray(root, Store(str(tmp_path / "o")), tasks, opts, 2, lambda t, r: done.__setitem__(t.index, r), seen.append, None)
+    assert sum(seen) == sum(t.planned for t in tasks) == 120
+    assert sorted(done) == [t.index for t in tasks] and all(r["record"]["samples"] for r in done.values())
+
+
 def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference, tmp_path):
     """Kill the whole process group (the parent and its pool) at growing delays, resuming
     each time; the final shards equal an uninterrupted run's, none lost or duplicated."""

@@ -2,8 +2,8 @@
 
 All call :func:`task_and_sidecar` with plain data (URLs, dataclasses), so a task runs the
 same anywhere; ``done(task, result)`` is called in the driver as each one finishes, and
-``progress(objects)`` as each frame of any task is converted (pool workers and Ray tasks
-send their counts back through a queue, a few times a second).
+``progress(objects)`` as each frame of any task is converted (pool workers send their
+counts back through a queue, Ray tasks to a counter actor, a few times a second).
 
 Pool workers watch the driver: if it dies (kill -9), they exit within a second instead of
 running on as orphans (and so does multiprocessing's resource tracker, once they are gone).
@@ -22,6 +22,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 import cv2
 
 from ..format import manifest as M
+from ..format.shards import warm_arrow
 from ..storage.files import canonical_json
 from ..storage.store import Store
 from .plan import Options, Task
@@ -53,10 +54,12 @@ class Throttle:
         self.n, self.t = 0, time.monotonic()
 
 
-def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, queue=None) -> dict:
-    """Run one task, then leave its sidecar (the proof it finished) in the staging area."""
-    queue = queue if queue is not None else _progress_queue
-    report = Throttle(queue.put) if queue is not None else None
+def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, sink=None, every_s: float = 0.25) -> dict:
+    """Run one task, then leave its sidecar (the proof it finished) in the staging area.
+    ``sink(n)``: where progress counts go, at most every ``every_s`` (default: a pool
+    worker's queue, if any)."""
+    sink = sink if sink is not None else (_progress_queue.put if _progress_queue is not None else None)
+    report = Throttle(sink, every_s) if sink is not None else None
     try:
         result = run_task(src_url, out_url, task, opts, report)
     finally:
@@ -76,8 +79,8 @@ def part_job(src_url: str, out_url: str, task: Task, part: int, opts: Options) -
             report.flush()
 
 
-def finish_parts(out: Store, task: Task, opts: Options, parts: list[PartResult]) -> dict:
-    """Write a task's shard from its parts (in the driver), then its sidecar."""
+def finish_parts(out: Store, task: Task, opts: Options, parts) -> dict:
+    """Write a task's shard from its parts (in the driver, as they arrive), then its sidecar."""
     result = assemble(out.url, task, parts)
     out.write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), sidecar_bytes(task, opts, result))
     return result.to_json()
@@ -90,10 +93,16 @@ def _watch_parent(parent: int) -> None:
             os._exit(1)  # the driver is gone: nobody will commit what this worker writes
 
 
+def _one_thread() -> None:
+    # one process per core already: OpenCV's own thread pool (as many threads as cores, by
+    # default) only contends with the other workers on small crops
+    cv2.setNumThreads(1)
+
+
 def _worker_init(queue, parent: int) -> None:
     global _progress_queue
     _progress_queue = queue
-    cv2.setNumThreads(1)  # one process per core already
+    _one_thread()
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
@@ -123,14 +132,18 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                                  initargs=(queue, os.getpid())) as pool:
             if split:
                 futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
-                drain.start()
+                drain.start()  # the workers are forked by now: threads are safe
+                warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
+                warm.start()
                 try:
                     for t, parts in futs.items():  # in order: the first bad input in order fails the run
-                        done(t, finish_parts(out, t, opts, [f.result() for f in parts]))
+                        done(t, finish_parts(out, t, opts, (f.result() for f in parts)))
                 except BaseException:
                     for f in (f for fs in futs.values() for f in fs):
                         f.cancel()
                     raise
+                finally:
+                    warm.join()  # a later pool in this process may fork only without it (pool_context)
                 return
             futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
             drain.start()
@@ -158,11 +171,48 @@ def pool_context():
     return mp.get_context("spawn")
 
 
+class _RaySink:
+    """Progress from a Ray task: fire-and-forget calls on the driver's counter actor. A task
+    that waited on a call (``ray.util.queue.Queue.put`` does) would count as blocked, and
+    Ray would start another worker on its CPU: measured, 3+ processes on 2 cores and a new
+    worker's imports every few shards, 1.5x slower than the local pool."""
+
+    def __init__(self, counter):
+        self.counter = counter
+
+    def __call__(self, n: int) -> None:
+        self.counter.add.remote(n)
+
+
+def ray_task(src_url: str, out_url: str, task: Task, opts: Options, counter) -> dict:
+    """:func:`task_and_sidecar` in a Ray worker, with one OpenCV thread as pool workers have."""
+    _one_thread()
+    # an actor call costs more than a pipe write: once a second is enough for a cluster's bar
+    return task_and_sidecar(src_url, out_url, task, opts, _RaySink(counter), every_s=1.0)
+
+
+def _counter_class(ray):
+    @ray.remote(num_cpus=0)
+    class Counter:
+        """Progress counts the tasks add and the driver takes (both without blocking a task)."""
+
+        def __init__(self):
+            self.n = 0
+
+        def add(self, n: int) -> None:
+            self.n += n
+
+        def take(self) -> int:
+            n, self.n = self.n, 0
+            return n
+
+    return Counter
+
+
 def run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress,
             address: str | None):
     try:
         import ray  # optional: the [ray] extra
-        from ray.util.queue import Queue
     except ImportError:
         raise ValueError("--executor ray needs Ray: pip install 'monobev-data[ray]'") from None
     if not ray.is_initialized():
@@ -172,25 +222,24 @@ def run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: in
         kwargs = {"address": address} if address else {"num_cpus": workers}
         ray.init(ignore_reinit_error=True, log_to_driver=False, include_dashboard=False,
                  runtime_env={"env_vars": env}, **kwargs)
-    queue = Queue()
-    drain = threading.Thread(target=_drain, args=(queue, progress), daemon=True)
-    drain.start()
-    remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[OSError, ConnectionError])(task_and_sidecar)
-    refs = {remote.remote(src.url, out.url, t, opts, queue): t for t in todo}
+    counter = _counter_class(ray).remote()
+    remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[OSError, ConnectionError])(ray_task)
+    refs = {remote.remote(src.url, out.url, t, opts, counter): t for t in todo}
     pending = list(refs)
     try:
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
+            ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+            progress(ray.get(counter.take.remote()))
             for ref in ready:
                 try:
                     done(refs[ref], ray.get(ref))
                 except ray.exceptions.RayTaskError as e:
                     cause = getattr(e, "cause", None)  # the task's own exception (InputError, ...)
                     raise (cause if isinstance(cause, BaseException) else e) from None
+        progress(ray.get(counter.take.remote()))  # what arrived after the last poll
     except BaseException:
         for ref in pending:
             ray.cancel(ref, force=True)
         raise
     finally:
-        queue.put(_SENTINEL)
-        drain.join(timeout=5)
+        ray.kill(counter)

@@ -15,6 +15,7 @@ from ..sources.kitti import KittiObject, difficulty
 from ..sources.sav import SavObject
 
 _KEEP = re.compile(r"[A-Za-z0-9_]")
+_PLAIN = re.compile(r"[A-Za-z0-9_]*")
 _ESCAPES = {"/": "-s", "-": "--", ".": "-d"}
 
 
@@ -26,6 +27,8 @@ def escape_key_part(text: str) -> str:
     prefix-free, so two different paths never give the same key (``sub/a`` -> ``sub-sa``,
     ``sub-a`` -> ``sub--a``).
     """
+    if _PLAIN.fullmatch(text):  # KITTI's frame ids: nothing to escape
+        return text
     return "".join(c if _KEEP.match(c) else _ESCAPES.get(c) or f"-x{c.encode().hex()}-" for c in text)
 
 

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
 from ..format.manifest import shard_stem
-from ..format.shards import ShardWriter
+from ..format.shards import ShardWriter, encode_sample
 from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import Store
 from .plan import Options, Task
@@ -170,16 +170,23 @@ def _sav_groups(src: Inputs, units: tuple, reject):
 
 @dataclass
 class PartResult:
-    """What one part of a task converted: its samples (sample dict, encoded members) in
-    order, with the rejects, out-of-range tally and DontCare count it met."""
+    """What one part of a task converted, ready to append: its samples as
+    :func:`~..format.shards.encode_sample` made them (keys, tar blocks joined, table rows)
+    in order, with the rejects, out-of-range tally and DontCare count it met. Encoding
+    here, in the worker, leaves the driver only the appending."""
 
-    samples: list = field(default_factory=list)
+    keys: list = field(default_factory=list)
+    blocks: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
     rejects: list[dict] = field(default_factory=list)
     out_of_range: dict = field(default_factory=dict)
     dontcare: int = 0
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:  # a sink, like ShardWriter
-        self.samples.append((sample, files))
+        key, chunk, row = encode_sample(sample, files, validate=not self.rows)
+        self.keys.append(key)
+        self.blocks.append(chunk)
+        self.rows.append(row)
 
 
 def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
@@ -234,16 +241,20 @@ def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, r
     return result
 
 
-def assemble(out_url: str, task: Task, parts: list[PartResult]) -> TaskResult:
-    """The shard of a task from its parts' results, in part order."""
+def assemble(out_url: str, task: Task, parts) -> TaskResult:
+    """The shard of a task from its parts' results (any iterable, consumed in part order as
+    they arrive, so the driver appends while later parts still run)."""
     writer = ShardWriter(Store(out_url), task.split, task.index)
     oor: Counter = Counter()
+    rejects, dontcare = [], 0
     try:
         for p in parts:
-            for sample, files in p.samples:
-                writer.add(sample, files)
+            for key, chunk, row in zip(p.keys, p.blocks, p.rows):
+                writer.add_encoded(key, chunk, row)
             oor.update(p.out_of_range)
+            rejects += p.rejects
+            dontcare += p.dontcare
     except BaseException:
         writer.abort()
         raise
-    return TaskResult(writer.close(), [r for p in parts for r in p.rejects], dict(oor), sum(p.dontcare for p in parts))
+    return TaskResult(writer.close(), rejects, dict(oor), dontcare)

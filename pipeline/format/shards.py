@@ -48,6 +48,11 @@ def tar_header(name: str, size: int) -> bytes:
     return buf[:148] + b"%06o\0" % sum(buf) + buf[155:]
 
 
+def tar_member(name: str, data: bytes) -> bytes:
+    """One member's blocks: its header, its data, zeros to the next 512-byte boundary."""
+    return b"".join((tar_header(name, len(data)), data, _NUL * (-len(data) % _BLOCK)))
+
+
 class TarWriter:
     """A tar archive written member by member to a binary file, as tarfile would write it
     with :func:`tar_header` (each member padded to 512 bytes; two zero blocks at the end,
@@ -57,8 +62,10 @@ class TarWriter:
         self.f, self.offset = f, 0
 
     def add(self, name: str, data: bytes) -> None:
-        pad = -len(data) % _BLOCK
-        chunk = b"".join((tar_header(name, len(data)), data, _NUL * pad))
+        self.add_raw(tar_member(name, data))
+
+    def add_raw(self, chunk: bytes) -> None:
+        """Whole members as :func:`tar_member` makes them (their blocks, concatenated)."""
         self.f.write(chunk)
         self.offset += len(chunk)
 
@@ -76,9 +83,34 @@ def member_digest(data: bytes) -> int:
     return zlib.crc32(data)
 
 
+def warm_arrow() -> None:
+    """Make the process's first Arrow conversion now: where pandas is installed, pyarrow
+    imports it on the first one (0.2-0.4 s measured, pyarrow's pandas shim), which a driver
+    can pay in a thread while its workers run instead of at its first table."""
+    pa.array([0])
+
+
 def json_doc(sample: dict) -> dict:
     """The ``<key>.json`` of a sample: its fields without the ones it does not have (null)."""
     return {k: v for k, v in sample.items() if v is not None}
+
+
+def encode_sample(sample: dict, files: dict[str, bytes], *, validate: bool = False) -> tuple[str, bytes, dict]:
+    """A sample as a shard stores it: (key, its tar members' blocks in sorted member order,
+    its table row without ``shard``). Pure, so workers can run it in parallel and the
+    writer only appends (:meth:`ShardWriter.add_encoded`). ``validate``: check the JSON
+    document against the schema first."""
+    doc = json_doc(sample)
+    if validate:
+        schemas.validate(doc, schemas.SAMPLE_SCHEMA)
+    key = sample["key"]
+    members = dict(files)
+    members["json"] = canonical_json(doc)
+    exts = sorted(members)
+    chunk = b"".join(tar_member(f"{key}.{ext}", members[ext]) for ext in exts)
+    row = {**sample, "members": exts, "member_bytes": [len(members[e]) for e in exts],
+           "member_crc32": [member_digest(members[e]) for e in exts]}
+    return key, chunk, row
 
 
 class ShardWriter:
@@ -111,20 +143,15 @@ class ShardWriter:
         self._validate = validate
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
-        key = sample["key"]
+        self.add_encoded(*encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and not self._rows)))
+
+    def add_encoded(self, key: str, chunk: bytes, row: dict) -> None:
+        """A sample :func:`encode_sample` made (in a worker, perhaps), written as it is."""
         if key in self._keys:
             raise ValueError(f"duplicate sample key {key!r} in shard {self.stem}: keys must be unique")
-        doc = json_doc(sample)
-        if self._validate == "all" or (self._validate == "first" and not self._rows):
-            schemas.validate(doc, schemas.SAMPLE_SCHEMA)
         self._keys.add(key)
-        members = dict(files)
-        members["json"] = canonical_json(doc)
-        exts = sorted(members)
-        for ext in exts:
-            self._tar.add(f"{key}.{ext}", members[ext])
-        self._rows.append({**sample, "members": exts, "member_bytes": [len(members[e]) for e in exts],
-                           "member_crc32": [member_digest(members[e]) for e in exts]})
+        self._tar.add_raw(chunk)
+        self._rows.append(row)
 
     def abort(self) -> None:
         self._tar.close()

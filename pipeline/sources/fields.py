@@ -60,7 +60,16 @@ def parse_number(text: str) -> float | None:
 
 
 def finite_floats(fields, names, path: str, lineno: int) -> list[float]:
-    """Parse text fields as finite floats; the error names the field, its text and the line."""
+    """Parse text fields as finite floats; the error names the field, its text and the line.
+
+    ``names``: one per field, or a string ``p`` naming field ``j`` ``p[j]`` (calib rows)."""
+    # the per-line fast path (a label file is ~15 fields a line): every field valid
+    if all(map(_NUMBER.fullmatch, fields)):
+        out = list(map(float, fields))
+        if all(map(math.isfinite, out)):
+            return out
+    if isinstance(names, str):
+        names = [f"{names}[{j}]" for j in range(len(fields))]
     out = []
     for name, text in zip(names, fields):
         v = parse_number(text)

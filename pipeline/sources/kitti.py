@@ -109,7 +109,7 @@ def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[floa
         key, sep, rest = ln.partition(":")
         if not sep:
             raise InputError(path, i + 1, f"expected 'KEY: values', got {ln[:40]!r}")
-        out[key.strip()] = finite_floats(rest.split(), tuple(f"{key.strip()}[{j}]" for j in range(len(rest.split()))), path, i + 1)
+        out[key.strip()] = finite_floats(rest.split(), key.strip(), path, i + 1)
     p2 = out.get("P2")
     if p2 is None:
         raise InputError(path, None, "no P2 line")

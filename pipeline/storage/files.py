@@ -89,9 +89,13 @@ class HashingWriter:
         return self.size
 
 
+# one encoder for every call: json.dumps builds a new one per call with these options
+_CANONICAL = json.JSONEncoder(sort_keys=True, allow_nan=False, separators=(",", ":"), ensure_ascii=False)
+
+
 def canonical_json(obj) -> bytes:
     """Canonical JSON bytes: sorted keys, compact, no NaN (not JSON), UTF-8."""
-    return json.dumps(obj, sort_keys=True, allow_nan=False, separators=(",", ":"), ensure_ascii=False).encode()
+    return _CANONICAL.encode(obj).encode()
 
 
 def pretty_json(obj) -> bytes:

@@ -93,6 +93,11 @@ def retry(fn, *args, where: str = "", timeout: float | None = None, backoff: flo
             attempt += 1
 
 
+def _read_local(path: str) -> bytes:
+    with open(path, "rb") as f:
+        return f.read()
+
+
 def is_url(text: str) -> bool:
     return "://" in str(text)
 
@@ -144,6 +149,8 @@ class Store:
         return self._retry(self.fs.isfile, name, self.path(name))
 
     def read_bytes(self, name: str) -> bytes:
+        if self.local:  # the converter's hot path: fsspec's file object costs ~40% of a small read
+            return self._retry(_read_local, name, self.path(name))
         return self._retry(self.fs.cat_file, name, self.path(name))
 
     def read_range(self, name: str, start: int, end: int) -> bytes:

@@ -168,10 +168,10 @@ def main(argv=None) -> dict:
     rows = []
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            for lines in (a.baseline_lines, a.lines):
+            for lines in dict.fromkeys((a.baseline_lines, a.lines)):  # once where both are equal
                 src = write_source(Path(tmp) / f"src-{lines}", lines, a.frames)
                 for ex in a.executors.split(","):
-                    if lines == a.baseline_lines and ex != "local":
+                    if lines != a.lines and ex != "local":
                         continue  # the memory baseline is the local pool's
                     out = f"s3://scale/{ex}-{lines}"
                     before = collections.Counter(counter.counts)
@@ -189,10 +189,10 @@ def main(argv=None) -> dict:
                     _empty(endpoint, "scale", f"{ex}-{lines}/")  # the server holds objects in memory
     finally:
         server.shutdown()
-    base = next(r for r in rows if r["lines"] == a.baseline_lines)
+    base = next((r for r in rows if r["lines"] == a.baseline_lines and r["executor"] == "local"), None)
     big = {r["executor"]: r for r in rows if r["lines"] == a.lines}
     summary = []
-    if "local" in big:
+    if "local" in big and base is not None:
         ratio = round(big["local"]["driver_rss_mb"] / base["driver_rss_mb"], 3)
         summary.append({"ratio_is": f"driver peak RSS, {a.lines} / {a.baseline_lines} lines", "measured": ratio,
                         "goal": f"<= {GOAL_RSS}", "met": ratio <= GOAL_RSS})
