@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import io
+import os
 import tarfile
+import zlib
 
 import pytest
 
 from monobev_data.pipeline.format.reader import MalformedTar, TarStream
-from monobev_data.pipeline.format.shards import TarWriter, tar_header
+from monobev_data.pipeline.format.shards import TarWriter, member_digest, tar_header, tar_member
 
 MEMBERS = [("a.json", b"{}"), ("kitti_000000_000.front.jpg", b"\xff" * 511), ("b.top.png", b"x" * 512),
            ("c.json", b"y" * 513), ("e" * 100, b""), ("f" * 101 + ".json", b"z" * 7), ("sav_caf\u00e9_0000001.json", b"1")]
@@ -42,6 +44,21 @@ def test_writer_is_tarfile_byte_for_byte(n):
 def test_many_members_cross_record_boundaries_alike():
     members = [(f"k{i:04d}.json", b"q" * (i * 37 % 1500)) for i in range(60)]
     assert ours(members) == stock(members)
+
+
+def test_members_made_apart_and_appended_are_the_same_archive():
+    # workers make members (tar_member), the driver appends them (add_raw): one archive
+    buf = io.BytesIO()
+    w = TarWriter(buf)
+    w.add_raw(b"".join(tar_member(n, d) for n, d in MEMBERS))
+    w.close()
+    assert buf.getvalue() == stock(MEMBERS)
+
+
+@pytest.mark.parametrize("data", [b"", b"a", b"x" * 511, os.urandom(20_000), os.urandom(1 << 20)])
+def test_member_digest_is_zlibs_crc32(data):
+    # the tables store zlib's CRC-32 whichever implementation computed it
+    assert member_digest(data) == zlib.crc32(data)
 
 
 def test_parser_reads_what_both_write():

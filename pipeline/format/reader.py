@@ -10,17 +10,15 @@ Version 1 shards (no member digests) get the count and size checks.
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from ..errors import InputError
 from ..storage.store import Store
 from .shards import member_digest
+from .tables import checked_table
 
 
 @dataclass(frozen=True)
@@ -49,11 +47,7 @@ def expected_members(shard: Shard) -> dict[str, list] | None:
     order), from its table once that matches the manifest; None for a version 1 shard."""
     if shard.table is None:
         return None
-    store = Store(shard.url)
-    data = store.read_bytes(shard.table["name"])
-    if len(data) != shard.table["bytes"] or hashlib.sha256(data).hexdigest() != shard.table["sha256"]:
-        raise InputError(store.display(shard.table["name"]), None, "table does not match the manifest (changed or torn)")
-    return pq.read_table(pa.BufferReader(data), columns=["key", "members", "member_bytes", "member_crc32"]).to_pydict()
+    return checked_table(Store(shard.url), shard.table, ["key", "members", "member_bytes", "member_crc32"]).to_pydict()
 
 
 class MalformedTar(ValueError):

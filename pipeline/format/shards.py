@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import zlib
 import tarfile
 import tempfile
 from pathlib import Path
@@ -25,6 +24,11 @@ from ..storage.files import HashingWriter, canonical_json
 from ..storage.store import Store
 from .manifest import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
 
+
+try:  # zlib's CRC-32, with SIMD: 0.3 instead of 5.2 us on a 20 KB crop (measured), the same values
+    from zlib_ng.zlib_ng import crc32 as _crc32
+except ImportError:  # no zlib-ng wheel for this platform
+    from zlib import crc32 as _crc32
 
 _BLOCK, _RECORD = 512, 20 * 512  # tar block; tarfile pads an archive to whole records
 _NUL = b"\0"
@@ -77,10 +81,10 @@ class TarWriter:
 
 
 def member_digest(data: bytes) -> int:
-    """What a table row stores per tar member and readers check: its CRC-32 (zlib). It
-    catches any changed byte at a third of sha256's cost on a 20 KB crop (measured
-    4 vs 12 us); the table that holds it is sha256-checked against the manifest."""
-    return zlib.crc32(data)
+    """What a table row stores per tar member and readers check: its CRC-32 (zlib's
+    polynomial and values). It catches any changed byte at a fraction of sha256's cost; the
+    table that holds it is sha256-checked against the manifest."""
+    return _crc32(data)
 
 
 def warm_arrow() -> None:
