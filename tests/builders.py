@@ -114,3 +114,16 @@ def png_without_last_idat(data: bytes) -> bytes:
             last = (pos, pos + 12 + n)
         pos += 12 + n
     return data[:last[0]] + data[last[1]:]
+
+
+def synth_shards(root: Path, sav_frames: int, kitti_frames: int, sav_seed: int, kitti_seed: int) -> dict[str, str]:
+    """Synthetic SAV (320x180) and KITTI sources under ``root``, each converted with
+    8 objects a shard: {"sav": shards, "kitti": shards, "root": root}."""
+    from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+    from monobev_data.pipeline.synth import writers
+
+    writers.write_sav(root / "sav", sav_frames, seed=sav_seed, size=(320, 180))
+    writers.write_kitti(root / "kitti", kitti_frames, seed=kitti_seed)
+    convert_sav(root / "sav", root / "sav_sh", Options("sav", shard_size=8), progress=False)
+    convert_kitti(root / "kitti", root / "kitti_sh", Options("kitti", shard_size=8), progress=False)
+    return {"sav": str(root / "sav_sh"), "kitti": str(root / "kitti_sh"), "root": str(root)}

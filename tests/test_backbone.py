@@ -11,7 +11,7 @@ import pytest
 import torch
 import torchvision
 
-from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+from builders import synth_shards
 from monobev_data.pipeline.geometry.targets import alpha_from_rotation, flip_angle, sav_alpha, wrap_angle
 from monobev_data.pipeline.synth import scenes
 from monobev_data.train.augment import hflip_annotation
@@ -20,17 +20,11 @@ from monobev_data.train.model import (ModelConfig, MonoBEVNet, alpha_to_yaw, bac
                                       stage2_loss, yaw_to_alpha)
 from monobev_data.train.trainer import TrainConfig, train
 
-synth_io = pytest.importorskip("monobev_data.pipeline.synth.writers")
 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> dict[str, str]:
-    root = tmp_path_factory.mktemp("bb")
-    synth_io.write_sav(root / "sav", 4, seed=11, size=(320, 180))
-    synth_io.write_kitti(root / "kitti", 3, seed=12)
-    convert_sav(root / "sav", root / "sav_sh", Options("sav", shard_size=8), progress=False)
-    convert_kitti(root / "kitti", root / "kitti_sh", Options("kitti", shard_size=8), progress=False)
-    return {"sav": str(root / "sav_sh"), "kitti": str(root / "kitti_sh")}
+    return synth_shards(tmp_path_factory.mktemp("bb"), 4, 3, sav_seed=11, kitti_seed=12)
 
 
 def bb_cfg(shards, out, **kw) -> TrainConfig:

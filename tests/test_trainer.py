@@ -16,25 +16,19 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+from builders import synth_shards
 from monobev_data.pipeline.sources.kitti import parse_label_file
 from monobev_data.train.model import ModelConfig
 from monobev_data.train.predict import predict
 from monobev_data.train.trainer import TrainConfig, train
 
-synth_io = pytest.importorskip("monobev_data.pipeline.synth.writers")
 
 SMALL = ModelConfig(backbone="resnet18", top_hidden=128, target_hidden=128, dropout=0.0)  # memorise fast
 
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> dict[str, str]:
-    root = tmp_path_factory.mktemp("shards")
-    synth_io.write_sav(root / "sav", 6, seed=1, size=(320, 180))
-    synth_io.write_kitti(root / "kitti", 3, seed=3)
-    convert_sav(root / "sav", root / "sav_sh", Options("sav", shard_size=8), progress=False)
-    convert_kitti(root / "kitti", root / "kitti_sh", Options("kitti", shard_size=8), progress=False)
-    return {"sav": str(root / "sav_sh"), "kitti": str(root / "kitti_sh"), "root": str(root)}
+    return synth_shards(tmp_path_factory.mktemp("shards"), 6, 3, sav_seed=1, kitti_seed=3)
 
 
 def cfg(**kw) -> TrainConfig:

@@ -12,6 +12,7 @@ The pool forks where that is safe (:func:`pool_context`), else spawns.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import sys
@@ -33,8 +34,12 @@ _SENTINEL = None
 _progress_queue = None  # set in pool workers by _worker_init
 
 
-def sidecar_bytes(task: Task, opts: Options, result: TaskResult) -> bytes:
-    return canonical_json({"version": M.SIDECAR_VERSION, "fingerprint": task.fingerprint(opts), "result": result.to_json()})
+def leave_sidecar(out: Store, task: Task, opts: Options, result: TaskResult) -> dict:
+    """Write a finished task's sidecar (the proof it finished) into the staging area;
+    returns the result as plain data for ``done``."""
+    doc = {"version": M.SIDECAR_VERSION, "fingerprint": task.fingerprint(opts), "result": result.to_json()}
+    out.write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), canonical_json(doc))
+    return doc["result"]
 
 
 class Throttle:
@@ -54,36 +59,36 @@ class Throttle:
         self.n, self.t = 0, time.monotonic()
 
 
-def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, sink=None, every_s: float = 0.25) -> dict:
-    """Run one task, then leave its sidecar (the proof it finished) in the staging area.
-    ``sink(n)``: where progress counts go, at most every ``every_s`` (default: a pool
-    worker's queue, if any)."""
+@contextlib.contextmanager
+def _reporting(sink, every_s: float = 0.25):
+    """A :class:`Throttle` over ``sink`` (default: a pool worker's queue; None: no progress),
+    flushed at the end whatever happens."""
     sink = sink if sink is not None else (_progress_queue.put if _progress_queue is not None else None)
     report = Throttle(sink, every_s) if sink is not None else None
     try:
-        result = run_task(src_url, out_url, task, opts, report)
+        yield report
     finally:
         if report is not None:
             report.flush()
-    Store(out_url).write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), sidecar_bytes(task, opts, result))
-    return result.to_json()
+
+
+def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, sink=None, every_s: float = 0.25) -> dict:
+    """Run one task, then leave its sidecar in the staging area. ``sink(n)``: where progress
+    counts go, at most every ``every_s`` (default: a pool worker's queue, if any)."""
+    with _reporting(sink, every_s) as report:
+        result = run_task(src_url, out_url, task, opts, report)
+    return leave_sidecar(Store(out_url), task, opts, result)
 
 
 def part_job(src_url: str, out_url: str, task: Task, part: int, opts: Options) -> PartResult:
     """One part of a task in a pool worker (progress through the worker's queue)."""
-    report = Throttle(_progress_queue.put) if _progress_queue is not None else None
-    try:
+    with _reporting(None) as report:
         return run_part(src_url, out_url, task, part, opts, report)
-    finally:
-        if report is not None:
-            report.flush()
 
 
 def finish_parts(out: Store, task: Task, opts: Options, parts) -> dict:
     """Write a task's shard from its parts (in the driver, as they arrive), then its sidecar."""
-    result = assemble(out.url, task, parts)
-    out.write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), sidecar_bytes(task, opts, result))
-    return result.to_json()
+    return leave_sidecar(out, task, opts, assemble(out.url, task, parts))
 
 
 def _watch_parent(parent: int) -> None:
@@ -117,9 +122,7 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
     (the same bytes), so a small dataset still uses every worker."""
     if workers <= 1 or not todo:
         for t in todo:
-            result = run_task(src.url, out.url, t, opts, progress)
-            out.write_bytes(M.sidecar_name(M.shard_stem(t.split, t.index)), sidecar_bytes(t, opts, result))
-            done(t, result.to_json())
+            done(t, leave_sidecar(out, t, opts, run_task(src.url, out.url, t, opts, progress)))
         return
     split = len(todo) < workers and sum(len(t.parts) for t in todo) > len(todo)
     ctx = pool_context()

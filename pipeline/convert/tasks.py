@@ -171,22 +171,17 @@ def _sav_groups(src: Inputs, units: tuple, reject):
 @dataclass
 class PartResult:
     """What one part of a task converted, ready to append: its samples as
-    :func:`~..format.shards.encode_sample` made them (keys, tar blocks joined, table rows)
-    in order, with the rejects, out-of-range tally and DontCare count it met. Encoding
-    here, in the worker, leaves the driver only the appending."""
+    :func:`~..format.shards.encode_sample` made them, (key, tar blocks, table row), in order,
+    with the rejects, out-of-range tally and DontCare count it met. Encoding here, in the
+    worker, leaves the driver only the appending."""
 
-    keys: list = field(default_factory=list)
-    blocks: list = field(default_factory=list)
-    rows: list = field(default_factory=list)
+    samples: list = field(default_factory=list)
     rejects: list[dict] = field(default_factory=list)
     out_of_range: dict = field(default_factory=dict)
     dontcare: int = 0
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:  # a sink, like ShardWriter
-        key, chunk, row = encode_sample(sample, files, validate=not self.rows)
-        self.keys.append(key)
-        self.blocks.append(chunk)
-        self.rows.append(row)
+        self.samples.append(encode_sample(sample, files, validate=not self.samples))
 
 
 def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
@@ -249,8 +244,8 @@ def assemble(out_url: str, task: Task, parts) -> TaskResult:
     rejects, dontcare = [], 0
     try:
         for p in parts:
-            for key, chunk, row in zip(p.keys, p.blocks, p.rows):
-                writer.add_encoded(key, chunk, row)
+            for encoded in p.samples:
+                writer.add_encoded(*encoded)
             oor.update(p.out_of_range)
             rejects += p.rejects
             dontcare += p.dontcare
