@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -38,11 +39,20 @@ def test_bench_json_written(bench):
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
 
 
+def test_machine_info_leaves_torch_unloaded():
+    # a loaded torch makes every later pool spawn (executors.pool_context): the conversion
+    # bench after it would time its workers' imports, which no CLI conversion pays
+    code = f"import sys; sys.path.insert(0, {str(BENCH)!r}); import run_all; print(run_all.machine()['torch'], 'torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[-1] == "False" and out[0] not in ("", "None"), out
+
+
 def test_convert_rows(bench):
     rows = bench[0]["results"]["convert"]["rows"]
     assert [r["dataset"] for r in rows] == ["kitti", "sav"]
     for r in rows:
         assert r["objects"] > 0 and r["decoded_frames"] > 0
+        assert r["pool"] in ("fork", "spawn")
         assert _positive(r["ours_vs_floor"]) and _positive(r["naive_vs_ours"])
         for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
             v = r[f"{peer}_vs_ours"]

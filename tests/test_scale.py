@@ -147,3 +147,34 @@ def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
     assert "extra: shards/train-000099-000000000000.tar" in r.output and f"corrupt: {t0}: 51 rows, manifest says 52" in r.output
     r = run("verify", tmp_path / "nothing")
     assert r.exit_code == 1 and "no manifest" in r.output
+
+
+_FRAMES = """
+import resource, sys, numpy as np
+from monobev_data.pipeline.convert.executors import worker_setup
+if sys.argv[1] == "setup":
+    worker_setup()
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+def frame():  # a SAV frame's life in a worker: its file's bytes, its two decoded views
+    data = bytes(1 << 20)
+    front, top = np.ones((1080, 1920, 3), np.uint8), np.ones((1080, 1920, 3), np.uint8)
+    del data, front, top
+frame()
+before = faults()
+for _ in range(10):
+    frame()
+print(faults() - before)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_worker_setup_keeps_freed_frames_for_the_next():
+    # each 1920x1080 view is 1,519 pages; glibc's defaults give some of them back to the
+    # kernel at every frame, so the next frame faults (and the kernel zeroes) them again
+    def faults(mode: str) -> int:
+        return int(subprocess.run([sys.executable, "-c", _FRAMES, mode], capture_output=True, text=True, check=True).stdout)
+
+    default, kept = faults("default"), faults("setup")
+    assert default > 10 * 1519 / 2, default
+    assert kept < 1519 and kept * 10 < default, (kept, default)

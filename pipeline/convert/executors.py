@@ -13,6 +13,7 @@ The pool forks where that is safe (:func:`pool_context`), else spawns.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import multiprocessing as mp
 import os
 import sys
@@ -98,16 +99,37 @@ def _watch_parent(parent: int) -> None:
             os._exit(1)  # the driver is gone: nobody will commit what this worker writes
 
 
-def _one_thread() -> None:
-    # one process per core already: OpenCV's own thread pool (as many threads as cores, by
-    # default) only contends with the other workers on small crops
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def worker_setup() -> None:
+    """What every conversion worker process does first (pool workers, Ray tasks).
+
+    One OpenCV thread: one process per core already, and OpenCV's own thread pool (as many
+    threads as cores, by default) only contends with the other workers on small crops.
+
+    Keep freed memory: by default glibc hands a freed frame's pages back to the kernel (a
+    frame above its mmap threshold is unmapped, a heap top above its trim threshold is
+    trimmed), so the next frame's decode faults every page in again and the kernel zeroes
+    each. Measured on 200 SAV frames in one process: 519k page faults, and after this
+    setting 44 (conversion 4.6-4.9 s -> 3.7-4.2 s). Allocations up to 32 MB (glibc's
+    maximum; a 4K frame is 25 MB) then come from the heap, which returns memory above
+    256 MB of free top. Linux with glibc only; elsewhere nothing changes."""
     cv2.setNumThreads(1)
+    if sys.platform.startswith("linux"):
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):  # not glibc
+            return
+        mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+        mallopt(_M_TRIM_THRESHOLD, 256 << 20)
 
 
 def _worker_init(queue, parent: int) -> None:
     global _progress_queue
     _progress_queue = queue
-    _one_thread()
+    worker_setup()
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
@@ -188,8 +210,8 @@ class _RaySink:
 
 
 def ray_task(src_url: str, out_url: str, task: Task, opts: Options, counter) -> dict:
-    """:func:`task_and_sidecar` in a Ray worker, with one OpenCV thread as pool workers have."""
-    _one_thread()
+    """:func:`task_and_sidecar` in a Ray worker, set up as pool workers are."""
+    worker_setup()
     # an actor call costs more than a pipe write: once a second is enough for a cluster's bar
     return task_and_sidecar(src_url, out_url, task, opts, _RaySink(counter), every_s=1.0)
 

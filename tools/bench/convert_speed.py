@@ -9,7 +9,9 @@ contender in the same number of processes (``--workers``), timed end to end:
            frame once, crop, encode, write tar + Parquet, commit the manifest);
 * floor:   every source frame the conversion decodes (KITTI: the frames with at least one
            object; SAV: every frontal and bird's-eye frame), read and ``cv2.imdecode``d once
-           and nothing else, in a pool started the way ours is (fork where safe);
+           and nothing else, in a pool started the way ours is (fork where safe) whose
+           workers are set up as ours (``executors.worker_setup``: one OpenCV thread,
+           freed memory kept, which makes the floor itself 10-25% faster);
 * litdata: the same crops and JSON (our parsers, windows, encoder and sample dicts, one
            call per source frame) written by LitData's ``optimize()`` with ``--workers``
            workers, as its documentation runs it;
@@ -47,9 +49,9 @@ GOAL_VS_FLOOR = 1.25
 # --- pool workers (module level: spawn pickles them by name) ---------------------------
 
 def _init() -> None:
-    import cv2
+    from monobev_data.pipeline.convert.executors import worker_setup
 
-    cv2.setNumThreads(1)  # as the conversion's workers
+    worker_setup()  # as the conversion's workers: one OpenCV thread, freed memory kept
 
 
 def _decode_files(paths: list[str]) -> int:
@@ -247,9 +249,12 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
     return profile_rows(prof, top)
 
 
-def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
-              profile: bool, repeats: int = 2, seed: int = 0, peers: tuple[str, ...] = ("litdata", "mds")) -> dict:
+def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
+               profile: bool, repeats: int = 2, seed: int = 0) -> dict:
+    """Ours, the floor and the naive loop on a new synthetic source (kept in ``tmp`` for
+    :func:`bench_peers`): the row without the peers."""
     from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
+    from monobev_data.pipeline.convert.executors import pool_context
     from monobev_data.pipeline.synth import writers as synth_io
 
     src = tmp / f"{dataset}-src"
@@ -257,9 +262,8 @@ def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: in
     writer(src, frames, seed, workers=max(1, workers))
     opts = Options(dataset, shard_size=shard_size)
     conv = convert_kitti if dataset == "kitti" else convert_sav
-    jobs = peer_jobs(dataset, src)
+    pool = pool_context().get_start_method()  # as `monobev-data convert`: fork (spawn: +imports)
     best: dict[str, float] = {}
-    unavailable: dict[str, str] = {}
     for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
         out = tmp / f"{dataset}-out-{r}"
         t = time.perf_counter()
@@ -268,9 +272,35 @@ def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: in
         files, naive_jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
         f_s, decoded = _pool_map(_decode_files, files, workers)
         best["floor"] = min(best.get("floor", 1e9), f_s)
+    objects = manifest["samples"]
+    naive_jobs = naive_jobs[:naive_objects] if naive_objects > 0 else naive_jobs
+    naive_s, naive_n = _pool_map(_naive_objects, naive_jobs, workers)
+    ours_s, floor_s = best["ours"], best["floor"]
+    ours_ops, naive_ops = objects / ours_s, naive_n / naive_s
+    row = {
+        "dataset": dataset, "frames": frames, "decoded_frames": decoded, "objects": objects,
+        "shards": len(manifest["shards"]), "workers": workers, "pool": pool, "repeats": repeats,
+        "ours_s": round(ours_s, 2), "floor_s": round(floor_s, 2),
+        "ours_obj_per_s": round(ours_ops, 1), "naive_obj_per_s": round(naive_ops, 1), "naive_objects": naive_n,
+        "ours_vs_floor": round(ours_s / floor_s, 3), "goal_vs_floor": GOAL_VS_FLOOR,
+        "naive_vs_ours": round(ours_ops / naive_ops, 2),
+    }
+    row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR
+    if profile:
+        row["profile"] = _profile(dataset, src, tmp / f"{dataset}-prof", shard_size, 15)
+    return row
+
+
+def bench_peers(row: dict, tmp: Path, workers: int, repeats: int, peers: tuple[str, ...]) -> dict:
+    """The peers' writers on the source :func:`bench_ours` made for ``row``, added to it.
+    Run after every dataset's own contenders: LitData imports torch, after which this
+    process's pools spawn rather than fork (executors.pool_context), which would tax them
+    alone."""
+    dataset, ours_s = row["dataset"], row["ours_s"]
+    jobs = peer_jobs(dataset, tmp / f"{dataset}-src")
+    best: dict[str, float] = {}
+    unavailable: dict[str, str] = {}
     for r in range(max(1, repeats)):
-        # after ours and the floor: LitData imports torch, after which this process's pools
-        # must spawn rather than fork (executors.pool_context), which would tax them alone
         for peer in peers:
             if peer in unavailable:
                 continue
@@ -280,28 +310,12 @@ def bench_one(dataset: str, tmp: Path, frames: int, workers: int, shard_size: in
                 best[peer] = min(best.get(peer, 1e9), dt)
             except Exception as e:  # noqa: BLE001 - a peer that cannot install or run is reported
                 unavailable[peer] = f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"
-    objects = manifest["samples"]
-    naive_jobs = naive_jobs[:naive_objects] if naive_objects > 0 else naive_jobs
-    naive_s, naive_n = _pool_map(_naive_objects, naive_jobs, workers)
-    ours_s, floor_s = best["ours"], best["floor"]
-    ours_ops, naive_ops = objects / ours_s, naive_n / naive_s
-    row = {
-        "dataset": dataset, "frames": frames, "decoded_frames": decoded, "objects": objects,
-        "shards": len(manifest["shards"]), "workers": workers, "repeats": repeats,
-        "ours_s": round(ours_s, 2), "floor_s": round(floor_s, 2),
-        "ours_obj_per_s": round(ours_ops, 1), "naive_obj_per_s": round(naive_ops, 1), "naive_objects": naive_n,
-        "ours_vs_floor": round(ours_s / floor_s, 3), "goal_vs_floor": GOAL_VS_FLOOR,
-        "naive_vs_ours": round(ours_ops / naive_ops, 2),
-    }
-    row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR
     for peer in peers:
         if peer in best:
             row[f"{peer}_s"] = round(best[peer], 2)
             row[f"{peer}_vs_ours"] = round(best[peer] / ours_s, 3)
         else:
             row[f"{peer}_vs_ours"] = f"unavailable: {unavailable.get(peer, 'not run')}"
-    if profile:
-        row["profile"] = _profile(dataset, src, tmp / f"{dataset}-prof", shard_size, 15)
     return row
 
 
@@ -317,12 +331,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--profile", action="store_true", help="also cProfile a one-process conversion")
     ap.add_argument("--json", type=Path, help="write the result here")
     a = ap.parse_args(argv)
-    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for ds in a.datasets.split(","):
-            rows.append(bench_one(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats,
-                                  peers=tuple(filter(None, a.peers.split(",")))))
-    print_table(rows, ["dataset", "frames", "objects", "shards", "workers", "ours_s", "floor_s", "ours_vs_floor",
+        rows = [bench_ours(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats)
+                for ds in a.datasets.split(",")]
+        for row in rows:  # every pool of ours, the floor and naive forked before the peers load torch
+            bench_peers(row, Path(tmp), a.workers, a.repeats, tuple(filter(None, a.peers.split(","))))
+    print_table(rows, ["dataset", "frames", "objects", "shards", "workers", "pool", "ours_s", "floor_s", "ours_vs_floor",
                        "goal_vs_floor", "met", "litdata_s", "litdata_vs_ours", "mds_s", "mds_vs_ours",
                        "ours_obj_per_s", "naive_obj_per_s", "naive_vs_ours"])
     for r in rows:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.metadata
 import json
 import os
 import platform
@@ -42,11 +43,12 @@ def _load(path: Path, name: str):
 def machine() -> dict:
     info = {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(), "python": platform.python_version()}
+    # the installed version, not ``import torch``: a process that has loaded torch makes its
+    # pools spawn instead of fork (executors.pool_context), and every conversion timed
+    # after it would pay its workers' imports as no `monobev-data convert` run does
     try:
-        import torch
-
-        info["torch"] = torch.__version__
-    except ImportError:
+        info["torch"] = importlib.metadata.version("torch")
+    except importlib.metadata.PackageNotFoundError:
         info["torch"] = None
     try:
         info["load_avg_at_start"] = [round(x, 2) for x in os.getloadavg()]
