@@ -26,7 +26,7 @@ bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]' 2>&1 | $(QUIET)
 	$(PY) tools/bench/run_all.py --out bench_out
 
-# a million SAV lines to S3 (moto on loopback), local pool and Ray: ~16 min on 2 cores
+# a million SAV lines to S3 (moto on loopback), local pool and Ray: ~11 min on 2 cores
 bench-scale: $(STAMP)
 	mkdir -p bench_out
 	$(PY) tools/bench/convert_scale.py --json bench_out/scale.json
