@@ -59,6 +59,20 @@ def test_one_workers_default(monkeypatch):
         assert "the CPU cores this process may use" in " ".join(plain(run(*argv).output).split()), argv
 
 
+def test_a_one_process_conversion_sets_itself_up_as_a_worker(tmp_path, monkeypatch):
+    # --workers 1 converts in the CLI's own process: it gets the pool workers' setup (one
+    # OpenCV thread, freed memory kept); with a pool, the workers do and the driver does not
+    from monobev_data.pipeline.cli import convert as cli_convert
+
+    calls = []
+    monkeypatch.setattr(cli_convert, "worker_setup", lambda: calls.append(1))
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
+    assert run("convert", "kitti", src, tmp_path / "one", "--workers", 1, "-q").exit_code == 0
+    assert calls == [1]
+    assert run("convert", "kitti", src, tmp_path / "two", "--workers", 2, "-q").exit_code == 0
+    assert calls == [1]
+
+
 def test_progress_is_plain_lines_off_a_terminal(capsys, monkeypatch):
     monkeypatch.setattr(P, "INTERVAL_S", 0.0)
     with P.bar("convert kitti", 4, "obj") as b:

@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from .. import convert as C
+from ..convert.executors import worker_setup
 from ..convert.run import Interrupted
 from ..sources.images import DEFAULT_MAX_PIXELS
 from ..sources.kitti import LABELED_CLASSES
@@ -62,7 +63,10 @@ def _convert(fn, src, out, opts_args, run_kw, io_timeout, quiet_flag) -> None:
 
 
 def _run(workers, executor, ray_address, resume, break_lock, quiet_flag) -> dict:
-    return {"workers": workers or default_workers(), "executor": executor.value, "ray_address": ray_address,
+    workers = workers or default_workers()
+    if workers == 1 and executor.value == "local":
+        worker_setup()  # this process converts every frame itself: set it up as a pool worker is
+    return {"workers": workers, "executor": executor.value, "ray_address": ray_address,
             "resume": resume, "break_lock": break_lock, "progress": not quiet_flag}
 
 
