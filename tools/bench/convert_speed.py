@@ -250,9 +250,9 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
 
 
 def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
-               profile: bool, repeats: int = 2, seed: int = 0) -> dict:
+               profile: bool, repeats: int = 2, seed: int = 0) -> tuple[dict, float]:
     """Ours, the floor and the naive loop on a new synthetic source (kept in ``tmp`` for
-    :func:`bench_peers`): the row without the peers."""
+    :func:`bench_peers`): (the row without the peers, our best time in seconds)."""
     from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
     from monobev_data.pipeline.convert.executors import pool_context
     from monobev_data.pipeline.synth import writers as synth_io
@@ -288,15 +288,15 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
     row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR
     if profile:
         row["profile"] = _profile(dataset, src, tmp / f"{dataset}-prof", shard_size, 15)
-    return row
+    return row, ours_s
 
 
-def bench_peers(row: dict, tmp: Path, workers: int, repeats: int, peers: tuple[str, ...]) -> dict:
+def bench_peers(row: dict, ours_s: float, tmp: Path, workers: int, repeats: int, peers: tuple[str, ...]) -> dict:
     """The peers' writers on the source :func:`bench_ours` made for ``row``, added to it.
     Run after every dataset's own contenders: LitData imports torch, after which this
     process's pools spawn rather than fork (executors.pool_context), which would tax them
     alone."""
-    dataset, ours_s = row["dataset"], row["ours_s"]
+    dataset = row["dataset"]
     jobs = peer_jobs(dataset, tmp / f"{dataset}-src")
     best: dict[str, float] = {}
     unavailable: dict[str, str] = {}
@@ -332,10 +332,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", type=Path, help="write the result here")
     a = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [bench_ours(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats)
+        ours = [bench_ours(ds, Path(tmp), a.frames, a.workers, a.shard_size, a.naive_objects, a.profile, a.repeats)
                 for ds in a.datasets.split(",")]
-        for row in rows:  # every pool of ours, the floor and naive forked before the peers load torch
-            bench_peers(row, Path(tmp), a.workers, a.repeats, tuple(filter(None, a.peers.split(","))))
+        for row, ours_s in ours:  # every pool of ours, the floor and naive forked before the peers load torch
+            bench_peers(row, ours_s, Path(tmp), a.workers, a.repeats, tuple(filter(None, a.peers.split(","))))
+    rows = [row for row, _ in ours]
     print_table(rows, ["dataset", "frames", "objects", "shards", "workers", "pool", "ours_s", "floor_s", "ours_vs_floor",
                        "goal_vs_floor", "met", "litdata_s", "litdata_vs_ours", "mds_s", "mds_vs_ours",
                        "ours_obj_per_s", "naive_obj_per_s", "naive_vs_ours"])
