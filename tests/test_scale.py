@@ -2,6 +2,7 @@
 
 import json
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -168,7 +169,7 @@ print(faults() - before)
 """
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's mallopt and its default thresholds")
 def test_worker_setup_keeps_freed_frames_for_the_next():
     # each 1920x1080 view is 1,519 pages; glibc's defaults give some of them back to the
     # kernel at every frame, so the next frame faults (and the kernel zeroes) them again
