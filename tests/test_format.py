@@ -30,7 +30,7 @@ def ours(members) -> bytes:
     buf = io.BytesIO()
     w = TarWriter(buf)
     for name, data in members:
-        w.add(name, data)
+        w.add_raw(tar_member(name, data))
     w.close()
     return buf.getvalue()
 
@@ -47,7 +47,7 @@ def test_many_members_cross_record_boundaries_alike():
 
 
 def test_members_made_apart_and_appended_are_the_same_archive():
-    # workers make members (tar_member), the driver appends them (add_raw): one archive
+    # workers make a part's members (tar_member), the driver appends the part at once
     buf = io.BytesIO()
     w = TarWriter(buf)
     w.add_raw(b"".join(tar_member(n, d) for n, d in MEMBERS))

@@ -58,15 +58,12 @@ def tar_member(name: str, data: bytes) -> bytes:
 
 
 class TarWriter:
-    """A tar archive written member by member to a binary file, as tarfile would write it
-    with :func:`tar_header` (each member padded to 512 bytes; two zero blocks at the end,
-    then zeros to a whole 10240-byte record)."""
+    """A tar archive written to a binary file from :func:`tar_member` blocks, as tarfile
+    would write it (each member padded to 512 bytes; two zero blocks at the end, then zeros
+    to a whole 10240-byte record)."""
 
     def __init__(self, f):
         self.f, self.offset = f, 0
-
-    def add(self, name: str, data: bytes) -> None:
-        self.add_raw(tar_member(name, data))
 
     def add_raw(self, chunk: bytes) -> None:
         """Whole members as :func:`tar_member` makes them (their blocks, concatenated)."""

@@ -88,8 +88,7 @@ def _pool_map(fn, items: list, workers: int) -> tuple[float, int]:
     from monobev_data.pipeline.convert.executors import pool_context
 
     t = time.perf_counter()
-    if workers <= 1:
-        _init()
+    if workers <= 1:  # in this process, set up once by bench_ours
         r = fn(items)
     else:
         with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
@@ -263,6 +262,8 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
     opts = Options(dataset, shard_size=shard_size)
     conv = convert_kitti if dataset == "kitti" else convert_sav
     pool = pool_context().get_start_method()  # as `monobev-data convert`: fork (spawn: +imports)
+    if workers <= 1:
+        _init()  # every contender runs in this process: set up before all, as `convert --workers 1` is
     best: dict[str, float] = {}
     for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
         out = tmp / f"{dataset}-out-{r}"
