@@ -90,3 +90,96 @@ def test_parser_refuses_members_the_format_never_writes():
         tf.addfile(d)
     with pytest.raises(MalformedTar, match="only regular files belong in a shard"):
         TarStream(io.BytesIO(buf.getvalue())).next()
+
+
+# --- ShardWriter: a shard written sample by sample, or from parts made elsewhere -----------
+
+def _samples(tmp_path, n: int = 7) -> list[dict]:
+    """Canonical sample dicts (every schema field) of a real conversion's ``n`` objects."""
+    import json
+
+    from builders import car, kitti_tree, tars
+    from monobev_data import schemas
+    from monobev_data.pipeline import convert as C
+
+    src = kitti_tree(tmp_path / "k", {"000000": [car(5 + 9 * i, 5, 50 + 9 * i, 60) for i in range(n)]})
+    C.convert_kitti(src, tmp_path / "o", C.Options("kitti"), workers=1, progress=False)
+    props = schemas.load(schemas.SAMPLE_SCHEMA)["properties"]
+    with tarfile.open(tars(tmp_path / "o")[0]) as tf:
+        docs = [json.loads(tf.extractfile(m).read()) for m in tf.getmembers() if m.name.endswith(".json")]
+    assert len(docs) == n
+    return [{k: d.get(k) for k in props} for d in docs]
+
+
+def _written(tmp_path, name: str, fill) -> tuple[dict, bytes, bytes]:
+    from monobev_data.pipeline.format.shards import ShardWriter
+    from monobev_data.pipeline.storage.store import Store
+
+    out = Store(str(tmp_path / name))
+    w = ShardWriter(out, "training", 0)
+    fill(w)
+    rec = w.close()
+    return rec, (tmp_path / name / "_staging/shards" / rec["name"].split("/")[-1]).read_bytes(), \
+        (tmp_path / name / "_staging" / rec["table"]["name"]).read_bytes()
+
+
+def test_a_shard_from_parts_is_the_shard_written_sample_by_sample(tmp_path):
+    """Parts encoded elsewhere (a worker's), in any split and mixed with samples added one by
+    one, give the same tar, the same table bytes and the same record."""
+    from monobev_data.pipeline.format.shards import encode_sample
+
+    samples = _samples(tmp_path)
+    files = [{"front.jpg": bytes([i]) * (100 + 37 * i)} for i in range(len(samples))]
+
+    def by_sample(w):
+        for s, f in zip(samples, files):
+            w.add(s, f)
+
+    def in_parts(w):
+        enc = [encode_sample(s, f) for s, f in zip(samples, files)]
+        w.add_part([(k, c) for k, c, _ in enc[:3]], [r for *_, r in enc[:3]])
+        w.add(samples[3], files[3])
+        w.add_part([(k, c) for k, c, _ in enc[4:]], [r for *_, r in enc[4:]])
+
+    a, b = _written(tmp_path, "a", by_sample), _written(tmp_path, "b", in_parts)
+    assert a == b and a[0]["samples"] == a[0]["table"]["rows"] == len(samples)
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(tmp_path / "b/_staging" / b[0]["table"]["name"])
+    assert table.column("shard").to_pylist() == [b[0]["name"]] * len(samples)
+    assert table.column("key").to_pylist() == [s["key"] for s in samples]
+
+
+def test_a_part_must_match_its_rows_and_keys_stay_unique(tmp_path):
+    from monobev_data.pipeline.format.shards import ShardWriter, encode_sample
+    from monobev_data.pipeline.storage.store import Store
+
+    s = _samples(tmp_path, 2)
+    key, chunk, row = encode_sample(s[0], {})
+    w = ShardWriter(Store(str(tmp_path / "w")), "training", 0)
+    with pytest.raises(ValueError, match="a part of 1 samples with 0 table rows"):
+        w.add_part([(key, chunk)], [])
+    w.add_part([(key, chunk)], [row])
+    with pytest.raises(ValueError, match=f"duplicate sample key '{key}'"):
+        w.add_part([(key, chunk)], [row])
+    w.abort()
+    assert not list((tmp_path / "w").rglob(".*tmp*"))
+
+
+def test_a_failed_fsync_fails_the_close_and_leaves_nothing(tmp_path, monkeypatch):
+    """The tar is synced in a thread while the table is built; its failure is the close's."""
+    from monobev_data.pipeline.format.shards import ShardWriter
+    from monobev_data.pipeline.storage.store import Store
+
+    s = _samples(tmp_path, 1)
+    w = ShardWriter(Store(str(tmp_path / "w")), "training", 0)
+    w.add(s[0], {"front.jpg": b"x"})
+
+    def lost(fd):
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(os, "fsync", lost)
+    with pytest.raises(OSError, match="Input/output error"):
+        w.close()
+    monkeypatch.undo()
+    assert [p for p in (tmp_path / "w").rglob("*") if p.is_file()] == []

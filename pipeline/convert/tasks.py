@@ -171,17 +171,20 @@ def _sav_groups(src: Inputs, units: tuple, reject):
 @dataclass
 class PartResult:
     """What one part of a task converted, ready to append: its samples as
-    :func:`~..format.shards.encode_sample` made them, (key, tar blocks, table row), in order,
-    with the rejects, out-of-range tally and DontCare count it met. Encoding here, in the
-    worker, leaves the driver only the appending."""
+    :func:`~..format.shards.encode_sample` made them, (key, tar blocks) and their table rows,
+    in order, with the rejects, out-of-range tally and DontCare count it met. Encoding here,
+    in the worker, leaves the driver only the appending."""
 
-    samples: list = field(default_factory=list)
+    members: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
     rejects: list[dict] = field(default_factory=list)
     out_of_range: dict = field(default_factory=dict)
     dontcare: int = 0
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:  # a sink, like ShardWriter
-        self.samples.append(encode_sample(sample, files, validate=not self.samples))
+        key, chunk, row = encode_sample(sample, files, validate=not self.members)
+        self.members.append((key, chunk))
+        self.rows.append(row)
 
 
 def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
@@ -244,8 +247,7 @@ def assemble(out_url: str, task: Task, parts) -> TaskResult:
     rejects, dontcare = [], 0
     try:
         for p in parts:
-            for encoded in p.samples:
-                writer.add_encoded(*encoded)
+            writer.add_part(p.members, p.rows)
             oor.update(p.out_of_range)
             rejects += p.rejects
             dontcare += p.dontcare

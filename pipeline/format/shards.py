@@ -13,6 +13,7 @@ import hashlib
 import os
 import tarfile
 import tempfile
+import threading
 from pathlib import Path
 
 import pyarrow as pa
@@ -114,6 +115,32 @@ def encode_sample(sample: dict, files: dict[str, bytes], *, validate: bool = Fal
     return key, chunk, row
 
 
+_SHARD = "shard"  # the one table column a sample's row gets from its writer: the tar's name
+
+
+def rows_table(rows: list[dict]) -> pa.Table:
+    """Table rows as :func:`encode_sample` makes them, as Arrow: the table schema less its
+    ``shard`` column, which the writer adds once the tar's content-addressed name is known."""
+    schema = schemas.arrow_schema()
+    return pa.Table.from_pylist(rows, schema=schema.remove(schema.get_field_index(_SHARD)))
+
+
+def _with_shard(tables: list[pa.Table], name: str) -> pa.Table:
+    """The shard's table: its parts' rows in order, in one chunk (so the Parquet bytes do not
+    depend on how the rows were split into parts), ``shard`` = ``name`` in every row."""
+    schema = schemas.arrow_schema()
+    table = pa.concat_tables(tables).combine_chunks() if len(tables) > 1 else tables[0]
+    at = schema.get_field_index(_SHARD)
+    return table.add_column(at, schema.field(at), pa.array([name] * table.num_rows, pa.string()))
+
+
+def _fsync(f, errors: list) -> None:
+    try:
+        os.fsync(f.fileno())
+    except OSError as e:  # raised in close(), in the writer's thread
+        errors.append(e)
+
+
 class ShardWriter:
     """Writes one shard: the tar under its content-addressed name (staged, see
     :func:`.manifest.tar_staging`) and its table (one row per sample) into the staging area;
@@ -121,7 +148,9 @@ class ShardWriter:
 
     ``add(sample, files)``: ``sample`` is the canonical sample dict (every schema field, None
     where the dataset has none), ``files`` maps extensions (``"front.jpg"``, ``"top.jpg"``)
-    to bytes; ``<key>.json`` is added from the sample. ``close()`` finishes both files and
+    to bytes; ``<key>.json`` is added from the sample. ``add_encoded`` and ``add_part``
+    append what :func:`encode_sample` made elsewhere (a worker), to the same bytes.
+    ``close()`` finishes both files and
     returns the manifest's shard record. ``validate``: "first" checks the first sample of
     the shard against the schema (samples are built by one code path, tested in full),
     "all" every sample. The tar is built in a temporary file (local: beside its final name;
@@ -139,20 +168,39 @@ class ShardWriter:
         self._file = os.fdopen(fd, "wb")
         self._hashed = HashingWriter(self._file)
         self._tar = TarWriter(self._hashed)
-        self._rows: list[dict] = []
+        self._rows: list[dict] = []  # rows of samples added one by one, not yet in _tables
+        self._tables: list[pa.Table] = []  # the rows before them, in order (rows_table's)
         self._keys: set[str] = set()
         self._validate = validate
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
-        self.add_encoded(*encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and not self._rows)))
+        first = not self._keys
+        self.add_encoded(*encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and first)))
 
-    def add_encoded(self, key: str, chunk: bytes, row: dict) -> None:
-        """A sample :func:`encode_sample` made (in a worker, perhaps), written as it is."""
+    def _key(self, key: str) -> None:
         if key in self._keys:
             raise ValueError(f"duplicate sample key {key!r} in shard {self.stem}: keys must be unique")
         self._keys.add(key)
+
+    def add_encoded(self, key: str, chunk: bytes, row: dict) -> None:
+        """A sample :func:`encode_sample` made (in a worker, perhaps), written as it is."""
+        self._key(key)
         self._tar.add_raw(chunk)
         self._rows.append(row)
+
+    def add_part(self, members: list[tuple[str, bytes]], rows: list[dict]) -> None:
+        """Samples encoded elsewhere (a worker's part of the shard): (key, tar blocks) per
+        sample and their rows, in order. The rows become Arrow now, so that a driver
+        appending parts as they arrive has only the last one's left when it closes."""
+        if len(members) != len(rows):
+            raise ValueError(f"shard {self.stem}: a part of {len(members)} samples with {len(rows)} table rows")
+        for key, _ in members:
+            self._key(key)
+        for _, chunk in members:
+            self._tar.add_raw(chunk)
+        self._rows += rows
+        self._tables.append(rows_table(self._rows))
+        self._rows = []
 
     def abort(self) -> None:
         self._tar.close()
@@ -163,20 +211,28 @@ class ShardWriter:
         try:
             self._tar.close()
             self._file.flush()
-            os.fsync(self._file.fileno())
+            tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
+            name = shard_name(self.stem, tar_sha)
+            # the tar's fsync (~10 ms for 30 MB, measured) waits on the disk while the table is built
+            fsync_errors: list[OSError] = []
+            syncing = threading.Thread(target=_fsync, args=(self._file, fsync_errors))
+            syncing.start()
+            try:
+                if self._rows or not self._tables:
+                    self._tables.append(rows_table(self._rows))
+                table = _with_shard(self._tables, name)
+                buf = pa.BufferOutputStream()
+                pq.write_table(table, buf, compression="zstd")
+                table_bytes = buf.getvalue().to_pybytes()
+                table_sha = hashlib.sha256(table_bytes).hexdigest()
+            finally:
+                syncing.join()
+            if fsync_errors:
+                raise fsync_errors[0]
             self._file.close()
             os.chmod(self._tmp, 0o644)  # mkstemp makes 0600: a shard must be readable by others
-            tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             if tar_bytes != self._tmp.stat().st_size:
                 raise OSError(f"{self._tmp}: {self._tmp.stat().st_size} bytes on disk, {tar_bytes} written: the disk lost data")
-            name = shard_name(self.stem, tar_sha)
-            for r in self._rows:
-                r["shard"] = name
-            table = pa.Table.from_pylist(self._rows, schema=schemas.arrow_schema())
-            buf = pa.BufferOutputStream()
-            pq.write_table(table, buf, compression="zstd")
-            table_bytes = buf.getvalue().to_pybytes()
-            table_sha = hashlib.sha256(table_bytes).hexdigest()
             self.out.put_file(self._tmp, tar_staging(self.out, name))
         finally:
             self._file.close()
@@ -186,7 +242,7 @@ class ShardWriter:
             self.out.makedirs(staged(TABLES_DIR))
         self.out.write_bytes(staged(tname), table_bytes)
         return {
-            "split": self.split, "index": self.index, "name": name, "samples": len(self._rows),
+            "split": self.split, "index": self.index, "name": name, "samples": table.num_rows,
             "bytes": tar_bytes, "sha256": tar_sha,
             "table": {"name": tname, "rows": table.num_rows, "bytes": len(table_bytes), "sha256": table_sha},
         }
