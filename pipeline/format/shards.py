@@ -213,7 +213,7 @@ class ShardWriter:
             self._file.flush()
             tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             name = shard_name(self.stem, tar_sha)
-            # the tar's fsync (~10 ms for 30 MB, measured) waits on the disk while the table is built
+            # the tar's fsync (9-10 ms for an 11 MB shard here, measured) waits on the disk while the table is built
             fsync_errors: list[OSError] = []
             syncing = threading.Thread(target=_fsync, args=(self._file, fsync_errors))
             syncing.start()

@@ -328,7 +328,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--shard-size", type=int, default=4096, help="objects per shard (the converter's default)")
     ap.add_argument("--peers", default="litdata,mds", help="peer writers to time (comma-separated; empty: none)")
     ap.add_argument("--naive-objects", type=int, default=400, help="objects the naive loop converts (0: all)")
-    ap.add_argument("--repeats", type=int, default=3, help="runs of ours and of the floor (best of each is kept)")
+    ap.add_argument("--repeats", type=int, default=5, help="runs of ours and of the floor (best of each is kept)")
     ap.add_argument("--profile", action="store_true", help="also cProfile a one-process conversion")
     ap.add_argument("--json", type=Path, help="write the result here")
     a = ap.parse_args(argv)

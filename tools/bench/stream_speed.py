@@ -246,7 +246,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=6, help="times the annotation file is repeated")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="DataLoader workers, every loader")
     ap.add_argument("--shard-size", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=3, help="round-robin runs of every fast loader; best kept")
+    ap.add_argument("--repeats", type=int, default=5, help="round-robin runs of every fast loader; best kept")
     ap.add_argument("--naive-samples", type=int, default=640, help="samples the naive loader delivers (0: all)")
     ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, ...)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile our reader over N samples")
