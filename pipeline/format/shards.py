@@ -149,11 +149,11 @@ class ShardWriter:
     ``add(sample, files)``: ``sample`` is the canonical sample dict (every schema field, None
     where the dataset has none), ``files`` maps extensions (``"front.jpg"``, ``"top.jpg"``)
     to bytes; ``<key>.json`` is added from the sample. ``add_encoded`` and ``add_part``
-    append what :func:`encode_sample` made elsewhere (a worker), to the same bytes.
-    ``close()`` finishes both files and
-    returns the manifest's shard record. ``validate``: "first" checks the first sample of
-    the shard against the schema (samples are built by one code path, tested in full),
-    "all" every sample. The tar is built in a temporary file (local: beside its final name;
+    append what :func:`encode_sample` made elsewhere (a worker), to the same bytes (the
+    worker validates its samples). ``close()`` finishes both files and returns the
+    manifest's shard record. ``validate``: "first" checks the first sample of the shard
+    against the schema (samples are built by one code path, tested in full), "all" every
+    sample that ``add`` is given. The tar is built in a temporary file (local: beside its final name;
     object stores: the local temp folder, then one upload) that never outlives the writer.
     """
 
