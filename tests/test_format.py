@@ -112,6 +112,8 @@ def _samples(tmp_path, n: int = 7) -> list[dict]:
 
 
 def _written(tmp_path, name: str, fill) -> tuple[dict, bytes, bytes]:
+    """(record, tar bytes, table bytes) of a shard that ``fill(writer)`` filled."""
+    from monobev_data.pipeline.format.manifest import staged, tar_staging
     from monobev_data.pipeline.format.shards import ShardWriter
     from monobev_data.pipeline.storage.store import Store
 
@@ -119,8 +121,7 @@ def _written(tmp_path, name: str, fill) -> tuple[dict, bytes, bytes]:
     w = ShardWriter(out, "training", 0)
     fill(w)
     rec = w.close()
-    return rec, (tmp_path / name / "_staging/shards" / rec["name"].split("/")[-1]).read_bytes(), \
-        (tmp_path / name / "_staging" / rec["table"]["name"]).read_bytes()
+    return rec, out.read_bytes(tar_staging(out, rec["name"])), out.read_bytes(staged(rec["table"]["name"]))
 
 
 def test_a_shard_from_parts_is_the_shard_written_sample_by_sample(tmp_path):
@@ -143,9 +144,10 @@ def test_a_shard_from_parts_is_the_shard_written_sample_by_sample(tmp_path):
 
     a, b = _written(tmp_path, "a", by_sample), _written(tmp_path, "b", in_parts)
     assert a == b and a[0]["samples"] == a[0]["table"]["rows"] == len(samples)
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pq.read_table(tmp_path / "b/_staging" / b[0]["table"]["name"])
+    table = pq.read_table(pa.BufferReader(b[2]))
     assert table.column("shard").to_pylist() == [b[0]["name"]] * len(samples)
     assert table.column("key").to_pylist() == [s["key"] for s in samples]
 

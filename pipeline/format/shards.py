@@ -13,7 +13,7 @@ import hashlib
 import os
 import tarfile
 import tempfile
-import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pyarrow as pa
@@ -100,7 +100,7 @@ def json_doc(sample: dict) -> dict:
 def encode_sample(sample: dict, files: dict[str, bytes], *, validate: bool = False) -> tuple[str, bytes, dict]:
     """A sample as a shard stores it: (key, its tar members' blocks in sorted member order,
     its table row without ``shard``). Pure, so workers can run it in parallel and the
-    writer only appends (:meth:`ShardWriter.add_encoded`). ``validate``: check the JSON
+    writer only appends (:meth:`ShardWriter.add_part`). ``validate``: check the JSON
     document against the schema first."""
     doc = json_doc(sample)
     if validate:
@@ -134,13 +134,6 @@ def _with_shard(tables: list[pa.Table], name: str) -> pa.Table:
     return table.add_column(at, schema.field(at), pa.array([name] * table.num_rows, pa.string()))
 
 
-def _fsync(f, errors: list) -> None:
-    try:
-        os.fsync(f.fileno())
-    except OSError as e:  # raised in close(), in the writer's thread
-        errors.append(e)
-
-
 class ShardWriter:
     """Writes one shard: the tar under its content-addressed name (staged, see
     :func:`.manifest.tar_staging`) and its table (one row per sample) into the staging area;
@@ -148,13 +141,13 @@ class ShardWriter:
 
     ``add(sample, files)``: ``sample`` is the canonical sample dict (every schema field, None
     where the dataset has none), ``files`` maps extensions (``"front.jpg"``, ``"top.jpg"``)
-    to bytes; ``<key>.json`` is added from the sample. ``add_encoded`` and ``add_part``
-    append what :func:`encode_sample` made elsewhere (a worker), to the same bytes (the
-    worker validates its samples). ``close()`` finishes both files and returns the
-    manifest's shard record. ``validate``: "first" checks the first sample of the shard
-    against the schema (samples are built by one code path, tested in full), "all" every
-    sample that ``add`` is given. The tar is built in a temporary file (local: beside its final name;
-    object stores: the local temp folder, then one upload) that never outlives the writer.
+    to bytes; ``<key>.json`` is added from the sample. ``add_part`` appends samples that
+    :func:`encode_sample` made elsewhere (a worker, which validates them), to the same
+    bytes. ``close()`` finishes both files and returns the manifest's shard record.
+    ``validate``: "first" checks the first sample of the shard against the schema (samples
+    are built by one code path, tested in full), "all" every sample that ``add`` is given.
+    The tar is built in a temporary file (local: beside its final name; object stores: the
+    local temp folder, then one upload) that never outlives the writer.
     """
 
     def __init__(self, out: Store, split: str, index: int, *, validate: str = "first"):
@@ -175,18 +168,21 @@ class ShardWriter:
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
         first = not self._keys
-        self.add_encoded(*encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and first)))
+        key, chunk, row = encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and first))
+        self._key(key)
+        self._tar.add_raw(chunk)
+        self._rows.append(row)
 
     def _key(self, key: str) -> None:
         if key in self._keys:
             raise ValueError(f"duplicate sample key {key!r} in shard {self.stem}: keys must be unique")
         self._keys.add(key)
 
-    def add_encoded(self, key: str, chunk: bytes, row: dict) -> None:
-        """A sample :func:`encode_sample` made (in a worker, perhaps), written as it is."""
-        self._key(key)
-        self._tar.add_raw(chunk)
-        self._rows.append(row)
+    def _table_rows(self) -> None:
+        """The rows added one by one so far, into ``_tables`` (their order kept)."""
+        if self._rows:
+            self._tables.append(rows_table(self._rows))
+            self._rows = []
 
     def add_part(self, members: list[tuple[str, bytes]], rows: list[dict]) -> None:
         """Samples encoded elsewhere (a worker's part of the shard): (key, tar blocks) per
@@ -198,9 +194,8 @@ class ShardWriter:
             self._key(key)
         for _, chunk in members:
             self._tar.add_raw(chunk)
-        self._rows += rows
-        self._tables.append(rows_table(self._rows))
-        self._rows = []
+        self._table_rows()
+        self._tables.append(rows_table(rows))
 
     def abort(self) -> None:
         self._tar.close()
@@ -213,22 +208,17 @@ class ShardWriter:
             self._file.flush()
             tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             name = shard_name(self.stem, tar_sha)
-            # the tar's fsync (9-10 ms for an 11 MB shard here, measured) waits on the disk while the table is built
-            fsync_errors: list[OSError] = []
-            syncing = threading.Thread(target=_fsync, args=(self._file, fsync_errors))
-            syncing.start()
-            try:
-                if self._rows or not self._tables:
-                    self._tables.append(rows_table(self._rows))
-                table = _with_shard(self._tables, name)
+            # the tar's fsync (9-10 ms for an 11 MB shard here, measured) waits on the disk
+            # while the table is built; leaving the block waits for it, result() raises its error
+            with ThreadPoolExecutor(1) as sync:
+                synced = sync.submit(os.fsync, self._file.fileno())
+                self._table_rows()
+                table = _with_shard(self._tables or [rows_table([])], name)
                 buf = pa.BufferOutputStream()
                 pq.write_table(table, buf, compression="zstd")
                 table_bytes = buf.getvalue().to_pybytes()
                 table_sha = hashlib.sha256(table_bytes).hexdigest()
-            finally:
-                syncing.join()
-            if fsync_errors:
-                raise fsync_errors[0]
+            synced.result()
             self._file.close()
             os.chmod(self._tmp, 0o644)  # mkstemp makes 0600: a shard must be readable by others
             if tar_bytes != self._tmp.stat().st_size:
