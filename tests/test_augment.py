@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from monobev_data.pipeline.geometry.targets import encode_target, wrap_angle
 from monobev_data.pipeline.format.tensors import IMAGENET_MEAN, IMAGENET_STD, sample_to_tensors
 from monobev_data.pipeline.format.tensors import image_tensor as to_tensor
-from monobev_data.train.augment import AugmentConfig, hflip_annotation, hflip_sample, make_augment
+from monobev_data.train.augment import AugmentConfig, add_gaussian_noise, hflip_annotation, hflip_sample, make_augment
 
 RED, BLUE = (255, 0, 0), (0, 0, 255)
 FLIP_ONLY = AugmentConfig(p_flip=1.0, p_brightness=0, p_contrast=0, p_hue_saturation=0, p_noise=0)
@@ -113,6 +113,28 @@ def test_image_flip_twice_is_identity():
     img = np.random.default_rng(0).integers(0, 256, (9, 7, 3), dtype=np.uint8)
     again, _ = hflip_sample(*hflip_sample(img, _ann()))
     assert (again == img).all()
+
+
+def test_gaussian_noise_is_per_pixel_per_channel_rounded_and_saturated():
+    gray = np.full((224, 224, 3), 128, np.uint8)
+    out = add_gaussian_noise(gray, 10.0, seed=3)
+    d = out.astype(np.float64) - 128
+    assert out.dtype == np.uint8 and out.shape == gray.shape and (gray == 128).all()
+    np.testing.assert_allclose(d.reshape(-1, 3).std(0), [10.0] * 3, rtol=0.03)  # every channel, not only the first
+    np.testing.assert_allclose(d.reshape(-1, 3).mean(0), [0.0] * 3, atol=0.15)
+    assert abs(np.corrcoef(d[..., 0].ravel(), d[..., 1].ravel())[0, 1]) < 0.02  # channels independent
+    assert (add_gaussian_noise(gray, 10.0, seed=3) == out).all() and (add_gaussian_noise(gray, 10.0, seed=4) != out).any()
+    white = add_gaussian_noise(np.full((64, 64, 3), 250, np.uint8), 20.0, seed=0)
+    assert white.max() == 255 and white.min() > 150  # saturates, never wraps around
+
+
+def test_noise_alone_stays_within_its_std_range():
+    config = AugmentConfig(p_flip=0, p_brightness=0, p_contrast=0, p_hue_saturation=0, p_noise=1.0,
+                           noise_std_range=(0.02, 0.08))
+    aug, gray = make_augment(seed=2, config=config), np.full((96, 96, 3), 128, np.uint8)
+    stds = [(aug(gray, _ann())[0].astype(np.float64) - 128).std() for _ in range(40)]
+    assert 0.02 * 255 * 0.9 < min(stds) and max(stds) < 0.08 * 255 * 1.1
+    assert max(stds) - min(stds) > 0.02 * 255  # the std itself is drawn per sample
 
 
 def test_p_zero_changes_nothing():

@@ -179,3 +179,37 @@ def test_worker_setup_keeps_freed_frames_for_the_next():
     default, kept = faults("default"), faults("setup")
     assert default > 10 * 1519 / 2, default
     assert kept < 1519 and kept * 10 < default, (kept, default)
+
+
+_AFTER_OPENCV_POOL = """
+import sys, numpy as np, cv2
+from monobev_data.pipeline.convert import Options, convert_kitti
+from monobev_data.pipeline.convert.executors import pool_context
+from monobev_data.pipeline.synth import writers
+src, out = sys.argv[1], sys.argv[2]
+writers.write_kitti(src, 6, 0, workers=1)
+def start_opencv_pool():  # any parallel cv2 call starts its threads, which a fork loses
+    cv2.setNumThreads(2)
+    cv2.resize(np.zeros((4000, 4000, 3), np.uint8), (3000, 3000))
+start_opencv_pool()
+assert pool_context().get_start_method() == "fork"
+one = convert_kitti(src, out + "/one", Options("kitti"), workers=2, progress=False)  # one shard: its parts in the pool
+start_opencv_pool()
+many = convert_kitti(src, out + "/many", Options("kitti", shard_size=2), workers=2, progress=False)  # a shard per task
+assert cv2.getNumThreads() == 2  # the caller's count, back
+from torch.utils.data import DataLoader
+from monobev_data.pipeline.format.stream import open_dataset
+start_opencv_pool()
+streamed = sum(1 for _ in DataLoader(open_dataset(out + "/one"), batch_size=None, num_workers=2, multiprocessing_context="fork"))
+print(one["samples"], len(many["shards"]), streamed)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="fork start method")
+def test_forked_workers_finish_after_the_caller_used_opencv_threads(tmp_path):
+    # before opencv_fork_safe, both conversion pools hung in every worker's cv2.setNumThreads
+    r = subprocess.run([sys.executable, "-c", _AFTER_OPENCV_POOL, str(tmp_path / "src"), str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    samples, shards, streamed = map(int, r.stdout.split())
+    assert samples > 0 and shards > 1 and streamed == samples

@@ -119,6 +119,30 @@ def test_images_selects_members(shards):
     assert sorted(raw) == sorted([f"{raw['__key__']}.json", "__key__", "__stream__", "__streams__", "__workers__", "__pos__"])
 
 
+def _threads(item):
+    import cv2
+
+    return {"key": item["__key__"], "cv2_threads": cv2.getNumThreads()}
+
+
+def test_dataloader_workers_keep_freed_memory_and_leave_opencv_alone(shards, tmp_path, monkeypatch):
+    import os
+
+    import cv2
+
+    from monobev_data.pipeline.format import stream
+
+    monkeypatch.setattr(stream, "keep_freed_memory", lambda: (tmp_path / str(os.getpid())).touch())
+    loader = DataLoader(open_dataset(shards, transform=_threads), batch_size=None, num_workers=2,
+                        multiprocessing_context="fork")  # the patch travels with the fork
+    threads = {x["cv2_threads"] for x in loader}
+    workers = {p.name for p in tmp_path.iterdir()}
+    assert len(workers) == 2 and str(os.getpid()) not in workers
+    # a forked child that sets OpenCV's thread count can hang (sources.images.opencv_fork_safe)
+    assert threads == {cv2.getNumThreads()}
+    assert len(list(open_dataset(shards))) == 90 and str(os.getpid()) not in {p.name for p in tmp_path.iterdir()}
+
+
 # --- the loader: any collate, exact len, next epoch after a full pass, new layouts --------
 
 def _keys_collate(items):

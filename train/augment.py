@@ -3,9 +3,16 @@
 Each of five augmentations fires with p = 0.25: horizontal flip, brightness, contrast,
 hue/saturation, additive Gaussian noise. The flip is the only geometric one and it must
 change the annotation with the crop (``schemas/README.md``, "Flips"), so it is decided here, once per sample, by
-this module's own RNG, and applied to the image (np.fliplr) and to the annotation
-(``pipeline.targets`` helpers) together. The photometric four run in an ``A.Compose``
-with its own seed; they never touch the annotation.
+this module's own RNG, and applied to the image (``cv2.flip``) and to the annotation
+(``pipeline.targets`` helpers) together. Brightness, contrast and hue/saturation run in
+an ``A.Compose`` with its own seed, the noise last, from a third stream; none touches the
+annotation.
+
+Cost: this runs once per sample in every DataLoader worker, beside a 224x224 JPEG decode
+(0.25 ms here). albumentations' ``GaussNoise`` draws its 150k normals with numpy (1.25 ms
+when it fires, three quarters of the augmentation's mean cost); ``cv2.randn`` draws the
+same per-pixel, per-channel Gaussian in 0.42 ms. ``np.fliplr`` plus a contiguous copy is
+0.21 ms, ``cv2.flip`` 0.005 ms (same pixels).
 
 Seeding: ``make_augment(seed)`` is deterministic for a given seed and call order. Give
 every DataLoader worker (and every DDP rank, and every cached view) its own seed, e.g.
@@ -19,6 +26,7 @@ import copy
 from dataclasses import dataclass
 
 import albumentations as A
+import cv2
 import numpy as np
 
 from monobev_data.pipeline.geometry.targets import flip_angle, flip_box, flip_box_px, flip_target, flip_yaw_deg
@@ -76,7 +84,19 @@ def hflip_annotation(ann: dict) -> dict:
 
 def hflip_sample(image: np.ndarray, ann: dict) -> tuple[np.ndarray, dict]:
     """Flip an (H,W,3) crop and its annotation together; inputs are not mutated."""
-    return np.ascontiguousarray(image[:, ::-1]), hflip_annotation(ann)
+    return cv2.flip(image, 1), hflip_annotation(ann)
+
+
+def add_gaussian_noise(image: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """``image`` (H,W,3) uint8 + per-pixel, per-channel N(0, sigma^2) noise (sigma in pixel
+    values), rounded and saturated to uint8; a new array, the same for the same ``seed``.
+
+    Seeds OpenCV's RNG of the calling thread (``cv2.setRNGSeed``), which is what makes the
+    draw reproducible; code that relies on that RNG's state should not share the thread."""
+    noise = np.empty(image.shape, np.float32)
+    cv2.setRNGSeed(seed)
+    cv2.randn(noise, (0.0,) * 3, (float(sigma),) * 3)  # one stddev per channel: a scalar is channel 0's only
+    return cv2.add(image, noise, dtype=cv2.CV_8U)
 
 
 class Augment:
@@ -89,14 +109,14 @@ class Augment:
     def reseed(self, seed: int | None) -> None:
         """Restart both random streams from ``seed`` (None: fresh OS entropy)."""
         c = self.config
-        flip_ss, photo_ss = np.random.SeedSequence(seed).spawn(2)
+        flip_ss, photo_ss, noise_ss = np.random.SeedSequence(seed).spawn(3)  # the first two as spawn(2)'s
         self._rng = np.random.default_rng(flip_ss)
+        self._noise_rng = np.random.default_rng(noise_ss)
         self._photometric = A.Compose([
             A.RandomBrightnessContrast(brightness_limit=c.brightness_limit, contrast_limit=0.0, p=c.p_brightness),
             A.RandomBrightnessContrast(brightness_limit=0.0, contrast_limit=c.contrast_limit, p=c.p_contrast),
             A.HueSaturationValue(hue_shift_limit=c.hue_shift_limit, sat_shift_limit=c.sat_shift_limit,
                                  val_shift_limit=0, p=c.p_hue_saturation),
-            A.GaussNoise(std_range=c.noise_std_range, p=c.p_noise),
         ], seed=int(photo_ss.generate_state(1)[0]))
 
     def __call__(self, image: np.ndarray, ann: dict) -> tuple[np.ndarray, dict]:
@@ -109,6 +129,11 @@ class Augment:
         else:
             ann = copy.deepcopy(ann)
         image = self._photometric(image=image)["image"]
+        # all three drawn always, for the same reason
+        r = self._noise_rng
+        fire, std, seed = r.random() < self.config.p_noise, r.uniform(*self.config.noise_std_range), int(r.integers(1 << 31))
+        if fire:
+            image = add_gaussian_noise(image, std * 255.0, seed)
         return image, ann
 
 

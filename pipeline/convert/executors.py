@@ -13,7 +13,6 @@ The pool forks where that is safe (:func:`pool_context`), else spawns.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import multiprocessing as mp
 import os
 import sys
@@ -21,10 +20,9 @@ import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
-import cv2
-
 from ..format import manifest as M
 from ..format.shards import warm_arrow
+from ..sources.images import opencv_fork_safe, worker_setup
 from ..storage.files import canonical_json
 from ..storage.store import Store
 from .plan import Options, Task
@@ -99,38 +97,11 @@ def _watch_parent(parent: int) -> None:
             os._exit(1)  # the driver is gone: nobody will commit what this worker writes
 
 
-# glibc's mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-
-
-def worker_setup() -> None:
-    """What every conversion worker process does first (pool workers, Ray tasks).
-
-    One OpenCV thread: one process per core already, and OpenCV's own thread pool (as many
-    threads as cores, by default) only contends with the other workers on small crops.
-
-    Keep freed memory: by default glibc hands a freed frame's pages back to the kernel (a
-    frame above its mmap threshold is unmapped, a heap top above its trim threshold is
-    trimmed), so the next frame's decode faults every page in again and the kernel zeroes
-    each. Measured on 200 SAV frames in one process: 519k page faults, and after this
-    setting 44 (conversion 4.6-4.9 s -> 3.7-4.2 s). Allocations up to 32 MB (glibc's
-    maximum; a 4K frame is 25 MB) then come from the heap, which returns memory above
-    256 MB of free top. Linux with glibc only; elsewhere nothing changes."""
-    cv2.setNumThreads(1)
-    if sys.platform.startswith("linux"):
-        try:
-            mallopt = ctypes.CDLL(None).mallopt
-        except (OSError, AttributeError):  # not glibc
-            return
-        mallopt(_M_MMAP_THRESHOLD, 32 << 20)
-        mallopt(_M_TRIM_THRESHOLD, 256 << 20)
-
-
 def _worker_init(queue, parent: int) -> None:
     global _progress_queue
     _progress_queue = queue
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()  # first: even a stuck set-up exits
     worker_setup()
-    threading.Thread(target=_watch_parent, args=(parent,), daemon=True).start()
 
 
 def _drain(queue, progress) -> None:
@@ -156,7 +127,8 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
         with ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
                                  initargs=(queue, os.getpid())) as pool:
             if split:
-                futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
+                with opencv_fork_safe():  # the first submit forks every worker
+                    futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
                 drain.start()  # the workers are forked by now: threads are safe
                 warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
                 warm.start()
@@ -170,7 +142,8 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                 finally:
                     warm.join()  # a later pool in this process may fork only without it (pool_context)
                 return
-            futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
+            with opencv_fork_safe():
+                futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
             drain.start()
             try:
                 for fut in as_completed(futs):
@@ -190,7 +163,9 @@ def pool_context():
     module already imported; a spawned one imports cv2, numpy and pyarrow again (~0.3 s
     each, measured: 1.45x -> 1.17x of the decode floor for 200 KITTI frames on 2 workers).
     Forking is safe only from a single-threaded process (a thread's held locks would be
-    inherited) that has not loaded torch (its OpenMP pool does not survive a fork)."""
+    inherited) that has not loaded torch (its OpenMP pool does not survive a fork). OpenCV's
+    pool threads, which ``threading`` does not see, are stopped for the fork instead: the
+    pool forks inside :func:`~..sources.images.opencv_fork_safe`."""
     if sys.platform.startswith("linux") and threading.active_count() == 1 and "torch" not in sys.modules:
         return mp.get_context("fork")
     return mp.get_context("spawn")

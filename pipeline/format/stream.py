@@ -46,7 +46,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from ..sources.images import decode_crop
+from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
 from ..storage.store import Store
 from . import manifest as M
@@ -293,6 +293,8 @@ class ShardStream(IterableDataset):
         rank, world = _dist()
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        if info is not None:  # a process that only loads. Not cv2.setNumThreads: a forked child may hang in it
+            keep_freed_memory()
         self._adopt((world, nw))
         stream, n_streams = rank * nw + (wid + self._rotation.get(rank, 0)) % nw, world * nw
         for pos, key, members in self._stream(stream, n_streams, self._start.get(stream, 0)):

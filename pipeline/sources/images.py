@@ -18,8 +18,11 @@ not a whole PNG or JPEG:
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import os
 import struct
+import sys
 import tempfile
 import threading
 
@@ -215,3 +218,57 @@ def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_p
     if not ok:
         raise RuntimeError(f"cv2 could not encode a {img_bgr.shape} {img_bgr.dtype} array as {fmt}")
     return buf.tobytes()
+
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory() -> None:
+    """Keep freed memory in this process instead of handing it back to the kernel.
+
+    By default glibc hands a freed frame's pages back to the kernel (a frame above its mmap
+    threshold is unmapped, a heap top above its trim threshold is trimmed), so the next
+    frame's decode faults every page in again and the kernel zeroes each. Measured on 200
+    SAV frames in one process: 519k page faults, and after this setting 44 (conversion
+    4.6-4.9 s -> 3.7-4.2 s). Allocations up to 32 MB (glibc's maximum; a 4K frame is 25 MB)
+    then come from the heap, which returns memory above 256 MB of free top. In a DataLoader
+    worker each sample's 600 kB float32 image is freed a batch later: 1650 samples, 2
+    workers, 380k page faults before, 322k after (most of the rest is the shared memory
+    torch collates each batch into). Linux with glibc only; elsewhere nothing changes."""
+    if sys.platform.startswith("linux"):
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):  # not glibc
+            return
+        mallopt(_M_MMAP_THRESHOLD, 32 << 20)
+        mallopt(_M_TRIM_THRESHOLD, 256 << 20)
+
+
+def worker_setup() -> None:
+    """What a conversion worker process does first (pool workers, Ray tasks, and
+    ``convert --workers 1`` in its own process): one OpenCV thread, freed memory kept.
+
+    One OpenCV thread: one process per core already, and OpenCV's own thread pool (as many
+    threads as cores, by default) only contends with the other workers on small crops. A
+    forked child may call this only if it was forked inside :func:`opencv_fork_safe`."""
+    cv2.setNumThreads(1)
+    keep_freed_memory()
+
+
+@contextlib.contextmanager
+def opencv_fork_safe():
+    """Fork worker processes inside this block: OpenCV's pool threads (started by any
+    parallel cv2 call in this process, such as a large resize) do not survive a fork, and a
+    child that then changes its thread count waits for them forever (``pthread_cond_destroy``
+    in ``cv2.setNumThreads``). Here the count is 1, so the pool has no threads to lose; the
+    caller's count comes back on exit. Measured: a 2-worker conversion from a process that
+    had resized a 4000x4000 image hung in both workers' set-up; inside this block it runs."""
+    n = cv2.getNumThreads()
+    if n != 1:
+        cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        if n != 1:
+            cv2.setNumThreads(n)

@@ -86,12 +86,13 @@ def _chunks(items: list, n: int) -> list[list]:
 def _pool_map(fn, items: list, workers: int) -> tuple[float, int]:
     """Wall seconds (pool start included, as for the conversion) and the summed result."""
     from monobev_data.pipeline.convert.executors import pool_context
+    from monobev_data.pipeline.sources.images import opencv_fork_safe
 
     t = time.perf_counter()
     if workers <= 1:  # in this process, set up once by bench_ours
         r = fn(items)
     else:
-        with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
+        with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool, opencv_fork_safe():
             r = sum(pool.map(fn, _chunks(items, workers * 4)))
     return time.perf_counter() - t, r
 
@@ -178,10 +179,11 @@ def run_mds(dataset: str, jobs: list[tuple], out: Path, workers: int) -> float:
     from streaming.base.util import merge_index
 
     from monobev_data.pipeline.convert.executors import pool_context
+    from monobev_data.pipeline.sources.images import opencv_fork_safe
 
     t = time.perf_counter()
     parts = [(str(out / str(i)), dataset, jobs[i::workers]) for i in range(workers)]
-    with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
+    with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool, opencv_fork_safe():
         list(pool.map(_mds_worker, parts))
     merge_index(str(out), keep_local=True)  # the root holding one subfolder per writer
     return time.perf_counter() - t
