@@ -137,6 +137,19 @@ def test_noise_alone_stays_within_its_std_range():
     assert max(stds) - min(stds) > 0.02 * 255  # the std itself is drawn per sample
 
 
+@pytest.mark.parametrize("kw, match", [
+    ({"p_flip": 1.5}, "p_flip must be a probability"),
+    ({"p_noise": -0.1}, "p_noise must be a probability"),
+    ({"noise_std_range": (0.08, 0.02)}, "noise_std_range must be"),
+    ({"noise_std_range": (0.0, 1.5)}, "noise_std_range must be"),
+])
+def test_bad_augment_config(kw, match):
+    with pytest.raises(ValueError, match=match):
+        AugmentConfig(**kw)
+    with pytest.raises(ValueError, match="noise sigma must be"):
+        add_gaussian_noise(np.zeros((4, 4, 3), np.uint8), -1.0, seed=0)
+
+
 def test_p_zero_changes_nothing():
     aug = make_augment(seed=1, p=0.0)
     img, ann = _crop(), _ann()

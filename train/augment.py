@@ -46,6 +46,16 @@ class AugmentConfig:
     sat_shift_limit: int = 30  # +- saturation units (0..255)
     noise_std_range: tuple[float, float] = (0.02, 0.08)  # std as a fraction of 255
 
+    def __post_init__(self):
+        # the flip and the noise are drawn here, not by albumentations, which checks the rest
+        for name in ("p_flip", "p_brightness", "p_contrast", "p_hue_saturation", "p_noise"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be a probability in [0, 1], got {getattr(self, name)!r}")
+        lo, hi = self.noise_std_range
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"noise_std_range must be (low, high) with 0 <= low <= high <= 1 (fractions of 255), "
+                             f"got {self.noise_std_range!r}")
+
     @classmethod
     def uniform(cls, p: float) -> AugmentConfig:
         return cls(p_flip=p, p_brightness=p, p_contrast=p, p_hue_saturation=p, p_noise=p)
@@ -93,6 +103,8 @@ def add_gaussian_noise(image: np.ndarray, sigma: float, seed: int) -> np.ndarray
 
     Seeds OpenCV's RNG of the calling thread (``cv2.setRNGSeed``), which is what makes the
     draw reproducible; code that relies on that RNG's state should not share the thread."""
+    if not 0.0 <= sigma < float("inf"):
+        raise ValueError(f"noise sigma must be a finite value >= 0 (pixel values), got {sigma!r}")
     noise = np.empty(image.shape, np.float32)
     cv2.setRNGSeed(seed)
     cv2.randn(noise, (0.0,) * 3, (float(sigma),) * 3)  # one stddev per channel: a scalar is channel 0's only
