@@ -146,8 +146,12 @@ def test_noise_alone_stays_within_its_std_range():
 def test_bad_augment_config(kw, match):
     with pytest.raises(ValueError, match=match):
         AugmentConfig(**kw)
+
+
+@pytest.mark.parametrize("sigma", [-1.0, float("inf"), float("nan")])
+def test_bad_noise_sigma(sigma):
     with pytest.raises(ValueError, match="noise sigma must be"):
-        add_gaussian_noise(np.zeros((4, 4, 3), np.uint8), -1.0, seed=0)
+        add_gaussian_noise(np.zeros((4, 4, 3), np.uint8), sigma, seed=0)
 
 
 def test_p_zero_changes_nothing():

@@ -152,7 +152,7 @@ def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
 
 _FRAMES = """
 import resource, sys, numpy as np
-from monobev_data.pipeline.convert.executors import worker_setup
+from monobev_data.pipeline.sources.images import worker_setup
 if sys.argv[1] == "setup":
     worker_setup()
 def faults():

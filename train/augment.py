@@ -119,7 +119,7 @@ class Augment:
         self.reseed(seed)
 
     def reseed(self, seed: int | None) -> None:
-        """Restart both random streams from ``seed`` (None: fresh OS entropy)."""
+        """Restart the flip, photometric and noise streams from ``seed`` (None: fresh OS entropy)."""
         c = self.config
         flip_ss, photo_ss, noise_ss = np.random.SeedSequence(seed).spawn(3)  # the first two as spawn(2)'s
         self._rng = np.random.default_rng(flip_ss)

@@ -8,9 +8,8 @@ from typing import Annotated, Optional
 import typer
 
 from .. import convert as C
-from ..convert.executors import worker_setup
 from ..convert.run import Interrupted
-from ..sources.images import DEFAULT_MAX_PIXELS
+from ..sources.images import DEFAULT_MAX_PIXELS, worker_setup
 from ..sources.kitti import LABELED_CLASSES
 from ..storage.store import IO_TIMEOUT_ENV
 from .common import Quiet, Workers, choices, default_workers, fail, quiet, report

@@ -124,11 +124,11 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
     drain = threading.Thread(target=_drain, args=(queue, progress), daemon=True)
     try:
         jobs = sum(len(t.parts) for t in todo) if split else len(todo)
-        with ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
-                                 initargs=(queue, os.getpid())) as pool:
+        # the first submit forks every worker; the driver itself runs no OpenCV meanwhile
+        with opencv_fork_safe(), ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
+                                                     initargs=(queue, os.getpid())) as pool:
             if split:
-                with opencv_fork_safe():  # the first submit forks every worker
-                    futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
+                futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
                 drain.start()  # the workers are forked by now: threads are safe
                 warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
                 warm.start()
@@ -142,8 +142,7 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                 finally:
                     warm.join()  # a later pool in this process may fork only without it (pool_context)
                 return
-            with opencv_fork_safe():
-                futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
+            futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
             drain.start()
             try:
                 for fut in as_completed(futs):

@@ -10,7 +10,7 @@ contender in the same number of processes (``--workers``), timed end to end:
 * floor:   every source frame the conversion decodes (KITTI: the frames with at least one
            object; SAV: every frontal and bird's-eye frame), read and ``cv2.imdecode``d once
            and nothing else, in a pool started the way ours is (fork where safe) whose
-           workers are set up as ours (``executors.worker_setup``: one OpenCV thread,
+           workers are set up as ours (``sources.images.worker_setup``: one OpenCV thread,
            freed memory kept, which makes the floor itself 10-25% faster);
 * litdata: the same crops and JSON (our parsers, windows, encoder and sample dicts, one
            call per source frame) written by LitData's ``optimize()`` with ``--workers``
@@ -49,7 +49,7 @@ GOAL_VS_FLOOR = 1.25
 # --- pool workers (module level: spawn pickles them by name) ---------------------------
 
 def _init() -> None:
-    from monobev_data.pipeline.convert.executors import worker_setup
+    from monobev_data.pipeline.sources.images import worker_setup
 
     worker_setup()  # as the conversion's workers: one OpenCV thread, freed memory kept
 
