@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from monobev_data.pipeline.geometry.targets import encode_target, wrap_angle
 from monobev_data.pipeline.format.tensors import IMAGENET_MEAN, IMAGENET_STD, sample_to_tensors
+from monobev_data.pipeline.format.tensors import collate, model_input, normalize_images
 from monobev_data.pipeline.format.tensors import image_tensor as to_tensor
 from monobev_data.train.augment import AugmentConfig, add_gaussian_noise, hflip_annotation, hflip_sample, make_augment
 
@@ -189,6 +190,45 @@ def test_to_tensor_normalises():
     assert x.shape == (3, 224, 224) and x.dtype == torch.float32
     expect = [(1 - m) / s for m, s in zip(IMAGENET_MEAN, IMAGENET_STD)]
     torch.testing.assert_close(x[:, 0, 0], torch.tensor(expect))
+
+
+def test_uint8_images_normalise_on_the_device_to_the_same_numbers():
+    rng = np.random.default_rng(3)
+    imgs = [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(3)]
+    raw = [to_tensor(im, normalize=False) for im in imgs]
+    assert raw[0].dtype == torch.uint8 and raw[0].shape == (3, 224, 224) and raw[0].is_contiguous()
+    assert (raw[0] == torch.from_numpy(imgs[0]).permute(2, 0, 1)).all()
+    batch = torch.stack(raw)
+    # bit for bit what the worker-side normalisation gives, per sample and as a batch
+    assert torch.equal(normalize_images(batch), torch.stack([to_tensor(im) for im in imgs]))
+    assert torch.equal(normalize_images(raw[1]), to_tensor(imgs[1]))
+    assert torch.equal(model_input(batch), normalize_images(batch))
+    floats = normalize_images(batch)
+    assert model_input(floats) is floats  # float input is taken as already normalised
+    s = sample_to_tensors(imgs[0], _ann(), normalize=False)
+    assert s["image"].dtype == torch.uint8 and torch.equal(s["image"], raw[0])
+
+
+def test_normalize_and_image_tensor_refuse_other_images():
+    with pytest.raises(ValueError, match=r"normalize_images takes \(\.\.\., 3, H, W\) uint8 images, got torch.float32"):
+        normalize_images(torch.zeros(2, 3, 8, 8))
+    with pytest.raises(ValueError, match=r"got torch.uint8 \(2, 4, 8, 8\)"):
+        normalize_images(torch.zeros(2, 4, 8, 8, dtype=torch.uint8))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8 RGB image, got float32"):
+        to_tensor(np.zeros((8, 8, 3), np.float32))
+    with pytest.raises(ValueError, match=r"got uint8 \(8, 8\)"):
+        to_tensor(np.zeros((8, 8), np.uint8), normalize=False)
+
+
+def test_collate_stacks_into_shared_memory_in_a_worker(monkeypatch):
+    """In a DataLoader worker the batch goes straight into shared memory (as torch's
+    default_collate does), not into private memory that sending would copy again."""
+    items = [sample_to_tensors(np.zeros((224, 224, 3), np.uint8), _ann(), normalize=False) for _ in range(2)]
+    assert not collate(items)["image"].is_shared()  # the main process: plain memory
+    monkeypatch.setattr(torch.utils.data, "get_worker_info", lambda: object())
+    batch = collate(items)
+    assert batch["image"].is_shared() and batch["target"].is_shared()
+    assert batch["image"].shape == (2, 3, 224, 224) and batch["image"].dtype == torch.uint8
 
 
 def test_sample_to_tensors_masks_nulls():

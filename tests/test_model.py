@@ -39,6 +39,20 @@ def test_shapes_resnet18_batch2(model):
     assert model.config.feature_dim == 512
 
 
+def test_models_normalise_uint8_images_themselves(model):
+    from monobev_data.pipeline.format.tensors import normalize_images
+    from monobev_data.train.backbone import BackboneNet
+
+    model.eval()
+    u8 = torch.randint(0, 256, (2, 3, 64, 64), dtype=torch.uint8, generator=torch.Generator().manual_seed(2))
+    fb = torch.zeros(2, 4)
+    with torch.no_grad():
+        torch.testing.assert_close(model(u8, fb)["target"], model(normalize_images(u8), fb)["target"], rtol=0, atol=0)
+        assert not torch.equal(model.backbone_features(u8), model.backbone_features(u8.float()))  # not read as float
+        net = BackboneNet("resnet18").eval()
+        torch.testing.assert_close(net(u8)["logits"], net(normalize_images(u8))["logits"], rtol=0, atol=0)
+
+
 def test_forward_needs_exactly_one_input(model):
     fb = torch.zeros(1, 4)
     with pytest.raises(ValueError):

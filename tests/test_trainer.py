@@ -189,3 +189,17 @@ def test_progress_lines_in_predict_and_training_epochs(stage1_run, shards, tmp_p
     monkeypatch.setattr(progress, "QUIET", True)
     predict(stage1_run / "best.pt", shards["sav"], tmp_path / "q", batch_size=4)
     assert "predict:" not in capsys.readouterr().err
+
+
+def test_training_batches_carry_uint8_images_the_model_normalises(shards):
+    """The workers hand over uint8 crops (a quarter of the float bytes); normalised on the
+    device they are exactly the float images of the public to_tensors."""
+    from monobev_data.pipeline.format.stream import open_dataset
+    from monobev_data.pipeline.format.tensors import normalize_images, to_tensors
+    from monobev_data.train.batches import StreamBatches
+
+    c = cfg(data=[shards["sav"]], workers=1)
+    batch = next(StreamBatches(c, c.data, None, 1, False).batches(0, 0, None))
+    assert batch["image"].dtype == torch.uint8 and batch["image"].shape == (4, 3, 224, 224)
+    floats = [to_tensors(it)["image"] for it, _ in zip(open_dataset(shards["sav"], images=("front",)), range(4))]
+    assert torch.equal(normalize_images(batch["image"]), torch.stack(floats))

@@ -37,6 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import torchvision
 
+from monobev_data.pipeline.format.tensors import model_input
 from monobev_data.pipeline.geometry.targets import SAV_TOP_FRAME, sav_alpha
 
 APPEARANCE_CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc")
@@ -81,14 +82,15 @@ def build_backbone_net(name: str) -> nn.Module:
 
 
 class BackboneNet(nn.Module):
-    """``forward(images (B,3,S,S)) -> {appearance (B,5), logits (B,C)}``; ``resnet`` is BR-1 with its head."""
+    """``forward(images (B,3,S,S)) -> {appearance (B,5), logits (B,C)}``; ``resnet`` is BR-1 with its head.
+    Images as for ``MonoBEVNet.backbone_features``: uint8 (normalised here) or normalised float."""
 
     def __init__(self, name: str):
         super().__init__()
         self.resnet = build_backbone_net(name)
 
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = self.resnet(images)
+        out = self.resnet(model_input(images))
         return {"appearance": out[:, :N_REGRESSION], "logits": out[:, N_REGRESSION:]}
 
     def trainable_parameters(self) -> list[nn.Parameter]:

@@ -38,7 +38,7 @@ def resize_crop(image: np.ndarray, size: int) -> np.ndarray:
 
 
 class SampleTransform:
-    """Decoded stream item -> ``sample_to_tensors`` dict (+ the stream's "__" fields).
+    """Decoded stream item -> ``sample_to_tensors`` dict, image uint8 (+ the stream's "__" fields).
 
     ``keep_ann``: also return the (augmented) annotation dict, for the feature cache.
     ``appearance``: also the BR-1 pretraining targets (``backbone.appearance_arrays``).
@@ -58,7 +58,7 @@ class SampleTransform:
         if self.augment:
             self._aug.reseed(seed_of(self.seed, self.epoch, self.view, item["__key__"]))
             image, ann = self._aug(image, ann)
-        out = sample_to_tensors(image, ann)
+        out = sample_to_tensors(image, ann, normalize=False)  # normalised on the device, by the model
         if self.appearance:
             out.update(appearance_tensors(ann))
         if self.keep_ann:

@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 import torchvision
 
+from monobev_data.pipeline.format.tensors import model_input
 from monobev_data.pipeline.geometry.targets import NORMALIZATION
 
 # Feature width D of each supported BR-1 backbone (after global average pooling).
@@ -171,8 +172,9 @@ class MonoBEVNet(nn.Module):
         return {"BR-1": self.backbone, "BR-2": self.box_encoder, "BR-3": self.top_head, "BR-4": self.target_head}
 
     def backbone_features(self, images: torch.Tensor) -> torch.Tensor:
-        """images (B,3,H,W) float, ImageNet-normalised (``pipeline.format.tensors.image_tensor``) -> (B,D)."""
-        return self.backbone(images)
+        """images (B,3,H,W) uint8 RGB, normalised here, or float already ImageNet-normalised
+        (``pipeline.format.tensors.image_tensor``) -> (B,D)."""
+        return self.backbone(model_input(images))
 
     def forward(self, images: torch.Tensor | None = None, front_box: torch.Tensor | None = None,
                 features: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -59,7 +59,7 @@ class _Transform:
     def __call__(self, item: dict) -> dict:
         ann = item["json"]
         arr = annotation_arrays(ann)
-        return {"image": image_tensor(resize_crop(item["front"], self.image_size)),
+        return {"image": image_tensor(resize_crop(item["front"], self.image_size), normalize=False),  # uint8: the model normalises
                 "front_box": torch.from_numpy(arr["front_box"]),
                 "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
 

@@ -2,7 +2,7 @@
 
 ``to_tensors(item)`` turns one item of :func:`.stream.open_dataset` (or an image and its
 annotation) into fixed-shape, NaN-free tensors; ``collate`` stacks them. Both are what the
-project's own trainer uses::
+project's own trainer uses (with ``normalize=False``, below)::
 
     ds = open_dataset("out/kitti", transform=to_tensors)
     loader = ds.loader(batch_size=64, num_workers=4)       # collate is the default
@@ -12,6 +12,13 @@ project's own trainer uses::
         batch["top_box"], batch["top_mask"]          # (B, 4) float32 (zeros where unknown), (B,) bool
         batch["target"], batch["target_mask"]        # (B, 8) float32 (zeros where unknown), (B, 8) bool
         batch["key"]          # list of B sample keys
+
+``normalize=False`` keeps the image uint8, (3, H, W) RGB, and leaves the normalisation to
+the device: ``normalize_images(batch["image"].to(device))`` gives exactly the float32 that
+``normalize=True`` gives, and the models (``train.model``, ``train.backbone``) do it
+themselves on uint8 input. The DataLoader's workers then hand over a quarter of the bytes
+(each batch crosses processes in freshly allocated shared memory, whose page faults cost
+more than the normalisation), which is how the trainer runs.
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import math
 import cv2
 import numpy as np
 import torch
+from torch.utils.data import default_collate
 
 # ImageNet statistics of torchvision's ResNet weights (RGB, on [0, 1] pixels).
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -31,17 +39,38 @@ _SCALE = (1.0 / (255.0 * np.array(IMAGENET_STD, np.float32)))[:, None, None]
 _OFFSET = (np.array(IMAGENET_MEAN, np.float32) / np.array(IMAGENET_STD, np.float32))[:, None, None]
 
 
-def image_tensor(image: np.ndarray) -> torch.Tensor:
-    """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input).
+def image_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
+    """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input);
+    ``normalize=False``: (3,H,W) uint8, for :func:`normalize_images` on the device.
 
     Crops in the shards are 224x224; no resizing happens here.
     """
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"image_tensor takes an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
+    if not normalize:
+        return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
     # Runs per sample in every loader: cv2's blob does the HWC -> CHW float conversion in one
     # pass (3-4x faster than torch's permute + float), then one multiply-subtract in place.
     x = cv2.dnn.blobFromImage(np.ascontiguousarray(image))[0]
     x *= _SCALE
     x -= _OFFSET
     return torch.from_numpy(x)
+
+
+def normalize_images(images: torch.Tensor) -> torch.Tensor:
+    """(..., 3, H, W) uint8 RGB on any device -> float32 there, ImageNet mean/std normalised:
+    the same numbers as ``image_tensor(image)`` (one float32 multiply, then one subtract)."""
+    if images.dtype != torch.uint8 or images.ndim < 3 or images.shape[-3] != 3:
+        raise ValueError(f"normalize_images takes (..., 3, H, W) uint8 images, got {images.dtype} {tuple(images.shape)}")
+    scale = torch.from_numpy(_SCALE).to(images.device)
+    offset = torch.from_numpy(_OFFSET).to(images.device)
+    return images.float().mul_(scale).sub_(offset)
+
+
+def model_input(images: torch.Tensor) -> torch.Tensor:
+    """What the models call on their images: uint8 batches are normalised here (on their
+    device); float batches are taken as already normalised."""
+    return normalize_images(images) if images.dtype == torch.uint8 else images
 
 
 def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
@@ -70,22 +99,24 @@ def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
     }
 
 
-def sample_to_tensors(image: np.ndarray, ann: dict) -> dict[str, torch.Tensor]:
+def sample_to_tensors(image: np.ndarray, ann: dict, normalize: bool = True) -> dict[str, torch.Tensor]:
     """One decoded (optionally augmented) sample -> the tensors the model and losses use.
 
-    image (3,224,224) f32 normalised; front_box (4,); top_box (4,) (zeros where null);
+    image (3,224,224) f32 normalised (``normalize=False``: uint8, see :func:`image_tensor`);
+    front_box (4,); top_box (4,) (zeros where null);
     top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool.
     ``collate`` (or ``torch.utils.data.default_collate``) stacks these into a batch.
     """
     out = {k: torch.from_numpy(np.asarray(v)) for k, v in annotation_arrays(ann).items()}
-    return {"image": image_tensor(image), **out}
+    return {"image": image_tensor(image, normalize), **out}
 
 
-def to_tensors(item: dict) -> dict:
+def to_tensors(item: dict, normalize: bool = True) -> dict:
     """One :func:`.stream.open_dataset` item -> :func:`sample_to_tensors` of its front crop and
     JSON, plus ``key`` and the stream's bookkeeping fields (``__key__`` ...), which
-    :func:`collate` keeps as lists. Use it as ``open_dataset(..., transform=to_tensors)``."""
-    out = sample_to_tensors(item["front"], item["json"])
+    :func:`collate` keeps as lists. Use it as ``open_dataset(..., transform=to_tensors)``, or
+    ``functools.partial(to_tensors, normalize=False)`` for uint8 images."""
+    out = sample_to_tensors(item["front"], item["json"], normalize)
     out["key"] = item["__key__"]
     out.update({k: v for k, v in item.items() if k.startswith("__")})
     return out
@@ -93,5 +124,7 @@ def to_tensors(item: dict) -> dict:
 
 def collate(items: list[dict]) -> dict:
     """Stack tensors to (B, ...); keep everything else (keys, annotation dicts, ints) as lists."""
-    return {k: torch.stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
+    # torch's default_collate stacks straight into shared memory in a DataLoader worker; a
+    # plain torch.stack there is copied into shared memory again when the batch is sent.
+    return {k: default_collate([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
             else [it[k] for it in items] for k in items[0]}

@@ -11,9 +11,12 @@ Training loop:
 
 Source: ``--frames`` synthetic SAV frame pairs at the native 1920x1080, its annotation file
 repeated ``--repeat`` times (more samples without more rendering), converted to our shards.
-Every loader delivers the same thing to the loop: batches of 64 of ``sample_to_tensors``
-after ``make_augment`` (image (3,224,224) float32 + boxes/targets), through a torch
-DataLoader with ``--workers`` workers, default collate.
+Every loader delivers the same thing to the loop, what the trainer's loader delivers: batches
+of 64 of ``sample_to_tensors(..., normalize=False)`` after ``make_augment`` (image
+(3,224,224) uint8 + boxes/targets), through a torch DataLoader with ``--workers`` workers,
+default collate. The normalisation to float is the model's first step on its device
+(``tensors.model_input``), as the rest of the model, not timed here; ``--normalize``
+times it in the loop too (on this machine's CPU, in the main process).
 
 * ours:   ``open_dataset(shards, transform=..., images=("front",))`` as the trainer uses it.
 * ours_all_images (diagnostic, no goal): also extracts and decodes top.jpg.
@@ -27,8 +30,8 @@ DataLoader with ``--workers`` workers, default collate.
           items are decode + augment + tensors and nothing else.
 
 Each rate counts the samples after the first batch, timed from the first batch to the
-last (worker start-up excluded alike); the fast loaders run ``--repeats`` times round-robin
-and keep their best. Ratios: ours / naive (goal >= 10), ours / mds and
+last (worker start-up excluded alike); every loader runs ``--repeats`` times round-robin
+and keeps its best (the naive one up to ``--naive-samples`` each time). Ratios: ours / naive (goal >= 10), ours / mds and
 ours / litdata (>= 1.0), floor / ours (goal <= 1.3). ``--profile`` cProfiles our reader in
 one process (workers 0).
 """
@@ -60,7 +63,8 @@ VERIFY_GOAL = 0.05  # the member checks cost at most 5% of read time
 
 
 class Tensors:
-    """(RGB image, annotation) -> sample_to_tensors(augment(...)); augment seeded per process."""
+    """(RGB image, annotation) -> sample_to_tensors(augment(...), normalize=False): the
+    trainer's per-sample work; augment seeded per process."""
 
     def __init__(self, seed: int = 0):
         self.seed, self._pid, self._aug = seed, None, None
@@ -72,7 +76,7 @@ class Tensors:
         if self._pid != os.getpid():
             self._pid, self._aug = os.getpid(), make_augment(self.seed + os.getpid())
         image, ann = self._aug(image, ann)
-        return sample_to_tensors(image, ann)
+        return sample_to_tensors(image, ann, normalize=False)
 
 
 def _rgb(data: bytes) -> np.ndarray:
@@ -121,14 +125,18 @@ class FloorDataset(Dataset):
         return self.t(_rgb(data), ann)
 
 
-def _rate(dataset, workers: int, limit: int | None = None) -> dict:
-    """samples/s after the first batch, and the total wall time (start-up included)."""
+def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = False) -> dict:
+    """samples/s after the first batch, and the total wall time (start-up included).
+    ``normalize``: each batch's images are also normalised here (what the model does first)."""
+    from monobev_data.pipeline.format.tensors import normalize_images
+
     loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False)
     t0 = time.perf_counter()
     t1, n, n_after = None, 0, 0
     for batch in loader:
-        b = len(batch["image"])
-        assert batch["image"].shape[1:] == (3, 224, 224) and batch["image"].dtype == torch.float32
+        images = normalize_images(batch["image"]) if normalize else batch["image"]
+        b = len(images)
+        assert images.shape[1:] == (3, 224, 224) and images.dtype == (torch.float32 if normalize else torch.uint8)
         n += b
         if t1 is None:
             t1 = time.perf_counter()
@@ -209,7 +217,7 @@ def raw_reads(url: str, fronts: list[bytes], repeats: int) -> dict:
     with the same decoder. Best of ``repeats`` each, round-robin."""
     from monobev_data.pipeline.format.stream import open_dataset
 
-    cv2.setNumThreads(1)  # as in a DataLoader worker
+    cv2.setNumThreads(1)  # one decode thread, as in the conversion workers
     best = {"floor": 1e9, "ours": 1e9, "ours_unverified": 1e9}
     for _ in range(max(1, repeats)):
         t = time.perf_counter()
@@ -249,6 +257,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=5, help="round-robin runs of every fast loader; best kept")
     ap.add_argument("--naive-samples", type=int, default=640, help="samples the naive loader delivers (0: all)")
     ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, ...)")
+    ap.add_argument("--normalize", action="store_true", help="also normalise every batch in the loop (CPU here)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile our reader over N samples")
     ap.add_argument("--json", type=Path, help="write the result here")
     a = ap.parse_args(argv)
@@ -288,24 +297,25 @@ def main(argv=None) -> dict:
                 loaders[peer] = (lambda d: (lambda: d))(ds)
             except Exception as e:  # noqa: BLE001
                 rates[peer] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"}
+        if "naive" not in skip:
+            rows = read_table(url, columns=["frame", "crop_window"]).to_pylist()
+            for r, (_, ann) in zip(rows, floor_items):  # same manifest order as the stream without shuffle
+                r["ann"] = ann
+            loaders["naive"] = lambda: NaiveDataset(src, rows)
+        limits = {"naive": a.naive_samples or None}
         # round-robin repeats, best of each: load on these shared machines drifts over minutes
         for _ in range(max(1, a.repeats)):
             for name, make in loaders.items():
                 try:
-                    r = _rate(make(), a.workers)
+                    r = _rate(make(), a.workers, limits.get(name), a.normalize)
                 except Exception as e:  # noqa: BLE001 - only peers may fail
-                    if name in ("ours", "ours_all_images", "floor"):
+                    if name in ("ours", "ours_all_images", "floor", "naive"):
                         raise
                     rates[name] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"}
                     continue
                 if name not in rates or r["samples_per_s"] > rates[name].get("samples_per_s", 0):
                     rates[name] = {**r, **({"note": notes[name]} if notes.get(name) else {})}
 
-        if "naive" not in skip:
-            rows = read_table(url, columns=["frame", "crop_window"]).to_pylist()
-            for r, (_, ann) in zip(rows, floor_items):  # same manifest order as the stream without shuffle
-                r["ann"] = ann
-            rates["naive"] = _rate(NaiveDataset(src, rows), a.workers, a.naive_samples or None)
         prof = profile_ours(url, a.profile) if a.profile else []
 
     ours = rates["ours"]["samples_per_s"]
@@ -332,12 +342,13 @@ def main(argv=None) -> dict:
     print(f"{manifest['samples']} samples in {len(manifest['shards'])} shards")
     print(f"raw reads: ours {raw['ours_s']} s, unverified {raw['ours_unverified_s']} s, decode from memory {raw['floor_s']} s")
     print_table(raw_rows, ["mode", "ratio_is", "ratio", "goal", "met"])
-    print(f"training transform (augment + tensors), batch {BATCH}, {a.workers} DataLoader workers:")
+    where = "normalised in the loop" if a.normalize else "uint8 images; the model normalises them (not timed)"
+    print(f"training transform (augment + tensors), batch {BATCH}, {a.workers} DataLoader workers, {where}:")
     print_table(rows, ["loader", "samples", "samples_per_s", "wall_s", "ratio_is", "ratio", "goal", "met", "unavailable", "note"])
     for p in prof:
         print(f"  [ours, 1 process] {p['share']:6.1%}  own {p['own_s']:7.3f}s  cum {p['cum_s']:7.3f}s  {p['function']}")
     result = {"benchmark": "stream_speed", "samples": manifest["samples"], "shards": len(manifest["shards"]),
-              "workers": a.workers, "batch": BATCH, "rows": rows, "raw": raw, "raw_rows": raw_rows, "profile": prof}
+              "normalize_in_loop": a.normalize, "workers": a.workers, "batch": BATCH, "rows": rows, "raw": raw, "raw_rows": raw_rows, "profile": prof}
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
     return result
