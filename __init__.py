@@ -10,7 +10,7 @@ __version__ = "0.2.0"
 # The reader's public names, loaded on first use (PEP 562): importing monobev_data, and the
 # CLI, then starts without torch.
 _LAZY = {"open_dataset": "pipeline.format.stream", "to_tensors": "pipeline.format.tensors",
-         "collate": "pipeline.format.tensors"}
+         "collate": "pipeline.format.tensors", "normalize_images": "pipeline.format.tensors"}
 
 
 def __getattr__(name: str):

@@ -99,8 +99,8 @@ def test_the_top_level_api_is_lazy():
     import sys
 
     code = ("import sys, monobev_data; assert 'torch' not in sys.modules; "
-            "from monobev_data import open_dataset, to_tensors, collate; assert 'torch' in sys.modules; "
-            "print(open_dataset.__module__, to_tensors.__module__)")
+            "from monobev_data import open_dataset, to_tensors, collate, normalize_images; assert 'torch' in sys.modules; "
+            "print(open_dataset.__module__, to_tensors.__module__, normalize_images.__module__)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["monobev_data.pipeline.format.stream", "monobev_data.pipeline.format.tensors"]
+    assert r.stdout.split() == ["monobev_data.pipeline.format.stream"] + ["monobev_data.pipeline.format.tensors"] * 2
