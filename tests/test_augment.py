@@ -163,6 +163,20 @@ def test_p_zero_changes_nothing():
         assert (out_img == img).all() and out == ann and out is not ann
 
 
+def test_copy_annotation_is_deep_and_equal():
+    from monobev_data.train.augment import copy_annotation
+
+    arr = np.array([1.0, 2.0])
+    ann = {**_ann(), "nested": {"xs": [[1, 2], [3]], "t": (1, [2])}, "arr": arr}
+    out = copy_annotation(ann)
+    assert out == {**ann, "arr": out["arr"]} and (out["arr"] == arr).all()
+    out["front_box"][0] = 9.0
+    out["nested"]["xs"][0].append(7)
+    out["nested"]["t"][1].append(5)
+    out["arr"][0] = -1.0
+    assert ann == {**_ann(), "nested": {"xs": [[1, 2], [3]], "t": (1, [2])}, "arr": arr} and arr[0] == 1.0
+
+
 def test_same_seed_same_result_different_seed_differs():
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (24, 24, 3), dtype=np.uint8) for _ in range(24)]
@@ -196,9 +210,11 @@ def test_uint8_images_normalise_on_the_device_to_the_same_numbers():
     rng = np.random.default_rng(3)
     imgs = [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(3)]
     raw = [to_tensor(im, normalize=False) for im in imgs]
-    assert raw[0].dtype == torch.uint8 and raw[0].shape == (3, 224, 224) and raw[0].is_contiguous()
+    assert raw[0].dtype == torch.uint8 and raw[0].shape == (3, 224, 224)
+    assert raw[0].stride() == (1, 224 * 3, 3) and raw[0].data_ptr() == imgs[0].ctypes.data  # a view, no copy
     assert (raw[0] == torch.from_numpy(imgs[0]).permute(2, 0, 1)).all()
-    batch = torch.stack(raw)
+    batch = collate([{"image": r} for r in raw])["image"]
+    assert batch.is_contiguous(memory_format=torch.channels_last) and torch.equal(batch, torch.stack(raw))
     # bit for bit what the worker-side normalisation gives, per sample and as a batch
     assert torch.equal(normalize_images(batch), torch.stack([to_tensor(im) for im in imgs]))
     assert torch.equal(normalize_images(raw[1]), to_tensor(imgs[1]))
@@ -223,12 +239,30 @@ def test_normalize_and_image_tensor_refuse_other_images():
 def test_collate_stacks_into_shared_memory_in_a_worker(monkeypatch):
     """In a DataLoader worker the batch goes straight into shared memory (as torch's
     default_collate does), not into private memory that sending would copy again."""
-    items = [sample_to_tensors(np.zeros((224, 224, 3), np.uint8), _ann(), normalize=False) for _ in range(2)]
+    rng = np.random.default_rng(4)
+    items = [sample_to_tensors(rng.integers(0, 256, (224, 224, 3), dtype=np.uint8), _ann(), normalize=False)
+             for _ in range(2)]
     assert not collate(items)["image"].is_shared()  # the main process: plain memory
     monkeypatch.setattr(torch.utils.data, "get_worker_info", lambda: object())
     batch = collate(items)
     assert batch["image"].is_shared() and batch["target"].is_shared()
     assert batch["image"].shape == (2, 3, 224, 224) and batch["image"].dtype == torch.uint8
+    assert batch["image"].is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(batch["image"], torch.stack([it["image"] for it in items]))
+
+
+def test_stack_keeps_only_dense_layouts():
+    from monobev_data.pipeline.format.tensors import stack
+
+    base = [torch.arange(2 * 5 * 6, dtype=torch.int32).reshape(6, 5, 2) + i for i in range(3)]
+    views = [b.permute(2, 0, 1) for b in base]  # dense, permuted: kept
+    out = stack(views)
+    assert out.stride() == (60, 1, 10, 2) and torch.equal(out, torch.stack(views))
+    gaps = [b[::2].permute(2, 0, 1) for b in base]  # every other row: not dense, stacked contiguous
+    out = stack(gaps)
+    assert out.is_contiguous() and torch.equal(out, torch.stack(gaps))
+    mixed = [views[0], base[1].permute(2, 0, 1).contiguous()]  # layouts differ: contiguous
+    assert stack(mixed).is_contiguous() and torch.equal(stack(mixed), torch.stack(mixed))
 
 
 def test_sample_to_tensors_masks_nulls():

@@ -41,14 +41,16 @@ _OFFSET = (np.array(IMAGENET_MEAN, np.float32) / np.array(IMAGENET_STD, np.float
 
 def image_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
     """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input);
-    ``normalize=False``: (3,H,W) uint8, for :func:`normalize_images` on the device.
+    ``normalize=False``: (3,H,W) uint8, for :func:`normalize_images` on the device: a view
+    of ``image``'s memory, channels-last strides (:func:`collate` keeps them, so each crop
+    is one contiguous copy into the batch; a CHW copy here costs 0.07 ms a crop).
 
     Crops in the shards are 224x224; no resizing happens here.
     """
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"image_tensor takes an (H, W, 3) uint8 RGB image, got {image.dtype} {image.shape}")
     if not normalize:
-        return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+        return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
     # Runs per sample in every loader: cv2's blob does the HWC -> CHW float conversion in one
     # pass (3-4x faster than torch's permute + float), then one multiply-subtract in place.
     x = cv2.dnn.blobFromImage(np.ascontiguousarray(image))[0]
@@ -122,9 +124,31 @@ def to_tensors(item: dict, normalize: bool = True) -> dict:
     return out
 
 
+def stack(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """(B, ...) of equal tensors; in a DataLoader worker straight into shared memory (a plain
+    torch.stack there is copied into shared memory again when the batch is sent), as torch's
+    default_collate does. Items that are all one dense permuted layout (the channels-last
+    views of ``image_tensor(..., normalize=False)``) keep it: one contiguous copy per item,
+    where a contiguous batch would copy them element by element (2x the time)."""
+    e = tensors[0]
+    if e.is_contiguous() or not _dense(e) or any(t.shape != e.shape or t.stride() != e.stride() for t in tensors):
+        return default_collate(tensors)
+    n = e.numel() * len(tensors)
+    if torch.utils.data.get_worker_info() is not None:
+        out = e.new(e._typed_storage()._new_shared(n, device=e.device))  # what default_collate allocates
+    else:
+        out = e.new_empty(n)
+    return torch.stack(tensors, 0, out=out.as_strided((len(tensors), *e.shape), (e.numel(), *e.stride())))
+
+
+def _dense(t: torch.Tensor) -> bool:
+    """Whether ``t``'s elements fill ``t.numel()`` consecutive slots in some dimension order."""
+    order = sorted(range(t.dim()), key=lambda d: -t.stride(d))
+    return t.permute(order).is_contiguous()
+
+
 def collate(items: list[dict]) -> dict:
-    """Stack tensors to (B, ...); keep everything else (keys, annotation dicts, ints) as lists."""
-    # torch's default_collate stacks straight into shared memory in a DataLoader worker; a
-    # plain torch.stack there is copied into shared memory again when the batch is sent.
-    return {k: default_collate([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
+    """Stack tensors to (B, ...) (:func:`stack`); keep everything else (keys, annotation
+    dicts, ints) as lists."""
+    return {k: stack([it[k] for it in items]) if isinstance(items[0][k], torch.Tensor)
             else [it[k] for it in items] for k in items[0]}

@@ -13,8 +13,8 @@ Source: ``--frames`` synthetic SAV frame pairs at the native 1920x1080, its anno
 repeated ``--repeat`` times (more samples without more rendering), converted to our shards.
 Every loader delivers the same thing to the loop, what the trainer's loader delivers: batches
 of 64 of ``sample_to_tensors(..., normalize=False)`` after ``make_augment`` (image
-(3,224,224) uint8 + boxes/targets), through a torch DataLoader with ``--workers`` workers,
-default collate. The normalisation to float is the model's first step on its device
+(3,224,224) uint8 + boxes/targets), through a torch DataLoader with ``--workers`` workers
+and the trainer's collate (``tensors.collate``). The normalisation to float is the model's first step on its device
 (``tensors.model_input``), as the rest of the model, not timed here; ``--normalize``
 times it in the loop too (on this machine's CPU, in the main process).
 
@@ -128,9 +128,9 @@ class FloorDataset(Dataset):
 def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = False) -> dict:
     """samples/s after the first batch, and the total wall time (start-up included).
     ``normalize``: each batch's images are also normalised here (what the model does first)."""
-    from monobev_data.pipeline.format.tensors import normalize_images
+    from monobev_data.pipeline.format.tensors import collate, normalize_images
 
-    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False)
+    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False, collate_fn=collate)
     t0 = time.perf_counter()
     t1, n, n_after = None, 0, 0
     for batch in loader:
