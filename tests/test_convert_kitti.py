@@ -254,13 +254,19 @@ def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_p
             f.set_result(fn(*args))
             return f
 
+        def shutdown(self, wait=True):
+            submitted.append(("shutdown", wait))
+
     one, two = tmp_path / "one", tmp_path / "two"
     assert run("convert", "kitti", kitti_root, one, "--workers", 1).exit_code == 0
     monkeypatch.setattr(executors, "ProcessPoolExecutor", InProcess)
     r = run("convert", "kitti", kitti_root, two, "--workers", 2)
     assert r.exit_code == 0, r.output
     assert tree_bytes(one) == tree_bytes(two)
-    assert {name for name, _ in submitted} == {"part_job"} and len(submitted) >= 4 and {n for _, n in submitted} == {2}
+    # once the last part's result is in, the pool is told to wind down while the shard is written
+    assert submitted[-1] == ("shutdown", False)
+    jobs = submitted[:-1]
+    assert {name for name, _ in jobs} == {"part_job"} and len(jobs) >= 4 and {n for _, n in jobs} == {2}
 
 
 def test_parts_partition_a_task_evenly():

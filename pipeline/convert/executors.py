@@ -132,9 +132,14 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                 drain.start()  # the workers are forked by now: threads are safe
                 warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
                 warm.start()
+                def results(fs: list, last: bool):
+                    yield from (f.result() for f in fs)
+                    if last:  # nothing left to run: the workers exit while the driver writes the shard
+                        pool.shutdown(wait=False)
+
                 try:
-                    for t, parts in futs.items():  # in order: the first bad input in order fails the run
-                        done(t, finish_parts(out, t, opts, (f.result() for f in parts)))
+                    for i, (t, parts) in enumerate(futs.items()):  # in order: the first bad input in order fails the run
+                        done(t, finish_parts(out, t, opts, results(parts, i == len(futs) - 1)))
                 except BaseException:
                     for f in (f for fs in futs.values() for f in fs):
                         f.cancel()
