@@ -11,18 +11,20 @@ Training loop:
 
 Source: ``--frames`` synthetic SAV frame pairs at the native 1920x1080, its annotation file
 repeated ``--repeat`` times (more samples without more rendering), converted to our shards.
-Every loader delivers the same thing to the loop, what the trainer's loader delivers: batches
-of 64 of ``sample_to_tensors(..., normalize=False)`` after ``make_augment`` (image
-(3,224,224) uint8 + boxes/targets), through a torch DataLoader with ``--workers`` workers
-and the trainer's collate (``tensors.collate``). The normalisation to float is the model's first step on its device
-(``tensors.model_input``), as the rest of the model, not timed here; ``--normalize``
-times it in the loop too (on this machine's CPU, in the main process).
+Every loader delivers the model's input to the loop, batches of 64 after ``make_augment``
+(boxes/targets and a (3,224,224) image), through a torch DataLoader with ``--workers``
+workers. All but the naive one deliver what the trainer's loader delivers:
+``sample_to_tensors(..., normalize=False)`` (uint8 images), the trainer's collate
+(``tensors.collate``); the normalisation to float32 is the model's first step, on its
+device (``tensors.model_input``), and is not timed, as the rest of the model is not;
+``--normalize`` times it in the loop (here: this machine's CPU, the main process).
 
 * ours:   ``open_dataset(shards, transform=..., images=("front",))`` as the trainer uses it.
 * ours_all_images (diagnostic, no goal): also extracts and decodes top.jpg.
 * naive:  map-style Dataset over the Parquet rows; each item ``cv2.imread``s the source
-          frame, crops its window, resizes to 224 (the common research-code loader);
-          at most ``--naive-samples`` samples.
+          frame, crops its window, resizes to 224 and normalises to float32 (the common
+          research-code loader, default collate; on this machine it runs faster so than
+          with uint8 images); at most ``--naive-samples`` samples a run.
 * mds:    MosaicML Streaming: ``MDSWriter`` (columns front, top: bytes, json: str, no
           compression) fed our shards' bytes, read by ``StreamingDataset(local=dir)``.
 * litdata: LitData ``BinaryWriter`` with the same items, read by ``litdata.StreamingDataset``.
@@ -31,8 +33,8 @@ times it in the loop too (on this machine's CPU, in the main process).
 
 Each rate counts the samples after the first batch, timed from the first batch to the
 last (worker start-up excluded alike); every loader runs ``--repeats`` times round-robin
-and keeps its best (the naive one up to ``--naive-samples`` each time). Ratios: ours / naive (goal >= 10), ours / mds and
-ours / litdata (>= 1.0), floor / ours (goal <= 1.3). ``--profile`` cProfiles our reader in
+and keeps its best. Ratios: ours / naive (goal >= 10), ours / mds and ours / litdata
+(>= 1.0), floor / ours (goal <= 1.3). ``--profile`` cProfiles our reader in
 one process (workers 0).
 """
 
@@ -64,10 +66,11 @@ VERIFY_GOAL = 0.05  # the member checks cost at most 5% of read time
 
 class Tensors:
     """(RGB image, annotation) -> sample_to_tensors(augment(...), normalize=False): the
-    trainer's per-sample work; augment seeded per process."""
+    trainer's per-sample work; augment seeded per process. ``normalize=True``: float32
+    images, normalised here (the naive loader's way)."""
 
-    def __init__(self, seed: int = 0):
-        self.seed, self._pid, self._aug = seed, None, None
+    def __init__(self, seed: int = 0, normalize: bool = False):
+        self.seed, self.normalize, self._pid, self._aug = seed, normalize, None, None
 
     def __call__(self, image: np.ndarray, ann: dict) -> dict:
         from monobev_data.pipeline.format.tensors import sample_to_tensors
@@ -76,7 +79,7 @@ class Tensors:
         if self._pid != os.getpid():
             self._pid, self._aug = os.getpid(), make_augment(self.seed + os.getpid())
         image, ann = self._aug(image, ann)
-        return sample_to_tensors(image, ann, normalize=False)
+        return sample_to_tensors(image, ann, normalize=self.normalize)
 
 
 def _rgb(data: bytes) -> np.ndarray:
@@ -95,10 +98,11 @@ class OursItem:
 
 
 class NaiveDataset(Dataset):
-    """Per object: read and decode the full source frame, crop, resize (research-code style)."""
+    """Per object: read and decode the full source frame, crop, resize, normalise to float32
+    (research-code style; default collate)."""
 
     def __init__(self, src: Path, rows: list[dict]):
-        self.src, self.rows, self.t = src, rows, Tensors()
+        self.src, self.rows, self.t = src, rows, Tensors(normalize=True)
 
     def __len__(self):
         return len(self.rows)
@@ -127,16 +131,18 @@ class FloorDataset(Dataset):
 
 def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = False) -> dict:
     """samples/s after the first batch, and the total wall time (start-up included).
-    ``normalize``: each batch's images are also normalised here (what the model does first)."""
+    ``normalize``: uint8 batches are also normalised here (what the model does first)."""
     from monobev_data.pipeline.format.tensors import collate, normalize_images
 
-    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False, collate_fn=collate)
+    naive = isinstance(dataset, NaiveDataset)
+    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False,
+                        collate_fn=None if naive else collate)
     t0 = time.perf_counter()
     t1, n, n_after = None, 0, 0
     for batch in loader:
-        images = normalize_images(batch["image"]) if normalize else batch["image"]
+        images = normalize_images(batch["image"]) if normalize and not naive else batch["image"]
         b = len(images)
-        assert images.shape[1:] == (3, 224, 224) and images.dtype == (torch.float32 if normalize else torch.uint8)
+        assert images.shape[1:] == (3, 224, 224) and images.dtype == (torch.float32 if normalize or naive else torch.uint8)
         n += b
         if t1 is None:
             t1 = time.perf_counter()
