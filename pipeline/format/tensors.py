@@ -13,12 +13,15 @@ project's own trainer uses (with ``normalize=False``, below)::
         batch["target"], batch["target_mask"]        # (B, 8) float32 (zeros where unknown), (B, 8) bool
         batch["key"]          # list of B sample keys
 
-``normalize=False`` keeps the image uint8, (3, H, W) RGB, and leaves the normalisation to
+``normalize=False`` keeps the image uint8, (3, H, W) RGB (channels-last strides; call
+``.contiguous()`` where a view needs the default layout), and leaves the normalisation to
 the device: ``normalize_images(batch["image"].to(device))`` gives exactly the float32 that
 ``normalize=True`` gives, and the models (``train.model``, ``train.backbone``) do it
-themselves on uint8 input. The DataLoader's workers then hand over a quarter of the bytes
-(each batch crosses processes in freshly allocated shared memory, whose page faults cost
-more than the normalisation), which is how the trainer runs.
+themselves on uint8 input. This is how the trainer runs: its DataLoader workers do less
+per crop and each batch crosses processes (in freshly allocated shared memory) and onto a
+GPU at a quarter of the bytes, while the normalisation is one elementwise pass on the
+device. Where the device is the same CPU, that pass costs the main process about what it
+saves the workers (README, "Benchmarks").
 """
 
 from __future__ import annotations
