@@ -203,3 +203,21 @@ def test_training_batches_carry_uint8_images_the_model_normalises(shards):
     assert batch["image"].dtype == torch.uint8 and batch["image"].shape == (4, 3, 224, 224)
     floats = [to_tensors(it)["image"] for it, _ in zip(open_dataset(shards["sav"], images=("front",)), range(4))]
     assert torch.equal(normalize_images(batch["image"]), torch.stack(floats))
+
+
+def test_adamw_is_fused_where_torch_has_the_kernel_and_steps_like_the_plain_one():
+    from monobev_data.train.trainer import adamw
+
+    torch.manual_seed(0)
+    w = [torch.nn.Parameter(torch.randn(5, 3)), torch.nn.Parameter(torch.randn(3))]
+    ref = [torch.nn.Parameter(p.detach().clone()) for p in w]
+    opt, plain = adamw(w, 0.01, 0.1), torch.optim.AdamW(ref, lr=0.01, weight_decay=0.1)
+    cpu_kernel = tuple(int(x) for x in torch.__version__.split(".")[:2]) >= (2, 4)
+    assert bool(opt.param_groups[0]["fused"]) is cpu_kernel  # older torch: the plain loop, no error
+    for step in range(5):
+        for o, ps in ((opt, w), (plain, ref)):
+            o.zero_grad()
+            sum((p * (step + 1.0)).square().sum() for p in ps).backward()
+            o.step()
+    for a, b in zip(w, ref):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
