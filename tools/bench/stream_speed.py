@@ -23,7 +23,7 @@ device (``tensors.model_input``), and is not timed, as the rest of the model is 
 * ours_all_images (diagnostic, no goal): also extracts and decodes top.jpg.
 * naive:  map-style Dataset over the Parquet rows; each item ``cv2.imread``s the source
           frame, crops its window, resizes to 224 and normalises to float32 (the common
-          research-code loader, default collate; on this machine it runs faster so than
+          research-code loader, default collate; on this machine it runs faster that way than
           with uint8 images); at most ``--naive-samples`` samples a run.
 * mds:    MosaicML Streaming: ``MDSWriter`` (columns front, top: bytes, json: str, no
           compression) fed our shards' bytes, read by ``StreamingDataset(local=dir)``.
@@ -260,7 +260,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=6, help="times the annotation file is repeated")
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="DataLoader workers, every loader")
     ap.add_argument("--shard-size", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=5, help="round-robin runs of every fast loader; best kept")
+    ap.add_argument("--repeats", type=int, default=5, help="round-robin runs of every loader; best kept")
     ap.add_argument("--naive-samples", type=int, default=640, help="samples the naive loader delivers (0: all)")
     ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, ...)")
     ap.add_argument("--normalize", action="store_true", help="also normalise every batch in the loop (CPU here)")
