@@ -92,7 +92,7 @@ def _pool_map(fn, items: list, workers: int) -> tuple[float, int]:
     if workers <= 1:  # in this process, set up once by bench_ours
         r = fn(items)
     else:
-        with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool, opencv_fork_safe():
+        with opencv_fork_safe(), ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
             r = sum(pool.map(fn, _chunks(items, workers * 4)))
     return time.perf_counter() - t, r
 
@@ -183,7 +183,7 @@ def run_mds(dataset: str, jobs: list[tuple], out: Path, workers: int) -> float:
 
     t = time.perf_counter()
     parts = [(str(out / str(i)), dataset, jobs[i::workers]) for i in range(workers)]
-    with ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool, opencv_fork_safe():
+    with opencv_fork_safe(), ProcessPoolExecutor(workers, mp_context=pool_context(), initializer=_init) as pool:
         list(pool.map(_mds_worker, parts))
     merge_index(str(out), keep_local=True)  # the root holding one subfolder per writer
     return time.perf_counter() - t

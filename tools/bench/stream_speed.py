@@ -129,20 +129,21 @@ class FloorDataset(Dataset):
         return self.t(_rgb(data), ann)
 
 
-def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = False) -> dict:
+def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = False, collate_fn=None) -> dict:
     """samples/s after the first batch, and the total wall time (start-up included).
-    ``normalize``: uint8 batches are also normalised here (what the model does first)."""
-    from monobev_data.pipeline.format.tensors import collate, normalize_images
+    ``normalize``: uint8 batches are also normalised here (what the model does first).
+    ``collate_fn``: None is torch's default collate."""
+    from monobev_data.pipeline.format.tensors import normalize_images
 
-    naive = isinstance(dataset, NaiveDataset)
-    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False,
-                        collate_fn=None if naive else collate)
+    loader = DataLoader(dataset, batch_size=BATCH, num_workers=workers, persistent_workers=False, collate_fn=collate_fn)
     t0 = time.perf_counter()
     t1, n, n_after = None, 0, 0
     for batch in loader:
-        images = normalize_images(batch["image"]) if normalize and not naive else batch["image"]
+        images = batch["image"]
+        if normalize and images.dtype == torch.uint8:
+            images = normalize_images(images)
         b = len(images)
-        assert images.shape[1:] == (3, 224, 224) and images.dtype == (torch.float32 if normalize or naive else torch.uint8)
+        assert images.shape[1:] == (3, 224, 224) and images.dtype in ((torch.float32,) if normalize else (torch.uint8, torch.float32))
         n += b
         if t1 is None:
             t1 = time.perf_counter()
@@ -272,6 +273,7 @@ def main(argv=None) -> dict:
     from monobev_data.pipeline.convert import Options, convert_sav
     from monobev_data.pipeline.format.stream import open_dataset
     from monobev_data.pipeline.format.tables import read_table
+    from monobev_data.pipeline.format.tensors import collate
 
     rates: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -309,11 +311,12 @@ def main(argv=None) -> dict:
                 r["ann"] = ann
             loaders["naive"] = lambda: NaiveDataset(src, rows)
         limits = {"naive": a.naive_samples or None}
+        collates = {name: None if name == "naive" else collate for name in loaders}  # naive: research code's default
         # round-robin repeats, best of each: load on these shared machines drifts over minutes
         for _ in range(max(1, a.repeats)):
             for name, make in loaders.items():
                 try:
-                    r = _rate(make(), a.workers, limits.get(name), a.normalize)
+                    r = _rate(make(), a.workers, limits.get(name), a.normalize, collates[name])
                 except Exception as e:  # noqa: BLE001 - only peers may fail
                     if name in ("ours", "ours_all_images", "floor", "naive"):
                         raise
