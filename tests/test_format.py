@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import io
 import os
+import random
 import tarfile
 import zlib
 
 import pytest
 
 from monobev_data.pipeline.format.reader import MalformedTar, TarStream
-from monobev_data.pipeline.format.shards import TarWriter, member_digest, tar_header, tar_member
+from monobev_data.pipeline.format.shards import TarWriter, header_checksum, member_digest, tar_header, tar_member
 
 MEMBERS = [("a.json", b"{}"), ("kitti_000000_000.front.jpg", b"\xff" * 511), ("b.top.png", b"x" * 512),
            ("c.json", b"y" * 513), ("e" * 100, b""), ("f" * 101 + ".json", b"z" * 7), ("sav_caf\u00e9_0000001.json", b"1")]
@@ -185,3 +186,14 @@ def test_a_failed_fsync_fails_the_close_and_leaves_nothing(tmp_path, monkeypatch
         w.close()
     monkeypatch.undo()
     assert [p for p in (tmp_path / "w").rglob("*") if p.is_file()] == []
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_header_checksum_is_the_byte_sum(seed):
+    # the reader and tar_header take the sum from Adler-32 pieces; tar's definition is the sum
+    hdr = bytes(random.Random(seed).choice((0, 255, 48, 7)) for _ in range(512))
+    if seed == 0:
+        hdr = b"\xff" * 512  # the largest sum of every piece
+    assert header_checksum(hdr) == sum(hdr[:148]) + sum(hdr[156:]) + 8 * 32
+    stock_hdr = stock([("a.json", b"{}")])[:512]
+    assert header_checksum(stock_hdr) == int(stock_hdr[148:154], 8)

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..storage.store import Store
-from .shards import member_digest
+from .shards import header_checksum, member_digest
 from .tables import checked_table
 
 
@@ -91,7 +91,7 @@ class TarStream:
             hdr = self._read(_BLOCK)
             if hdr == _ZERO:
                 return None
-            if _octal(hdr[148:156]) != sum(hdr[:148]) + sum(hdr[156:]) + 8 * 32:
+            if _octal(hdr[148:156]) != header_checksum(hdr):
                 raise MalformedTar(f"header checksum mismatch at byte {at}")
             size, kind = _octal(hdr[124:136]), hdr[156:157]
             if kind == b"x":  # PAX extended header: "<len> <key>=<value>\n" records

@@ -13,6 +13,7 @@ import hashlib
 import os
 import tarfile
 import tempfile
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -35,6 +36,18 @@ _BLOCK, _RECORD = 512, 20 * 512  # tar block; tarfile pads an archive to whole r
 _NUL = b"\0"
 
 
+def _byte_sum(piece: bytes) -> int:
+    # Adler-32's low 16 bits are 1 + the byte sum mod 65521: exact for up to 256 bytes
+    return (zlib.adler32(piece) & 0xFFFF) - 1
+
+
+def header_checksum(hdr: bytes) -> int:
+    """The ustar checksum of a 512-byte header: the sum of its bytes, the checksum field
+    (bytes 148-155) counted as eight spaces. Three zlib calls take 0.4 us here, ``sum()``
+    over the bytes 2.2 us; a SAV sample has three headers."""
+    return _byte_sum(hdr[:148]) + _byte_sum(hdr[156:412]) + _byte_sum(hdr[412:_BLOCK]) + 8 * 32
+
+
 def tar_header(name: str, size: int) -> bytes:
     """The header block(s) of a regular member with the format's fixed metadata (mode 0444,
     uid/gid 0, mtime 0, no user names): exactly what ``tarfile`` writes in PAX format.
@@ -50,7 +63,7 @@ def tar_header(name: str, size: int) -> bytes:
         return info.tobuf(tarfile.PAX_FORMAT, "utf-8", "surrogateescape")
     buf = b"".join((raw.ljust(100, _NUL), b"0000444\0", b"0000000\0", b"0000000\0", b"%011o\0" % size,
                     b"00000000000\0", b"        ", b"0", _NUL * 100, b"ustar\x0000", _NUL * 80, _NUL * 155)).ljust(_BLOCK, _NUL)
-    return buf[:148] + b"%06o\0" % sum(buf) + buf[155:]
+    return buf[:148] + b"%06o\0" % header_checksum(buf) + buf[155:]
 
 
 def tar_member(name: str, data: bytes) -> bytes:
