@@ -54,6 +54,10 @@ def test_convert_rows(bench):
         assert r["objects"] > 0 and r["decoded_frames"] > 0
         assert r["pool"] in ("fork", "spawn")
         assert _positive(r["ours_vs_floor"]) and _positive(r["naive_vs_ours"])
+        # one paired ratio per round, and the table's ratio of bests lies within their range
+        rounds = r["ours_vs_floor_rounds"]
+        assert len(rounds) == r["repeats"] and all(map(_positive, rounds))
+        assert min(rounds) - 0.002 <= r["ours_vs_floor"] <= max(rounds) + 0.002  # min(o)/min(f) always is
         for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
             v = r[f"{peer}_vs_ours"]
             assert _positive(v) or (isinstance(v, str) and v.startswith("unavailable: ")), (peer, v)
@@ -65,6 +69,9 @@ def test_stream_rows(bench):
         assert _positive(rows[name]["samples_per_s"]), name
     for name in ("floor", "naive"):
         assert _positive(rows[name]["ratio"])
+        rounds = rows[name]["rounds"]
+        assert rounds and all(map(_positive, rounds)), name
+        assert min(rounds) - 0.002 <= rows[name]["ratio"] <= max(rounds) + 0.002, name  # of the best rates
     for peer in ("mds", "litdata"):  # optional packages (.[bench]): a row either way
         r = rows[peer]
         if r.get("unavailable"):
@@ -133,3 +140,19 @@ def test_learn_smoke(tmp_path):
     assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
     assert data["seconds"]["total_s"] > 0
+
+
+def test_spread_gives_range_and_median():
+    spread = _load("common").spread
+    assert spread([]) == ""
+    assert spread([1.234]) == "1.23"
+    assert spread([1.3, 1.1, 1.2]) == "1.1-1.3, median 1.2"
+    assert spread([1.0, 1.4, 1.1, 1.2]) == "1-1.4, median 1.15"
+
+
+def test_table_rows_carry_the_per_round_spread(bench):
+    table = bench[0]["table"]
+    conv = [r for r in table if r["ratio_is"] == "ours time / decode floor"]
+    assert len(conv) == 2 and all("per_round" in r for r in conv)
+    floor = next(r for r in table if r["ratio_is"].startswith("floor/ours"))
+    assert floor["per_round"]  # --quick runs one round: its single ratio

@@ -65,6 +65,16 @@ def print_table(rows: list[dict], cols: list[str]) -> None:
         print("  ".join(str(r.get(c, "")).ljust(widths[c]) for c in cols))
 
 
+def spread(ratios: list[float]) -> str:
+    """Paired per-round ratios as "min-max, median m" (one round: the value): how far the
+    machine's noise moves a ratio whose table value is the ratio of the best times."""
+    if not ratios:
+        return ""
+    r = sorted(ratios)
+    med = r[len(r) // 2] if len(r) % 2 else (r[len(r) // 2 - 1] + r[len(r) // 2]) / 2
+    return f"{r[0]:.3g}" if len(r) == 1 else f"{r[0]:.3g}-{r[-1]:.3g}, median {med:.3g}"
+
+
 def self_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 

@@ -20,7 +20,8 @@ contender in the same number of processes (``--workers``), timed end to end:
 * naive:   per object, ``cv2.imread`` the frame again (SAV: both frames), crop, resize to
            224x224 and JPEG-encode (discarded); at most ``--naive-objects`` objects (obj/s).
 
-Ratios: ``ours_vs_floor`` = ours time / floor time (goal <= 1.25); ``litdata_vs_ours`` and
+Ratios: ``ours_vs_floor`` = ours time / floor time (goal <= 1.25; ``ours_vs_floor_rounds``:
+the same ratio in each round, ours and the floor run back to back); ``litdata_vs_ours`` and
 ``mds_vs_ours`` = their time / ours (goal >= 1.0: ours at least as fast); ``naive_vs_ours``
 = ours obj/s / naive obj/s. Every contender runs ``--repeats`` times, round-robin, and the
 best time of each is kept (these machines are shared). ``--profile`` adds the top functions
@@ -267,14 +268,16 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
     if workers <= 1:
         _init()  # every contender runs in this process: set up before all, as `convert --workers 1` is
     best: dict[str, float] = {}
+    rounds = []  # ours / floor of each round: the two run back to back
     for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
         out = tmp / f"{dataset}-out-{r}"
         t = time.perf_counter()
         manifest = conv(str(src), str(out), opts, workers=workers, progress=False)
-        best["ours"] = min(best.get("ours", 1e9), time.perf_counter() - t)
+        o_s = time.perf_counter() - t
         files, naive_jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
         f_s, decoded = _pool_map(_decode_files, files, workers)
-        best["floor"] = min(best.get("floor", 1e9), f_s)
+        best["ours"], best["floor"] = min(best.get("ours", 1e9), o_s), min(best.get("floor", 1e9), f_s)
+        rounds.append(round(o_s / f_s, 3))
     objects = manifest["samples"]
     naive_jobs = naive_jobs[:naive_objects] if naive_objects > 0 else naive_jobs
     naive_s, naive_n = _pool_map(_naive_objects, naive_jobs, workers)
@@ -285,7 +288,7 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
         "shards": len(manifest["shards"]), "workers": workers, "pool": pool, "repeats": repeats,
         "ours_s": round(ours_s, 2), "floor_s": round(floor_s, 2),
         "ours_obj_per_s": round(ours_ops, 1), "naive_obj_per_s": round(naive_ops, 1), "naive_objects": naive_n,
-        "ours_vs_floor": round(ours_s / floor_s, 3), "goal_vs_floor": GOAL_VS_FLOOR,
+        "ours_vs_floor": round(ours_s / floor_s, 3), "goal_vs_floor": GOAL_VS_FLOOR, "ours_vs_floor_rounds": rounds,
         "naive_vs_ours": round(ours_ops / naive_ops, 2),
     }
     row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR

@@ -21,7 +21,7 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from common import print_table  # noqa: E402
+from common import print_table, spread  # noqa: E402
 
 ROOT = HERE.parent.parent
 QUICK = {  # minimal sizes (the smoke test)
@@ -62,11 +62,13 @@ def _train_cache(argv: list[str]) -> dict:
 
 
 def summarize(results: dict) -> list[dict]:
-    """One row per ratio: benchmark, what it is, measured, goal, met."""
+    """One row per ratio: benchmark, what it is, measured (from each contender's best
+    time), goal, met, and where the benchmark pairs its rounds, the ratio's spread over them."""
     rows = []
     for r in results.get("convert", {}).get("rows", []):
         rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours time / decode floor",
-                     "measured": r["ours_vs_floor"], "goal": "<= 1.25", "met": r["ours_vs_floor"] <= 1.25})
+                     "measured": r["ours_vs_floor"], "goal": "<= 1.25", "met": r["ours_vs_floor"] <= 1.25,
+                     "per_round": spread(r.get("ours_vs_floor_rounds", []))})
         for peer in ("litdata", "mds"):
             v = r.get(f"{peer}_vs_ours")
             if v is not None:
@@ -82,7 +84,7 @@ def summarize(results: dict) -> list[dict]:
                          "goal": ">= 1.0", "met": ""})
         elif "ratio" in r:
             rows.append({"benchmark": "stream", "ratio_is": r["ratio_is"] + " samples/s", "measured": r["ratio"],
-                         "goal": r.get("goal", "(info)"), "met": r.get("met", "")})
+                         "goal": r.get("goal", "(info)"), "met": r.get("met", ""), "per_round": spread(r.get("rounds", []))})
     t = results.get("train")
     if t:
         rows.append({"benchmark": "train", "ratio_is": "epoch w/o cache / with cache", "measured": t["ratio"],
@@ -113,7 +115,7 @@ def main(argv=None) -> dict:
         seconds[name] = round(time.perf_counter() - t, 1)
     rows = summarize(results)
     print(f"\nmachine: {info['platform']}, {info['cpu_count']} CPUs, python {info['python']}, torch {info['torch']}")
-    print_table(rows, ["benchmark", "ratio_is", "measured", "goal", "met"])
+    print_table(rows, ["benchmark", "ratio_is", "measured", "goal", "met", "per_round"])
     out = {"machine": info, "seconds": seconds, "table": rows, "results": results,
            "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     (a.out / "bench.json").write_text(json.dumps(out, indent=2, default=str))

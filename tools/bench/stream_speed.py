@@ -34,7 +34,7 @@ device (``tensors.model_input``), and is not timed, as the rest of the model is 
 Each rate counts the samples after the first batch, timed from the first batch to the
 last (worker start-up excluded alike); every loader runs ``--repeats`` times round-robin
 and keeps its best. Ratios: ours / naive (goal >= 10), ours / mds and ours / litdata
-(>= 1.0), floor / ours (goal <= 1.3). ``--profile`` cProfiles our reader in
+(>= 1.0), floor / ours (goal <= 1.3); each row's ``rounds``: the same ratio in each round. ``--profile`` cProfiles our reader in
 one process (workers 0).
 """
 
@@ -313,7 +313,9 @@ def main(argv=None) -> dict:
         limits = {"naive": a.naive_samples or None}
         collates = {name: None if name == "naive" else collate for name in loaders}  # naive: research code's default
         # round-robin repeats, best of each: load on these shared machines drifts over minutes
+        per_round: list[dict[str, float]] = []  # samples/s of each loader, each round
         for _ in range(max(1, a.repeats)):
+            per_round.append({})
             for name, make in loaders.items():
                 try:
                     r = _rate(make(), a.workers, limits.get(name), a.normalize, collates[name])
@@ -322,6 +324,7 @@ def main(argv=None) -> dict:
                         raise
                     rates[name] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"}
                     continue
+                per_round[-1][name] = r["samples_per_s"]
                 if name not in rates or r["samples_per_s"] > rates[name].get("samples_per_s", 0):
                     rates[name] = {**r, **({"note": notes[name]} if notes.get(name) else {})}
 
@@ -332,6 +335,8 @@ def main(argv=None) -> dict:
     for name, r in rates.items():
         row = {"loader": name, **r}
         if "samples_per_s" in r and name != "ours":
+            pairs = [(x["ours"], x[name]) for x in per_round if "ours" in x and name in x]
+            row["rounds"] = [round((b / o) if name not in GOALS else (o / b), 3) for o, b in pairs]
             if name == "floor":
                 row["ratio"] = round(r["samples_per_s"] / ours, 3)
                 row["ratio_is"], row["goal"] = "floor/ours", f"<= {FLOOR_GOAL}"
