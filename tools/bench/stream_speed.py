@@ -34,8 +34,8 @@ device (``tensors.model_input``), and is not timed, as the rest of the model is 
 Each rate counts the samples after the first batch, timed from the first batch to the
 last (worker start-up excluded alike); every loader runs ``--repeats`` times round-robin
 and keeps its best. Ratios: ours / naive (goal >= 10), ours / mds and ours / litdata
-(>= 1.0), floor / ours (goal <= 1.3); each row's ``rounds``: the same ratio in each round. ``--profile`` cProfiles our reader in
-one process (workers 0).
+(>= 1.0), floor / ours (goal <= 1.3); each row's ``rounds``: the same ratio in each round.
+``--profile`` cProfiles our reader in one process (workers 0).
 """
 
 from __future__ import annotations
