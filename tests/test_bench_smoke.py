@@ -153,6 +153,7 @@ def test_spread_gives_range_and_median():
 def test_table_rows_carry_the_per_round_spread(bench):
     table = bench[0]["table"]
     conv = [r for r in table if r["ratio_is"] == "ours time / decode floor"]
-    assert len(conv) == 2 and all("per_round" in r for r in conv)
+    # --quick runs one round: its single paired ratio, which is then the measured one
+    assert len(conv) == 2 and all(r["per_round"] == f"{r['measured']:.3g}" for r in conv)
     floor = next(r for r in table if r["ratio_is"].startswith("floor/ours"))
-    assert floor["per_round"]  # --quick runs one round: its single ratio
+    assert floor["per_round"] == f"{floor['measured']:.3g}"

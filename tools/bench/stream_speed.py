@@ -335,19 +335,15 @@ def main(argv=None) -> dict:
     for name, r in rates.items():
         row = {"loader": name, **r}
         if "samples_per_s" in r and name != "ours":
-            pairs = [(x["ours"], x[name]) for x in per_round if "ours" in x and name in x]
-            row["rounds"] = [round((b / o) if name not in GOALS else (o / b), 3) for o, b in pairs]
+            # one direction per row, for the best rates and for each round's alike
+            ratio = (lambda o, b: o / b) if name in GOALS else (lambda o, b: b / o)
+            row["ratio"] = round(ratio(ours, r["samples_per_s"]), 3)
+            row["rounds"] = [round(ratio(x["ours"], x[name]), 3) for x in per_round if "ours" in x and name in x]
+            row["ratio_is"] = f"ours/{name}" if name in GOALS else f"{name}/ours"
             if name == "floor":
-                row["ratio"] = round(r["samples_per_s"] / ours, 3)
-                row["ratio_is"], row["goal"] = "floor/ours", f"<= {FLOOR_GOAL}"
-                row["met"] = row["ratio"] <= FLOOR_GOAL
+                row["goal"], row["met"] = f"<= {FLOOR_GOAL}", row["ratio"] <= FLOOR_GOAL
             elif name in GOALS:
-                row["ratio"] = round(ours / r["samples_per_s"], 3)
-                row["ratio_is"], row["goal"] = f"ours/{name}", f">= {GOALS[name]}"
-                row["met"] = row["ratio"] >= GOALS[name]
-            else:
-                row["ratio"] = round(r["samples_per_s"] / ours, 3)
-                row["ratio_is"] = f"{name}/ours"
+                row["goal"], row["met"] = f">= {GOALS[name]}", row["ratio"] >= GOALS[name]
         rows.append(row)
     raw_rows = [{"mode": "raw (1 process)", "ratio_is": "ours time / decode the same bytes", "ratio": raw["ours_vs_floor"],
                  "goal": f"<= {RAW_GOAL}", "met": raw["ours_vs_floor"] <= RAW_GOAL},
