@@ -229,52 +229,105 @@ def test_output_that_is_a_file_or_unwritable_is_one_line(tmp_path, kitti_root, m
     assert not (tmp_path / "out/manifest.json").exists()
 
 
-def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_path, monkeypatch):
-    """Fewer shards than workers: the shard's parts run in the pool and the driver writes
-    the shard from them in order, byte for byte what one process writes."""
-    from concurrent.futures import Future
+class InProcess:
+    """A pool that runs each job here as it is submitted and records (job, pool size)."""
 
+    submitted: list = []
+
+    def __init__(self, n, **kw):
+        self.n = n
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        self.submitted.append((fn.__name__, self.n))
+        f = Future()
+        f.set_result(fn(*args))
+        return f
+
+    def shutdown(self, wait=True):
+        self.submitted.append(("shutdown", wait))
+
+
+@pytest.fixture
+def in_process_pool(monkeypatch):
     from monobev_data.pipeline.convert import executors
 
-    submitted = []
-
-    class InProcess:  # a pool that runs jobs here and records what it was given
-        def __init__(self, n, **kw):
-            self.n = n
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *a):
-            return False
-
-        def submit(self, fn, *args):
-            submitted.append((fn.__name__, self.n))
-            f = Future()
-            f.set_result(fn(*args))
-            return f
-
-        def shutdown(self, wait=True):
-            submitted.append(("shutdown", wait))
-
-    one, two = tmp_path / "one", tmp_path / "two"
-    assert run("convert", "kitti", kitti_root, one, "--workers", 1).exit_code == 0
+    monkeypatch.setattr(InProcess, "submitted", [])
     monkeypatch.setattr(executors, "ProcessPoolExecutor", InProcess)
+    return InProcess.submitted
+
+
+def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_path, in_process_pool):
+    """Fewer shards than workers: the shard's parts run in the pool and the driver writes
+    the shard from them in order, byte for byte what one process writes."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert run("convert", "kitti", kitti_root, one, "--workers", 1).exit_code == 0  # no pool
     r = run("convert", "kitti", kitti_root, two, "--workers", 2)
     assert r.exit_code == 0, r.output
     assert tree_bytes(one) == tree_bytes(two)
     # once the last part's result is in, the pool is told to wind down while the shard is written
-    assert submitted[-1] == ("shutdown", False)
-    jobs = submitted[:-1]
+    assert in_process_pool[-1] == ("shutdown", False)
+    jobs = in_process_pool[:-1]
     assert {name for name, _ in jobs} == {"part_job"} and len(jobs) >= 4 and {n for _, n in jobs} == {2}
 
 
-def test_parts_partition_a_task_evenly():
-    from monobev_data.pipeline.convert.plan import MAX_PARTS, _cut
+def _eight_frames(tmp_path):
+    return kitti_tree(tmp_path / "k", {f"{i:06d}": [car(5, 5, 50, 50), car(60, 20, 120, 80)] for i in range(8)})
 
-    units = [(f"{i:06d}", 1 + i % 3, b"", None) for i in range(40)]
+
+def test_the_last_shards_run_as_parts_after_the_whole_ones(tmp_path, in_process_pool):
+    """More shards than workers: all but the last ``workers`` run whole, those last ones as
+    parts queued behind them (so no worker idles while the last shards finish); the bytes
+    are one process's."""
+    src = _eight_frames(tmp_path)
+    one, two = tmp_path / "one", tmp_path / "two"
+    assert run("convert", "kitti", src, one, "--workers", 1, "--shard-size", 4).exit_code == 0
+    assert not in_process_pool  # one worker: no pool
+    r = run("convert", "kitti", src, two, "--workers", 2, "--shard-size", 4)
+    assert r.exit_code == 0, r.output
+    assert tree_bytes(one) == tree_bytes(two) and len(tars(two)) == 4
+    names = [name for name, _ in in_process_pool]
+    # 4 shards of 2 frames: 2 whole, then the last 2 as their 2 parts each, then the wind-down
+    assert names == ["task_and_sidecar"] * 2 + ["part_job"] * 4 + ["shutdown"]
+
+
+@pytest.mark.parametrize("frame", ["000000", "000007"])
+def test_bad_input_in_a_whole_or_a_parted_shard_fails_the_run(tmp_path, frame):
+    """Real worker processes: a bad label in a shard that runs whole (the first) or in parts
+    (the last) is the same one-line error, and nothing is committed."""
+    src = _eight_frames(tmp_path)
+    (src / f"training/label_2/{frame}.txt").write_text(car(5, 5, 50, 50) + "\nCar 0 0 1 2\n")
+    out = tmp_path / "out"
+    r = run("convert", "kitti", src, out, "--workers", 2, "--shard-size", 4)
+    assert r.exit_code == 1 and f"label_2/{frame}.txt:2:" in r.output, r.output
+    assert "Traceback" not in r.output and not (out / "manifest.json").exists()
+
+
+def test_parts_partition_a_task_in_the_weights_proportions():
+    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, _cut
+
+    units = [(f"{i:06d}", 1 + i % 3, b"", None) for i in range(400)]
     (task,) = _cut(units, "train", 10_000)
     flat = [u for part in task.parts for u in part]
-    assert tuple(flat) == task.units and len(task.parts) == MAX_PARTS
+    assert tuple(flat) == task.units and len(task.parts) == len(PART_WEIGHTS)
     sizes = [sum(1 + int(u) % 3 for u in part) for part in task.parts]
-    assert max(sizes) - min(sizes) <= 3
+    total = sum(sizes)
+    # each cut lands on the first unit that reaches its share, so a part is off by less than one unit (<= 3 objects)
+    for size, w in zip(sizes, PART_WEIGHTS):
+        assert abs(size - total * w / sum(PART_WEIGHTS)) < 3
+    assert sizes[-1] * 6 < sizes[0]  # the last parts are the small ones: workers finish together
+
+
+def test_a_task_of_few_units_has_a_part_per_unit():
+    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, _cut
+
+    units = [(f"{i:06d}", 2, b"", None) for i in range(len(PART_WEIGHTS) - 1)]
+    (task,) = _cut(units, "train", 10_000)
+    assert task.parts == tuple((u[0],) for u in units)

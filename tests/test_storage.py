@@ -85,7 +85,12 @@ def test_store_round_trip(tmp_path, kind):
     assert s.read_bytes("a.bin") == b"hello world" and s.read_range("a.bin", 6, 11) == b"world"
     assert s.exists("a.bin") and not s.exists("b.bin") and s.size("a.bin") == 11
     got = s.read_many(["a.bin", "b.bin"])
-    assert got["a.bin"] == b"hello world" and isinstance(got["b.bin"], Exception)
+    assert got["a.bin"] == b"hello world" and isinstance(got["b.bin"], FileNotFoundError)
+    if s.local:  # a folder, or a name no path can hold, is an error value too (local reads skip fsspec)
+        (tmp_path / "s/d").mkdir()
+        got = s.read_many(["d", "x\0y"])
+        assert isinstance(got["d"], OSError) and isinstance(got["x\0y"], ValueError)
+        (tmp_path / "s/d").rmdir()
     assert s.listdir() == ["a.bin"]
     s.rm("a.bin")
     s.rm("a.bin")  # removing what is gone is fine

@@ -18,7 +18,7 @@ import os
 import sys
 import threading
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, as_completed, wait
 
 from ..format import manifest as M
 from ..format.shards import warm_arrow
@@ -109,54 +109,66 @@ def _drain(queue, progress) -> None:
         progress(n)
 
 
+def _result(fut, whole: dict, done):
+    """``fut``'s result; meanwhile each whole-task future in ``whole`` (future -> task) that
+    finishes goes to ``done``, so a failed one stops the run at once."""
+    while whole and not fut.done():
+        finished, _ = wait([fut, *whole], return_when=FIRST_COMPLETED)
+        for f in finished:
+            if f in whole:
+                done(whole.pop(f), f.result())
+    return fut.result()
+
+
 def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress):
-    """Tasks in a pool of ``workers`` processes. With fewer tasks than workers, the tasks'
-    parts run in the pool instead and the driver writes each shard from them, in order
-    (the same bytes), so a small dataset still uses every worker."""
+    """Tasks in a pool of ``workers`` processes. The last ``workers`` tasks run as their
+    parts (``Task.parts``), queued after the whole tasks, and the driver writes each of those
+    shards from its parts, in order (the same bytes). Whole shards alone would leave workers
+    idle at the end while the last ones finish (10 shards on 8 workers: 6 idle for a whole
+    shard); the parts fill the pool until the end, and a dataset of fewer shards than
+    workers uses them all."""
     if workers <= 1 or not todo:
         for t in todo:
             done(t, leave_sidecar(out, t, opts, run_task(src.url, out.url, t, opts, progress)))
         return
-    split = len(todo) < workers and sum(len(t.parts) for t in todo) > len(todo)
+    cut = max(0, len(todo) - workers)
+    parted = [t for t in todo[cut:] if len(t.parts) > 1]
+    whole = todo[:cut] + [t for t in todo[cut:] if len(t.parts) <= 1]  # one part: as fast whole, without the driver
     ctx = pool_context()
     queue = ctx.SimpleQueue()
     # the drain thread starts after the pool's first submit, which forks every worker
     drain = threading.Thread(target=_drain, args=(queue, progress), daemon=True)
+    warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
     try:
-        jobs = sum(len(t.parts) for t in todo) if split else len(todo)
+        jobs = len(whole) + sum(len(t.parts) for t in parted)
         # the first submit forks every worker; the driver itself runs no OpenCV meanwhile
         with opencv_fork_safe(), ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
                                                      initargs=(queue, os.getpid())) as pool:
-            if split:
-                futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))] for t in todo}
-                drain.start()  # the workers are forked by now: threads are safe
-                warm = threading.Thread(target=warm_arrow, daemon=True)  # before the driver's first table
+            whole_futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in whole}
+            part_futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))]
+                         for t in parted}
+            drain.start()  # the workers are forked by now: threads are safe
+            if parted:
                 warm.start()
-                def results(fs: list, last: bool):
-                    yield from (f.result() for f in fs)
-                    if last:  # nothing left to run: the workers exit while the driver writes the shard
-                        pool.shutdown(wait=False)
 
-                try:
-                    for i, (t, parts) in enumerate(futs.items()):  # in order: the first bad input in order fails the run
-                        done(t, finish_parts(out, t, opts, results(parts, i == len(futs) - 1)))
-                except BaseException:
-                    for f in (f for fs in futs.values() for f in fs):
-                        f.cancel()
-                    raise
-                finally:
-                    warm.join()  # a later pool in this process may fork only without it (pool_context)
-                return
-            futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in todo}
-            drain.start()
+            def results(fs: list, last: bool):
+                yield from (_result(f, whole_futs, done) for f in fs)
+                if last:  # nothing left to queue: idle workers exit while the driver writes the shard
+                    pool.shutdown(wait=False)
+
+            every = [*whole_futs, *(f for fs in part_futs.values() for f in fs)]
             try:
-                for fut in as_completed(futs):
-                    done(futs[fut], fut.result())
+                for i, (t, fs) in enumerate(part_futs.items()):  # in order: the first bad part in order fails the run
+                    done(t, finish_parts(out, t, opts, results(fs, i == len(part_futs) - 1)))
+                for fut in as_completed(whole_futs):
+                    done(whole_futs[fut], fut.result())
             except BaseException:
-                for f in futs:
+                for f in every:
                     f.cancel()
                 raise
     finally:
+        if warm.ident is not None:
+            warm.join()  # a later pool in this process may fork only without it (pool_context)
         if drain.is_alive():
             queue.put(_SENTINEL)
             drain.join(timeout=5)

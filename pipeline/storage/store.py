@@ -98,6 +98,13 @@ def _read_local(path: str) -> bytes:
         return f.read()
 
 
+def _read_local_or_error(path: str) -> bytes | Exception:
+    try:
+        return _read_local(path)
+    except (OSError, ValueError) as e:  # missing, a folder, not a path (NUL): the caller decides
+        return e
+
+
 def is_url(text: str) -> bool:
     return "://" in str(text)
 
@@ -160,6 +167,8 @@ class Store:
         """Concurrent reads where the filesystem supports it; missing files map to the error."""
         if not names:
             return {}
+        if self.local:  # fsspec's cat costs ~3x a plain read of a small file (200 KITTI labels: 3 ms against 1)
+            return {n: _read_local_or_error(self.path(n)) for n in names}
         got = self._retry(self.fs.cat, names[0], [self.path(n) for n in names], on_error="return")
         return {n: got.get(self.path(n), FileNotFoundError(self.path(n))) for n in names}
 
