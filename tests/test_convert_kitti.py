@@ -278,6 +278,34 @@ def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_p
     assert {name for name, _ in jobs} == {"part_job"} and len(jobs) >= 4 and {n for _, n in jobs} == {2}
 
 
+def test_the_driver_lets_go_of_each_part_once_appended(kitti_root, tmp_path, in_process_pool, monkeypatch):
+    """A shard's parts pass through the driver one at a time: holding every appended part
+    until the shard is done kept the whole shard's bytes in the driver's memory."""
+    import weakref
+
+    from monobev_data.pipeline.convert import executors
+    from monobev_data.pipeline.format.shards import ShardWriter
+
+    made, alive_before = [], []
+    job, add = executors.part_job, ShardWriter.add_part
+
+    def part_job(*a):
+        r = job(*a)
+        made.append(weakref.ref(r))
+        return r
+
+    def add_part(self, members, rows):
+        k = len(alive_before)
+        alive_before.append(sum(ref() is not None for ref in made[:k]))
+        add(self, members, rows)
+
+    monkeypatch.setattr(executors, "part_job", part_job)
+    monkeypatch.setattr(ShardWriter, "add_part", add_part)
+    assert run("convert", "kitti", kitti_root, tmp_path / "o", "--workers", 2).exit_code == 0
+    assert len(made) >= 4 and len(alive_before) == len(made)  # the in-process pool made every part first
+    assert alive_before == [0] * len(made)  # each appended part was freed before the next was appended
+
+
 def _eight_frames(tmp_path):
     return kitti_tree(tmp_path / "k", {f"{i:06d}": [car(5, 5, 50, 50), car(60, 20, 120, 80)] for i in range(8)})
 

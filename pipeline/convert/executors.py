@@ -152,18 +152,21 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
                 warm.start()
 
             def results(fs: list, last: bool):
-                yield from (_result(f, whole_futs, done) for f in fs)
+                for i in range(len(fs)):
+                    # the list lets go of each future as it is taken, so an appended part's
+                    # bytes are freed (kept, a shard's parts held the driver at its size)
+                    fut, fs[i] = fs[i], None
+                    yield _result(fut, whole_futs, done)
                 if last:  # nothing left to queue: idle workers exit while the driver writes the shard
                     pool.shutdown(wait=False)
 
-            every = [*whole_futs, *(f for fs in part_futs.values() for f in fs)]
             try:
                 for i, (t, fs) in enumerate(part_futs.items()):  # in order: the first bad part in order fails the run
                     done(t, finish_parts(out, t, opts, results(fs, i == len(part_futs) - 1)))
                 for fut in as_completed(whole_futs):
                     done(whole_futs[fut], fut.result())
             except BaseException:
-                for f in every:
+                for f in [*whole_futs, *(f for fs in part_futs.values() for f in fs if f is not None)]:
                     f.cancel()
                 raise
     finally:
