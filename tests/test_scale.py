@@ -78,14 +78,15 @@ def test_ray_progress_counts_every_object_once(src, tmp_path):
     assert sorted(done) == [t.index for t in tasks] and all(r["record"]["samples"] for r in done.values())
 
 
-def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference, tmp_path):
+@pytest.mark.parametrize("shard_size", [3, 9])  # 9: the last 2 of 14 shards run as parts, written by the driver
+def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference, tmp_path, shard_size):
     """Kill the whole process group (the parent and its pool) at growing delays, resuming
     each time; the final shards equal an uninterrupted run's, none lost or duplicated."""
     out = tmp_path / "killed"
-    cmd = CLI + ["convert", "sav", str(src), str(out), "--shard-size", "3", "--workers", "2", "--resume"]
+    cmd = CLI + ["convert", "sav", str(src), str(out), "--shard-size", str(shard_size), "--workers", "2", "--resume"]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    ref = tmp_path / "ref3"
-    assert run("convert", "sav", src, ref, "--shard-size", 3, "--workers", 1).exit_code == 0
+    ref = tmp_path / "ref"
+    assert run("convert", "sav", src, ref, "--shard-size", shard_size, "--workers", 1).exit_code == 0
     want = files(ref)
     kills, delay = 0, 0.5
     while kills < 30:
@@ -106,7 +107,7 @@ def test_sigkill_at_any_moment_then_resume_gives_the_same_shards(src, reference,
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
     assert files(out) == want
     m = json.loads((out / "manifest.json").read_text())
-    assert m["samples"] == 120 and len(m["shards"]) == 40
+    assert m["samples"] == 120 and len(m["shards"]) == -(-120 // shard_size)
     assert run("verify", out).exit_code == 0
     assert not [p.name for p in out.rglob("*") if ".tmp-" in p.name] and not (out / "_staging").exists()
 
