@@ -153,8 +153,8 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
 
             def results(fs: list, last: bool):
                 for i in range(len(fs)):
-                    # the list lets go of each future as it is taken, so an appended part's
-                    # bytes are freed (kept, a shard's parts held the driver at its size)
+                    # the list lets go of each future as it is taken: an appended part's bytes
+                    # are freed at once, not when its whole shard is done
                     fut, fs[i] = fs[i], None
                     yield _result(fut, whole_futs, done)
                 if last:  # nothing left to queue: idle workers exit while the driver writes the shard
