@@ -143,7 +143,8 @@ def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = Fal
         if normalize and images.dtype == torch.uint8:
             images = normalize_images(images)
         b = len(images)
-        assert images.shape[1:] == (3, 224, 224) and images.dtype in ((torch.float32,) if normalize else (torch.uint8, torch.float32))
+        # torch's default collate is the naive loader's, whose items are float32 already; ours deliver uint8
+        assert images.shape[1:] == (3, 224, 224) and images.dtype == (torch.float32 if normalize or collate_fn is None else torch.uint8)
         n += b
         if t1 is None:
             t1 = time.perf_counter()
