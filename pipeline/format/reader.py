@@ -1,15 +1,23 @@
 """Reading one shard while checking it against what the manifest promises (torch-free).
 
 Version 2 rows in a shard's table hold each member's size and CRC-32; the
-manifest holds the table's own sha256. :func:`read_shard` streams the tar once and checks,
-as it goes: its size and its table against the manifest, every header's checksum, every
-sample's key against the table's order, every member it reads against the row, and at the
-end the sample count. Anything else raises :class:`InputError` naming the shard.
-Version 1 shards (no member digests) get the count and size checks.
+manifest holds the table's own sha256. :func:`read_shard` reads the tar once and checks
+its size and its table against the manifest, every header, every sample's key against the
+table's order, every member it returns against the row, and the sample count. Anything
+else raises :class:`InputError` naming the shard. Version 1 shards (no member digests), and
+reads with ``verify=False``, get the count and size checks.
+
+Two readers, the same results. A verified shard whose table describes it exactly (what the
+writer makes of every table) is read in windows at the offsets its table gives, each
+window's headers compared with the writer's bytes at once: 15 instead of 21 us a SAV
+sample, front crops only (README, "Benchmarks"). Any other tar, or a window that differs,
+goes member by member through :class:`TarStream`, which parses every header and names
+what is wrong.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -17,7 +25,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..storage.store import Store
-from .shards import header_checksum, member_digest
+from .shards import header_checksum, member_digest, tar_header
 from .tables import checked_table
 
 
@@ -54,7 +62,7 @@ class MalformedTar(ValueError):
     """Bytes that are not a tar as this format writes it."""
 
 
-_BLOCK = 512
+_BLOCK, _RECORD = 512, 20 * 512  # a tar block; the writer pads an archive to whole records
 _ZERO = bytes(_BLOCK)
 
 
@@ -124,18 +132,144 @@ class TarStream:
                 n -= len(self._read(min(n, 1 << 20)))
 
 
+# Bytes the planned reader reads at a time: a few samples. SAV front crops, read alone: 14-15 us
+# a sample at 256 KB, with or without keep_freed_memory; with it, 1 MB took 19 us and 4 MB 20 us.
+WINDOW = 1 << 18
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Where each member lies if a shard is, byte for byte, what the writer makes of its
+    table's rows: plain ustar headers, each followed by the member's padded data."""
+
+    names: list[str]  # (M,) member names, sample after sample
+    sizes: list[int]  # (M,) bytes of each member's data
+    at: list[int]  # (M,) byte offset of each member's header
+    first: list[int]  # (N + 1,) index of each sample's first member (and M)
+    end: int  # byte offset after the last member: zeros from here to the end of the file
+    headers: bytes  # (M * 512,) the writer's header of each member
+
+
+def _template() -> np.ndarray:
+    """A member header with its name, size and checksum fields blank (checksum: 8 spaces)."""
+    t = np.frombuffer(tar_header("x", 0), np.uint8).copy()
+    t[:100], t[124:136], t[148:156] = 0, 0, ord(" ")
+    return t
+
+
+_TEMPLATE = _template()
+
+
+def _octal_fields(values: np.ndarray, digits: int) -> np.ndarray:
+    """(M,) ints -> (M, digits) uint8 ASCII octal, zero-padded (as b"%0<digits>o" writes them)."""
+    shifts = 3 * np.arange(digits - 1, -1, -1)
+    return ((values[:, None] >> shifts) & 7 | 48).astype(np.uint8)
+
+
+def _plan(exp: dict, total: int) -> _Plan | None:
+    """The layout :class:`_Plan` describes, from the table columns of :func:`expected_members`,
+    or None where the writer would have written something else (a long or non-ASCII name:
+    a PAX record; a key holding "." or "/"; a size past the octal field; another file size
+    than ``total``): such a shard is read member by member."""
+    keys = "\n".join(exp["key"])
+    if "." in keys or not all(exp["members"]):
+        return None
+    names = [f"{k}.{ext}" for k, exts in zip(exp["key"], exp["members"]) for ext in exts]
+    joined = "".join(names)
+    if not joined.isascii() or "/" in joined or max(map(len, names)) > 100:
+        return None
+    sizes = np.fromiter(itertools.chain.from_iterable(exp["member_bytes"]), np.int64, len(names))
+    if sizes.min() < 0 or sizes.max() >= 8 ** 11:
+        return None
+    step = _BLOCK + sizes + (-sizes % _BLOCK)
+    at = np.concatenate(([0], np.cumsum(step)[:-1]))
+    end = int(at[-1] + step[-1])
+    if end + 2 * _BLOCK + (-(end + 2 * _BLOCK) % _RECORD) != total:
+        return None
+    # Every header at once: the template, the name and size fields, the checksum of the three
+    name_field = np.array(names, dtype="S100").view(np.uint8).reshape(-1, 100)
+    size_field = _octal_fields(sizes, 11)
+    headers = np.tile(_TEMPLATE, (len(names), 1))
+    headers[:, :100], headers[:, 124:135] = name_field, size_field
+    checksum = int(_TEMPLATE.sum()) + name_field.sum(1, dtype=np.int64) + size_field.sum(1, dtype=np.int64)
+    headers[:, 148:154], headers[:, 154:156] = _octal_fields(checksum, 6), (0, ord(" "))
+    first = [0, *itertools.accumulate(len(m) for m in exp["members"])]
+    return _Plan(names, sizes.tolist(), at.tolist(), first, end, headers.tobytes())
+
+
 def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, ...] | None = None, *,
                verify: bool = True) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {member name: bytes}) of the shard's samples where ``keep`` (a bool mask over
     its samples; default all), with only the image members named in ``images`` (e.g.
     ``("front",)``; default all) read, besides the JSON; the rest is passed over unread.
-    ``verify``: check every member read against its table row."""
-    store = Store(shard.url)
-    where = store.display(shard.name)
-    keep = [True] * shard.samples if keep is None else keep.tolist()
+    ``verify``: check every member read against its table row (and read by the table's
+    plan where it matches: see the module docstring)."""
+    keep = np.ones(shard.samples, bool) if keep is None else keep
     exp = expected_members(shard) if verify else None
     if exp is not None and len(exp["key"]) != shard.samples:
-        raise InputError(where, None, f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+        raise InputError(Store(shard.url).display(shard.name), None,
+                         f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    plan = _plan(exp, shard.bytes) if exp is not None else None
+    if plan is None:
+        yield from _read_members(shard, keep, images, exp)
+    else:
+        yield from _read_planned(shard, keep, images, exp, plan)
+
+
+def _open_checked(store: Store, shard: Shard):
+    """The shard's file, open, once its size is the manifest's."""
+    f = store.open(shard.name, "rb", block_size=1 << 22)
+    size = getattr(f, "size", None)
+    size = store.size(shard.name) if size is None else size
+    if size != shard.bytes:
+        f.close()
+        raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
+    return f
+
+
+def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan):
+    store = Store(shard.url)
+    wanted = [ext == "json" or images is None or ext.split(".", 1)[0] in images for exts in exp["members"] for ext in exts]
+    crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
+    at, sizes, first, take = plan.at, plan.sizes, plan.first, keep.tolist()
+    # a window: the samples whose first header lies in one WINDOW-byte span of the file
+    span = [at[m] // WINDOW for m in first[:-1]]
+    bounds = [0, *(j for j in range(1, shard.samples) if span[j] != span[j - 1]), shard.samples]
+    fault = None  # the first sample of a window that is not as planned
+    with _open_checked(store, shard) as f:
+        for j0, j1 in zip(bounds, bounds[1:]):
+            m0, m1 = first[j0], first[j1]
+            a, b = at[m0], at[m1] if j1 < shard.samples else shard.bytes
+            f.seek(a)
+            data = f.read(b - a)
+            if (len(data) != b - a or b"".join([data[o - a:o - a + _BLOCK] for o in at[m0:m1]]) != plan.headers[
+                    m0 * _BLOCK:m1 * _BLOCK] or (j1 == shard.samples and data[plan.end - a:].count(0) != b - plan.end)):
+                fault = j0
+                break
+            for j in range(j0, j1):
+                if not take[j]:
+                    continue
+                members = {}
+                for m in range(first[j], first[j + 1]):
+                    if wanted[m]:
+                        o = at[m] + _BLOCK - a
+                        piece = data[o:o + sizes[m]]
+                        if member_digest(piece) != crc[m]:
+                            raise InputError(store.display(shard.name), None,
+                                             f"member {plan.names[m]!r} does not match its table row (changed or corrupt)")
+                        members[plan.names[m]] = piece
+                yield exp["key"][j], members
+    if fault is not None:  # the member-by-member reader names what differs, or reads the rest
+        rest = keep.copy()
+        rest[:fault] = False  # yielded already
+        yield from _read_members(shard, rest, images, exp)
+
+
+def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
+    """The member-by-member reader: any tar :class:`TarStream` reads, every header parsed."""
+    store = Store(shard.url)
+    where = store.display(shard.name)
+    keep = keep.tolist()
     skip_exts = set()  # image members not wanted: known from the first sample's names
 
     def bad(reason: str) -> InputError:
@@ -143,11 +277,7 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
 
     index, key, members, take = -1, None, {}, False
     try:
-        with store.open(shard.name, "rb", block_size=1 << 22) as f:
-            size = getattr(f, "size", None)
-            size = store.size(shard.name) if size is None else size
-            if size != shard.bytes:
-                raise bad(f"{size} bytes, the manifest lists {shard.bytes}")
+        with _open_checked(store, shard) as f:
             tar = TarStream(f)
             while (member := tar.next()) is not None:
                 name, n = member

@@ -10,10 +10,11 @@ in the epoch's stream) plus the stream's bookkeeping ``__stream__``, ``__streams
 tensors of it.
 
 Integrity. Every shard is checked against what the manifest promises while it streams:
-its size, its sample count and keys, and (version 2) every member that is read against
-the sha256 in its table row, whose own sha256 the manifest holds. A short, malformed or
-changed shard raises :class:`InputError` naming it; nothing unchecked is returned
-(``verify=False`` skips the member hashes, about 3% of read time, and keeps the rest).
+its size, its sample count and keys, every header, and (version 2) every member that is
+read against the size and CRC-32 in its table row, whose own sha256 the manifest holds
+(:mod:`.reader`). A short, malformed or changed shard raises :class:`InputError` naming it;
+nothing unchecked is returned (``verify=False`` reads no table and checks no member, about
+2% of read time, and keeps the rest; the tar is then parsed member by member).
 
 Order. Each epoch permutes the shards with ``seed`` and ``epoch``; the shards are dealt to
 ``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin, in
