@@ -79,13 +79,14 @@ def test_the_plans_headers_are_the_writers(sav):
         exp["members"].append(exts)
         exp["member_bytes"].append([rng.choice([0, 1, 511, 512, 513, rng.randrange(1 << 20)]) for _ in exts])
         exp["member_crc32"].append([0] * len(exts))
+    exp["key"][0], exp["members"][0], exp["member_bytes"][0], exp["member_crc32"][0] = "k" * 95, ["json"], [9], [0]
     sizes = [n for row in exp["member_bytes"] for n in row]
     end = sum(512 + n + (-n % 512) for n in sizes)
     total = end + 1024 + (-(end + 1024) % 10240)
     plan = R._plan(exp, total)
     assert plan is not None and plan.end == end and plan.first[-1] == len(sizes)
     want = b"".join(tar_header(name, n) for name, n in zip(plan.names, sizes))
-    assert plan.headers == want
+    assert len(plan.names[0]) == 100 and len(want) == 512 * len(sizes) and plan.headers == want
     assert plan.at == [int(x) for x in np.cumsum([0] + [512 + n + (-n % 512) for n in sizes])[:-1]]
 
 

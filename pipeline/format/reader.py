@@ -228,6 +228,8 @@ def _open_checked(store: Store, shard: Shard):
 
 
 def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan):
+    """:func:`read_shard` by the plan, window by window; from a window that differs from
+    it, :func:`_read_members` (which re-reads the shard and yields only what is left)."""
     store = Store(shard.url)
     wanted = [ext == "json" or images is None or ext.split(".", 1)[0] in images for exts in exp["members"] for ext in exts]
     crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
