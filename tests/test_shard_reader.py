@@ -46,11 +46,13 @@ def _count_fallbacks(monkeypatch) -> list:
     return calls
 
 
-@pytest.mark.parametrize("window", [1 << 10, 1 << 18])  # a window per sample; a shard per window
+# a window per sample, its headers built 2 members or 1024 at a time; a shard per window, 4 at a time
+@pytest.mark.parametrize("window, headers", [(1 << 10, 2), (1 << 10, 1024), (1 << 18, 4)])
 @pytest.mark.parametrize("images", [None, ("front",), ("top",)])
 @pytest.mark.parametrize("mask", ["all", "odd", "last"])
-def test_the_plan_and_the_parser_return_the_same_samples(sav, monkeypatch, window, images, mask):
+def test_the_plan_and_the_parser_return_the_same_samples(sav, monkeypatch, window, headers, images, mask):
     monkeypatch.setattr(R, "WINDOW", window)
+    monkeypatch.setattr(R, "HEADERS", headers)
     fallbacks = _count_fallbacks(monkeypatch)
 
     shards = _shards(sav)
@@ -86,7 +88,9 @@ def test_the_plans_headers_are_the_writers(sav):
     plan = R._plan(exp, total)
     assert plan is not None and plan.end == end and plan.first[-1] == len(sizes)
     want = b"".join(tar_header(name, n) for name, n in zip(plan.names, sizes))
-    assert len(plan.names[0]) == 100 and len(want) == 512 * len(sizes) and plan.headers == want
+    assert len(plan.names[0]) == 100 and len(want) == 512 * len(sizes)
+    assert plan.headers(0, len(sizes)) == want
+    assert plan.headers(3, 9) == want[3 * 512:9 * 512]
     assert plan.at == [int(x) for x in np.cumsum([0] + [512 + n + (-n % 512) for n in sizes])[:-1]]
 
 

@@ -135,6 +135,7 @@ class TarStream:
 # Bytes the planned reader reads at a time: a few samples. SAV front crops, read alone: 14-15 us
 # a sample at 256 KB, with or without keep_freed_memory; with it, 1 MB took 19 us and 4 MB 20 us.
 WINDOW = 1 << 18
+HEADERS = 1024  # members whose expected headers are built at once (512 KB; a shard's could be 100s of MB)
 
 
 @dataclass(frozen=True)
@@ -143,11 +144,21 @@ class _Plan:
     table's rows: plain ustar headers, each followed by the member's padded data."""
 
     names: list[str]  # (M,) member names, sample after sample
-    sizes: list[int]  # (M,) bytes of each member's data
+    sizes: np.ndarray  # (M,) int64 bytes of each member's data
     at: list[int]  # (M,) byte offset of each member's header
     first: list[int]  # (N + 1,) index of each sample's first member (and M)
     end: int  # byte offset after the last member: zeros from here to the end of the file
-    headers: bytes  # (M * 512,) the writer's header of each member
+
+    def headers(self, m0: int, m1: int) -> bytes:
+        """((m1 - m0) * 512,) the writer's headers of members m0..m1-1, built at once: the
+        template, the name and size fields, the checksum of the three."""
+        name_field = np.array(self.names[m0:m1], dtype="S100").view(np.uint8).reshape(-1, 100)
+        size_field = _octal_fields(self.sizes[m0:m1], 11)
+        headers = np.tile(_TEMPLATE, (m1 - m0, 1))
+        headers[:, :100], headers[:, 124:135] = name_field, size_field
+        checksum = int(_TEMPLATE.sum()) + name_field.sum(1, dtype=np.int64) + size_field.sum(1, dtype=np.int64)
+        headers[:, 148:154], headers[:, 154:156] = _octal_fields(checksum, 6), (0, ord(" "))
+        return headers.tobytes()
 
 
 def _template() -> np.ndarray:
@@ -186,15 +197,8 @@ def _plan(exp: dict, total: int) -> _Plan | None:
     end = int(at[-1] + step[-1])
     if end + 2 * _BLOCK + (-(end + 2 * _BLOCK) % _RECORD) != total:
         return None
-    # Every header at once: the template, the name and size fields, the checksum of the three
-    name_field = np.array(names, dtype="S100").view(np.uint8).reshape(-1, 100)
-    size_field = _octal_fields(sizes, 11)
-    headers = np.tile(_TEMPLATE, (len(names), 1))
-    headers[:, :100], headers[:, 124:135] = name_field, size_field
-    checksum = int(_TEMPLATE.sum()) + name_field.sum(1, dtype=np.int64) + size_field.sum(1, dtype=np.int64)
-    headers[:, 148:154], headers[:, 154:156] = _octal_fields(checksum, 6), (0, ord(" "))
     first = [0, *itertools.accumulate(len(m) for m in exp["members"])]
-    return _Plan(names, sizes.tolist(), at.tolist(), first, end, headers.tobytes())
+    return _Plan(names, sizes, at.tolist(), first, end)
 
 
 def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, ...] | None = None, *,
@@ -233,19 +237,23 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
     store = Store(shard.url)
     wanted = [ext == "json" or images is None or ext.split(".", 1)[0] in images for exts in exp["members"] for ext in exts]
     crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
-    at, sizes, first, take = plan.at, plan.sizes, plan.first, keep.tolist()
+    at, sizes, first, take = plan.at, plan.sizes.tolist(), plan.first, keep.tolist()
     # a window: the samples whose first header lies in one WINDOW-byte span of the file
     span = [at[m] // WINDOW for m in first[:-1]]
     bounds = [0, *(j for j in range(1, shard.samples) if span[j] != span[j - 1]), shard.samples]
     fault = None  # the first sample of a window that is not as planned
+    h0, headers = 0, b""  # the writer's headers of members h0.., built HEADERS at a time
     with _open_checked(store, shard) as f:
         for j0, j1 in zip(bounds, bounds[1:]):
             m0, m1 = first[j0], first[j1]
+            if m1 > h0 + len(headers) // _BLOCK:
+                h0, headers = m0, plan.headers(m0, min(len(at), max(m1, m0 + HEADERS)))
             a, b = at[m0], at[m1] if j1 < shard.samples else shard.bytes
             f.seek(a)
             data = f.read(b - a)
-            if (len(data) != b - a or b"".join([data[o - a:o - a + _BLOCK] for o in at[m0:m1]]) != plan.headers[
-                    m0 * _BLOCK:m1 * _BLOCK] or (j1 == shard.samples and data[plan.end - a:].count(0) != b - plan.end)):
+            got = b"".join([data[o - a:o - a + _BLOCK] for o in at[m0:m1]])
+            tail = data[plan.end - a:] if j1 == shard.samples else b""
+            if len(data) != b - a or got != headers[(m0 - h0) * _BLOCK:(m1 - h0) * _BLOCK] or tail.count(0) != len(tail):
                 fault = j0
                 break
             for j in range(j0, j1):
