@@ -19,7 +19,7 @@ from monobev_data.pipeline.format.stream import open_dataset
 
 @pytest.fixture
 def sav(tmp_path):
-    """An SAV dataset (json, front.jpg, top.jpg per sample): 3 shards of up to 5 samples."""
+    """An SAV dataset of 12 samples (json, front.jpg, top.jpg each) in shards of up to 5."""
     lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v, dist=10.0 + v) for i in range(4) for v in range(3)]
     out = tmp_path / "out"
     C.convert_sav(sav_folder(tmp_path / "s", lines), out, C.Options("sav", shard_size=5), workers=1, progress=False)
@@ -35,6 +35,7 @@ def _member_reader(monkeypatch):
 
 
 def _count_fallbacks(monkeypatch) -> list:
+    """Each call of the member-by-member reader: the first sample it is asked for."""
     calls = []
     inner = R._read_members
 
