@@ -11,7 +11,7 @@ import zlib
 import pytest
 
 from monobev_data.pipeline.format.reader import MalformedTar, TarStream
-from monobev_data.pipeline.format.shards import TarWriter, header_checksum, member_digest, tar_header, tar_member
+from monobev_data.pipeline.format.shards import TarWriter, header_checksum, member_digest, tar_end, tar_header, tar_headers, tar_member
 
 MEMBERS = [("a.json", b"{}"), ("kitti_000000_000.front.jpg", b"\xff" * 511), ("b.top.png", b"x" * 512),
            ("c.json", b"y" * 513), ("e" * 100, b""), ("f" * 101 + ".json", b"z" * 7), ("sav_caf\u00e9_0000001.json", b"1")]
@@ -197,3 +197,16 @@ def test_header_checksum_is_the_byte_sum(seed):
     assert header_checksum(hdr) == sum(hdr[:148]) + sum(hdr[156:]) + 8 * 32
     stock_hdr = stock([("a.json", b"{}")])[:512]
     assert header_checksum(stock_hdr) == int(stock_hdr[148:154], 8)
+
+
+def test_headers_built_at_once_are_tar_headers_byte_for_byte():
+    rng = random.Random(1)
+    names = ["a.json", "k" * 95 + ".json", *(f"s{i}_{'x' * rng.randrange(80)}.front.jpg" for i in range(50))]
+    sizes = [0, 8 ** 11 - 1, *(rng.choice([1, 511, 512, 513, rng.randrange(1 << 24)]) for _ in range(50))]
+    assert tar_headers(names, sizes) == b"".join(tar_header(n, s) for n, s in zip(names, sizes))
+
+
+@pytest.mark.parametrize("members", [0, 1, 3, len(MEMBERS)])
+def test_tar_end_is_the_closed_archives_size(members):
+    body = b"".join(tar_member(n, d) for n, d in MEMBERS[:members])
+    assert tar_end(len(body)) == len(ours(MEMBERS[:members])) == len(stock(MEMBERS[:members]))

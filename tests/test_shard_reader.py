@@ -71,7 +71,7 @@ def test_the_plan_and_the_parser_return_the_same_samples(sav, monkeypatch, windo
     assert planned == parsed and [len(x) for x in planned] == [int(k.sum()) for k in masks]
     assert sum(s.samples for s in shards) == 12 and len(shards) > 1
     names = {n.split(".", 1)[1] for shard in planned for _, members in shard for n in members}
-    assert names == {"json", "front.jpg", "top.jpg"} if images is None else names == {"json", f"{images[0]}.jpg"}
+    assert names == ({"json", "front.jpg", "top.jpg"} if images is None else {"json", f"{images[0]}.jpg"})
 
 
 def test_the_plans_headers_are_the_writers(sav):

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..storage.store import Store
-from .shards import header_checksum, member_digest, tar_header
+from .shards import header_checksum, member_digest, tar_end, tar_headers
 from .tables import checked_table
 
 
@@ -62,7 +62,7 @@ class MalformedTar(ValueError):
     """Bytes that are not a tar as this format writes it."""
 
 
-_BLOCK, _RECORD = 512, 20 * 512  # a tar block; the writer pads an archive to whole records
+_BLOCK = 512
 _ZERO = bytes(_BLOCK)
 
 
@@ -150,31 +150,8 @@ class _Plan:
     end: int  # byte offset after the last member: zeros from here to the end of the file
 
     def headers(self, m0: int, m1: int) -> bytes:
-        """((m1 - m0) * 512,) the writer's headers of members m0..m1-1, built at once: the
-        template, the name and size fields, the checksum of the three."""
-        name_field = np.array(self.names[m0:m1], dtype="S100").view(np.uint8).reshape(-1, 100)
-        size_field = _octal_fields(self.sizes[m0:m1], 11)
-        headers = np.tile(_TEMPLATE, (m1 - m0, 1))
-        headers[:, :100], headers[:, 124:135] = name_field, size_field
-        checksum = int(_TEMPLATE.sum()) + name_field.sum(1, dtype=np.int64) + size_field.sum(1, dtype=np.int64)
-        headers[:, 148:154], headers[:, 154:156] = _octal_fields(checksum, 6), (0, ord(" "))
-        return headers.tobytes()
-
-
-def _template() -> np.ndarray:
-    """A member header with its name, size and checksum fields blank (checksum: 8 spaces)."""
-    t = np.frombuffer(tar_header("x", 0), np.uint8).copy()
-    t[:100], t[124:136], t[148:156] = 0, 0, ord(" ")
-    return t
-
-
-_TEMPLATE = _template()
-
-
-def _octal_fields(values: np.ndarray, digits: int) -> np.ndarray:
-    """(M,) ints -> (M, digits) uint8 ASCII octal, zero-padded (as b"%0<digits>o" writes them)."""
-    shifts = 3 * np.arange(digits - 1, -1, -1)
-    return ((values[:, None] >> shifts) & 7 | 48).astype(np.uint8)
+        """((m1 - m0) * 512,) the writer's headers of members m0..m1-1."""
+        return tar_headers(self.names[m0:m1], self.sizes[m0:m1])
 
 
 def _plan(exp: dict, total: int) -> _Plan | None:
@@ -195,7 +172,7 @@ def _plan(exp: dict, total: int) -> _Plan | None:
     step = _BLOCK + sizes + (-sizes % _BLOCK)
     at = np.concatenate(([0], np.cumsum(step)[:-1]))
     end = int(at[-1] + step[-1])
-    if end + 2 * _BLOCK + (-(end + 2 * _BLOCK) % _RECORD) != total:
+    if tar_end(end) != total:
         return None
     first = [0, *itertools.accumulate(len(m) for m in exp["members"])]
     return _Plan(names, sizes, at.tolist(), first, end)

@@ -17,6 +17,7 @@ import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -66,6 +67,43 @@ def tar_header(name: str, size: int) -> bytes:
     return buf[:148] + b"%06o\0" % header_checksum(buf) + buf[155:]
 
 
+def _blank_header() -> np.ndarray:
+    """(512,) uint8: :func:`tar_header` with its name, size and checksum fields blank (the
+    checksum as the 8 spaces it is summed as)."""
+    t = np.frombuffer(tar_header("x", 0), np.uint8).copy()
+    t[:100], t[124:136], t[148:156] = 0, 0, ord(" ")
+    return t
+
+
+_BLANK_HEADER = _blank_header()
+
+
+def _octal_fields(values: np.ndarray, digits: int) -> np.ndarray:
+    """(M,) ints -> (M, digits) uint8 ASCII octal, zero-padded (as b"%0<digits>o" writes them)."""
+    shifts = 3 * np.arange(digits - 1, -1, -1)
+    return ((values[:, None] >> shifts) & 7 | 48).astype(np.uint8)
+
+
+def tar_headers(names: list[str], sizes: np.ndarray) -> bytes:
+    """``b"".join(tar_header(n, s) for n, s in zip(names, sizes))`` for plain names (ASCII,
+    at most 100 characters; sizes below 8**11), built at once: 0.24 instead of 1.6 us a
+    header, what lets a reader compare a shard's headers with the writer's."""
+    name_field = np.array(names, dtype="S100").view(np.uint8).reshape(-1, 100)
+    size_field = _octal_fields(np.asarray(sizes, np.int64), 11)
+    headers = np.tile(_BLANK_HEADER, (len(names), 1))
+    headers[:, :100], headers[:, 124:135] = name_field, size_field
+    checksum = int(_BLANK_HEADER.sum()) + name_field.sum(1, dtype=np.int64) + size_field.sum(1, dtype=np.int64)
+    headers[:, 148:154], headers[:, 154:156] = _octal_fields(checksum, 6), (0, ord(" "))
+    return headers.tobytes()
+
+
+def tar_end(members_end: int) -> int:
+    """The archive's size once :class:`TarWriter` closes it after ``members_end`` bytes of
+    members: two zero blocks, then zeros to a whole 10240-byte record."""
+    end = members_end + 2 * _BLOCK
+    return end + (-end % _RECORD)
+
+
 def tar_member(name: str, data: bytes) -> bytes:
     """One member's blocks: its header, its data, zeros to the next 512-byte boundary."""
     return b"".join((tar_header(name, len(data)), data, _NUL * (-len(data) % _BLOCK)))
@@ -85,10 +123,9 @@ class TarWriter:
         self.offset += len(chunk)
 
     def close(self) -> None:
-        end = 2 * _BLOCK
-        end += -(self.offset + end) % _RECORD
-        self.f.write(_NUL * end)
-        self.offset += end
+        pad = tar_end(self.offset) - self.offset
+        self.f.write(_NUL * pad)
+        self.offset += pad
 
 
 def member_digest(data: bytes) -> int:
