@@ -47,6 +47,15 @@ def test_machine_info_leaves_torch_unloaded():
     assert out[-1] == "False" and out[0] not in ("", "None"), out
 
 
+
+def test_stream_transform_loads_the_augmentation_before_workers_fork():
+    # the trainer's workers fork with albumentations loaded; imported in each worker's first
+    # sample instead, it cost every loader run of the stream bench 0.6 s of start-up a worker
+    code = (f"import sys; sys.path.insert(0, {str(BENCH)!r}); import stream_speed; a = 'albumentations' in sys.modules; "
+            "stream_speed.Tensors(); print(a, 'albumentations' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out[-2:] == ["False", "True"], out
+
 def test_convert_rows(bench):
     rows = bench[0]["results"]["convert"]["rows"]
     assert [r["dataset"] for r in rows] == ["kitti", "sav"]
