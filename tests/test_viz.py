@@ -186,6 +186,11 @@ def _assert_readable(fig, n_objects: int):
             ax = t.axes.get_window_extent()
             assert ax.x0 <= bb.x0 and bb.x1 <= ax.x1 and ax.y0 <= bb.y0 and bb.y1 <= ax.y1, t.get_text()
         assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:]), prefix
+    fig.draw_without_rendering()  # titles find their place above their axes when drawn
+    page = fig.bbox
+    for ax in fig.axes:  # a panel's title is drawn whole, not cut at the figure's edge
+        bb = ax.title.get_window_extent()
+        assert page.x0 <= bb.x0 and bb.x1 <= page.x1 and bb.y1 <= page.y1, ax.get_title()
 
 
 def test_show_labels_readable_on_the_real_kitti_frame(kitti_root, tmp_path):
@@ -204,6 +209,17 @@ def test_show_tags_of_crowded_boxes_stay_apart():
     rows = [{"key": f"k{i}", "object_index": i, "class": "Pedestrian", "front_box_px": [500 + 14 * i, 150, 512 + 14 * i, 200],
              "top_box": [-0.1 + 0.03 * i, 0.5, -0.08 + 0.03 * i, 0.52], "top_box_frame": "kitti_bev_80x100m"} for i in range(5)]
     _assert_readable(plots.frame_and_bev(np.zeros((375, 1242, 3), np.uint8), rows), 5)
+
+
+def test_show_bev_title_with_notes_fits_the_figure():
+    """An object outside the window and a caller's note lengthen the bird's-eye title,
+    which once ran off the figure's right edge in the demo's picture."""
+    rows = [{"key": f"k{i}", "object_index": i, "class": "Car", "front_box_px": [300 + 200 * i, 150, 380 + 200 * i, 210],
+             "top_box": [-0.2 + 0.2 * i, 0.5 + 0.3 * i, -0.15 + 0.2 * i, 0.55 + 0.3 * i], "top_box_frame": "kitti_bev_80x100m"}
+            for i in range(3)]  # the third reaches past the window's near edge (y > 1)
+    fig = plots.frame_and_bev(np.zeros((375, 1242, 3), np.uint8), rows, bev_note="stage 2 predictions")
+    assert "1 outside the window" in fig.axes[1].get_title()
+    _assert_readable(fig, 3)
 
 
 def test_draw_boxes_tags_are_tall_enough():

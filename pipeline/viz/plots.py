@@ -256,7 +256,8 @@ def frame_and_bev(img_rgb: np.ndarray, rows: list[dict], preds: dict | None = No
     extra = [bev_note] if bev_note else []
     if n_outside:
         extra.append(f"{n_outside} outside the window")
-    b.set_title(where + (f" ({'; '.join(extra)})" if extra else ""), fontsize=LABEL_PT + 1)
+    # the notes on a line of their own: beside the name they ran off the figure's right edge
+    b.set_title(where + (f"\n({'; '.join(extra)})" if extra else ""), fontsize=LABEL_PT + 1)
 
     with_class = frame == T.KITTI_TOP_FRAME  # every SAV object is a "Vehicle": its tag is the index alone
     handles = [Patch(fill=False, ec=GT_COLOR, lw=1.5, label="ground truth (tag: object index" + (", class)" if with_class else ")"))]
