@@ -127,6 +127,7 @@ def test_stats_marks_the_eq1_window_in_raw_units(shards, tmp_path):
             assert (col.max(axis=-1) < 80).any(axis=1).mean() > 0.3, (name, x)
     z = next(t for t in by_title if t.startswith("z (m)"))
     assert "1 outside" in z  # the 120 m car
+    _assert_titles_inside(fig)
 
 
 def test_stats_sav_panels_show_what_sav_has(sav_set, tmp_path):
@@ -144,6 +145,7 @@ def test_stats_sav_panels_show_what_sav_has(sav_set, tmp_path):
     assert sum(p.get_height() for p in dist.patches) == 3  # every object in a bar
     centres = next(ax for ax in fig.axes if ax.get_title().startswith("top-box"))
     assert len(centres.collections[0].get_offsets()) == 3
+    _assert_titles_inside(fig)
 
 
 def test_stats_real_samples(kitti_root, sav_root, tmp_path):
@@ -186,9 +188,14 @@ def _assert_readable(fig, n_objects: int):
             ax = t.axes.get_window_extent()
             assert ax.x0 <= bb.x0 and bb.x1 <= ax.x1 and ax.y0 <= bb.y0 and bb.y1 <= ax.y1, t.get_text()
         assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:]), prefix
+    _assert_titles_inside(fig)
+
+
+def _assert_titles_inside(fig):
+    """Every panel's title is drawn whole, not cut at the figure's edge."""
     fig.draw_without_rendering()  # titles find their place above their axes when drawn
     page = fig.bbox
-    for ax in fig.axes:  # a panel's title is drawn whole, not cut at the figure's edge
+    for ax in fig.axes:
         bb = ax.title.get_window_extent()
         assert page.x0 <= bb.x0 and bb.x1 <= page.x1 and bb.y1 <= page.y1, ax.get_title()
 
@@ -294,7 +301,7 @@ def test_show_sav_draws_the_real_birdseye_frame(sav_set, tmp_path):
 
 def test_show_real_sav_pair(sav_root, tmp_path):
     r = run("show", sav_root, "--frame", "004190.jpg", "--out", tmp_path / "s.png")
-    assert r.exit_code == 0 and "(1 objects)" in r.output, r.output
+    assert r.exit_code == 0 and "(1 object)" in r.output, r.output
     right = cv2.imread(str(tmp_path / "s.png"))[:, 820:]
     # the GTA bird's-eye photo, not an empty white grid: most of the panel is coloured, and varied
     assert (right.min(axis=-1) < 200).mean() > 0.5 and right.std() > 30

@@ -105,7 +105,8 @@ def show_cmd(
         fig = plots.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note)
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out)
-    typer.echo(f"wrote {out} ({len(rows)} objects" + (f", {len(preds)} predicted)" if preds is not None else ")"))
+    predicted = f", {len(preds)} predicted" if preds is not None else ""
+    typer.echo(f"wrote {out} ({len(rows)} object{'s' * (len(rows) != 1)}{predicted})")
     if preds is not None and not preds:
         typer.echo(f"warning: {predictions} has no prediction for any object of frame {frame!r} (keys differ?)", err=True)
 
