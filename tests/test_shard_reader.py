@@ -9,7 +9,7 @@ import random
 import numpy as np
 import pytest
 
-from builders import sav_folder, sav_line, tars
+from builders import kitti_tree, sav_folder, sav_line, tars
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.errors import InputError
 from monobev_data.pipeline.format import reader as R
@@ -109,6 +109,18 @@ def test_a_table_the_writer_would_not_write_plainly_has_no_plan(change):
     n = exp["member_bytes"][0][0]
     end = 512 + n + (-n % 512) + 1024
     assert R._plan(exp, end + 1024 + (-(end + 1024) % 10240)) is None
+
+
+def test_a_shard_without_samples_reads_as_empty(tmp_path):
+    """A KITTI run whose only frame has no objects commits one empty shard (an empty tar and
+    table): the verified read returns nothing and raises nothing."""
+    out = tmp_path / "out"
+    C.convert_kitti(kitti_tree(tmp_path / "k", {"000000": []}), out, C.Options("kitti"), workers=1, progress=False)
+    (shard,) = _shards(out)
+    assert shard.samples == 0
+    exp = R.expected_members(shard)
+    assert exp["key"] == [] and R._plan(exp, shard.bytes) is None
+    assert list(R.read_shard(shard)) == [] and list(R.read_shard(shard, verify=False)) == []
 
 
 def test_a_plan_needs_the_manifests_file_size():

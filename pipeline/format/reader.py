@@ -158,9 +158,10 @@ def _plan(exp: dict, total: int) -> _Plan | None:
     """The layout :class:`_Plan` describes, from the table columns of :func:`expected_members`,
     or None where the writer would have written something else (a long or non-ASCII name:
     a PAX record; a key holding "." or "/"; a size past the octal field; another file size
-    than ``total``): such a shard is read member by member."""
+    than ``total``): such a shard is read member by member, as is an empty one (no samples:
+    nothing to plan)."""
     keys = "\n".join(exp["key"])
-    if "." in keys or not all(exp["members"]):
+    if not exp["key"] or "." in keys or not all(exp["members"]):
         return None
     names = [f"{k}.{ext}" for k, exts in zip(exp["key"], exp["members"]) for ext in exts]
     joined = "".join(names)
@@ -197,6 +198,12 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
         yield from _read_planned(shard, keep, images, exp, plan)
 
 
+def _wanted(ext: str, images: tuple[str, ...] | None) -> bool:
+    """Whether read_shard returns a member with extension ``ext`` ("json", "front.jpg", ...):
+    the JSON always, an image if ``images`` names it (None: every image)."""
+    return ext == "json" or images is None or ext.split(".", 1)[0] in images
+
+
 def _open_checked(store: Store, shard: Shard):
     """The shard's file, open, once its size is the manifest's."""
     f = store.open(shard.name, "rb", block_size=1 << 22)
@@ -212,7 +219,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
     """:func:`read_shard` by the plan, window by window; from a window that differs from
     it, :func:`_read_members` (which re-reads the shard and yields only what is left)."""
     store = Store(shard.url)
-    wanted = [ext == "json" or images is None or ext.split(".", 1)[0] in images for exts in exp["members"] for ext in exts]
+    wanted = [_wanted(ext, images) for exts in exp["members"] for ext in exts]
     crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
     at, sizes, first, take = plan.at, plan.sizes.tolist(), plan.first, keep.tolist()
     # a window: the samples whose first header lies in one WINDOW-byte span of the file
@@ -283,7 +290,7 @@ def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
                 if not take or ext in skip_exts:
                     tar.skip(n)
                     continue
-                if images is not None and ext != "json" and ext.split(".", 1)[0] not in images:
+                if not _wanted(ext, images):
                     skip_exts.add(ext)
                     tar.skip(n)
                     continue
