@@ -17,8 +17,9 @@ from importlib import resources
 import pyarrow as pa
 
 SAMPLE_SCHEMA = "sample.v2.json"
-MANIFEST_SCHEMA = "manifest.v2.json"
-MANIFEST_SCHEMAS = {1: "manifest.v1.json", 2: "manifest.v2.json"}
+MANIFEST_SCHEMA = "manifest.v3.json"
+MANIFEST_SCHEMAS = {1: "manifest.v1.json", 2: "manifest.v2.json", 3: "manifest.v3.json"}
+VERSION_SCHEMA = "version.v1.json"
 
 
 @lru_cache(maxsize=None)
@@ -67,6 +68,9 @@ def errors(value, schema: dict, where: str = "$") -> list[str]:
             for i, v in enumerate(value):
                 out += errors(v, schema["items"], f"{where}[{i}]")
     if isinstance(value, dict):
+        if "propertyNames" in schema:
+            for k in value:
+                out += errors(k, schema["propertyNames"], f"{where} key {k!r}")
         for k in schema.get("required", []):
             if k not in value:
                 out.append(f"{where}: missing field {k!r}")

@@ -67,10 +67,18 @@ def tars(out) -> list[Path]:
     return sorted((Path(out) / "shards").glob("*.tar"))
 
 
-def tree_bytes(out) -> dict[str, bytes]:
-    """Every file of a shard folder except the lock: relative name -> bytes."""
+def tree_bytes(out, records: bool = True) -> dict[str, bytes]:
+    """Every file of a shard folder except the lock: relative name -> bytes. ``records=False``:
+    the version records without their time (what two identical runs share)."""
+    import json
+
     out = Path(out)
-    return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file() and p.name != "_lock.json"}
+    got = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file() and p.name != "_lock.json"}
+    if not records:
+        for k in [k for k in got if k.startswith("_versions/")]:
+            doc = json.loads(got[k])
+            got[k] = json.dumps({f: v for f, v in doc.items() if f not in ("time", "digest")}, sort_keys=True).encode()
+    return got
 
 
 # --- hostile bytes (tests/test_hostile_inputs.py, tests/test_images.py) --------------------
@@ -127,3 +135,17 @@ def synth_shards(root: Path, sav_frames: int, kitti_frames: int, sav_seed: int, 
     convert_sav(root / "sav", root / "sav_sh", Options("sav", shard_size=8), progress=False)
     convert_kitti(root / "kitti", root / "kitti_sh", Options("kitti", shard_size=8), progress=False)
     return {"sav": str(root / "sav_sh"), "kitti": str(root / "kitti_sh"), "root": str(root)}
+
+
+def rejects(out) -> list[dict]:
+    """Every rejects line of a shard folder's current version (its listed rejects files, in order)."""
+    import json
+
+    out = Path(out)
+    m = json.loads((out / "manifest.json").read_text())
+    return [json.loads(ln) for r in m["rejects"] for ln in (out / r["name"]).read_text().splitlines()]
+
+
+def n_rejected(m: dict) -> int:
+    """A version 3 manifest's rejects, objects and whole files together."""
+    return m["rejected"]["objects"] + m["rejected"]["files"]

@@ -33,7 +33,7 @@ def bench(tmp_path_factory):
 def test_bench_json_written(bench):
     result, out = bench
     data = json.loads((out / "bench.json").read_text())
-    assert set(data["results"]) == {"convert", "stream", "train", "memory"}
+    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append"}
     for k in ("platform", "cpu_count", "python", "torch"):
         assert k in data["machine"]
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
@@ -166,3 +166,12 @@ def test_table_rows_carry_the_per_round_spread(bench):
     assert len(conv) == 2 and all(r["per_round"] == f"{r['measured']:.3g}" for r in conv)
     floor = next(r for r in table if r["ratio_is"].startswith("floor/ours"))
     assert floor["per_round"] == f"{floor['measured']:.3g}"
+
+
+def test_append_rows(bench):
+    rows = bench[0]["results"]["append"]["rows"]
+    append, *opens = rows
+    assert _positive(append["ratio"]) and _positive(append["fresh_s"]) and len(append["rounds"]) == 1
+    # an append writes its shards and tables, one version record, and replaces the manifest: nothing else
+    assert append["written"]["records"] == 1 and append["written"]["data_files"] >= 2 and append["written"]["other"] == []
+    assert [r["met"] for r in opens] == [True, True]  # O(1) metadata reads, whatever the history

@@ -90,6 +90,8 @@ def test_quiet_and_the_summary(tmp_path, monkeypatch):
     monkeypatch.setattr(P, "INTERVAL_S", 0.0)  # would print a line per frame
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
     r = run("convert", "kitti", src, tmp_path / "o", "--workers", 1, "--quiet")
-    assert r.exit_code == 0 and r.output.splitlines()[0].startswith("kitti: 1 samples") and "obj/s" not in r.output
+    assert r.exit_code == 0 and "obj/s" not in r.output
+    assert r.output.splitlines() == [f"kitti: 1 sample (training: 1 sample in 1 shard) -> {tmp_path / 'o'}, version 1 (create)",
+                                     "rejected: 0 objects, 0 files; out of range: 0 samples"]
     r = run("synth", "sav", tmp_path / "s", "--frames", 2, "--size", "160x90", "-q")
     assert r.exit_code == 0 and "frame/s" not in r.output and r.output.startswith("sav: 2 frames")

@@ -9,7 +9,7 @@ import pytest
 import webdataset as wds
 from typer.testing import CliRunner
 
-from builders import car, kitti_tree, rows, tars, tree_bytes
+from builders import car, kitti_tree, n_rejected, rejects, rows, tars, tree_bytes
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
@@ -39,10 +39,10 @@ def real_out(tmp_path_factory):
 def test_real_manifest(real_out):
     m = json.loads((real_out / "manifest.json").read_text())
     schemas.validate(m, schemas.MANIFEST_SCHEMA)
-    assert m["format"] == "monobev-shards" and m["version"] == 2 and m["dataset"] == "kitti"
+    assert m["format"] == "monobev-shards" and m["version"] == 3 and m["commit"] == 1 and m["dataset"] == "kitti"
     # 000000: 1 Pedestrian; 000001: Truck Car Cyclist; 000002: Misc Car; 000003: Car; 000004: 2 Car; 000005: Pedestrian
     assert m["samples"] == 10 and m["splits"] == {"training": {"samples": 10, "shards": 1}}
-    assert m["rejected"] == 0 and m["dontcare"] == 4 + 2 + 5 + 4
+    assert m["rejected"] == {"objects": 0, "files": 0} and m["rejects"] == [] and m["dontcare"] == 4 + 2 + 5 + 4
     # 000001's Truck is 12.34 m long: L = (12.34 - 3.5) / 3.5 > 1, counted, not clipped
     assert m["out_of_range"]["L"] == 1 and m["out_of_range"]["samples"] == 1
 
@@ -101,10 +101,10 @@ def test_deterministic_bytes_any_worker_count(kitti_root, tmp_path):
         r = run("convert", "kitti", kitti_root, out, "--workers", workers, "--shard-size", 3)
         assert r.exit_code == 0, r.output
         outs.append(out)
-    first = tree_bytes(outs[0])
+    first = tree_bytes(outs[0], records=False)
     assert len(tars(outs[0])) >= 3  # several shards, frames never split
     for o in outs[1:]:
-        assert tree_bytes(o) == first
+        assert tree_bytes(o, records=False) == first  # the manifest too; a version record differs in its time only
     m = json.loads((outs[0] / "manifest.json").read_text())
     assert sum(s["samples"] for s in m["shards"]) == 10
     assert all(s["samples"] >= 3 for s in m["shards"][:-1])
@@ -126,7 +126,7 @@ def test_splits_and_classes(kitti_root, tmp_path):
     assert [p.name.rsplit("-", 1)[0] for p in tars(out)] == ["mine-000000", "train-000000", "val-000000"]
     rows = table(out)
     assert {r["class"] for r in rows} == {"Car", "Pedestrian"}  # 000002's Misc is filtered, not rejected
-    assert m["rejected"] == 0
+    assert n_rejected(m) == 0
     r = run("convert", "kitti", src, tmp_path / "o2", "--split", "nope")
     assert r.exit_code == 1 and "ImageSets/nope.txt: no such split list" in r.output
     r = run("convert", "kitti", src, tmp_path / "o3", "--classes", "Car,Bus")
@@ -189,9 +189,11 @@ def test_bad_input_skip_converts_the_rest(tmp_path, what, message):
     r = run("convert", "kitti", src, out, "--workers", 1, "--on-error", "skip")
     assert r.exit_code == 0, r.output
     m = json.loads((out / "manifest.json").read_text())
-    rejects = [json.loads(ln) for ln in (out / "rejects.jsonl").read_text().splitlines()]
-    assert m["rejected"] == len(rejects) >= 1
-    r0 = rejects[0]
+    got = rejects(out)
+    assert n_rejected(m) == len(got) >= 1
+    assert m["rejected"]["files"] == sum(1 for x in got if x["line"] is None)
+    rejects_ = got
+    r0 = rejects_[0]
     where = f"{r0['file']}:{r0['line']}" if r0["line"] else r0["file"]
     assert message in f"{where}: {r0['reason']}"  # the same one line --on-error fail prints
     keys = [row["key"] for row in table(out)]
@@ -271,7 +273,7 @@ def test_one_shard_keeps_every_worker_busy_with_the_same_bytes(kitti_root, tmp_p
     assert run("convert", "kitti", kitti_root, one, "--workers", 1).exit_code == 0  # no pool
     r = run("convert", "kitti", kitti_root, two, "--workers", 2)
     assert r.exit_code == 0, r.output
-    assert tree_bytes(one) == tree_bytes(two)
+    assert tree_bytes(one, records=False) == tree_bytes(two, records=False)
     # once the last part's result is in, the pool is told to wind down while the shard is written
     assert in_process_pool[-1] == ("shutdown", False)
     jobs = in_process_pool[:-1]
@@ -320,7 +322,7 @@ def test_the_last_shards_run_as_parts_after_the_whole_ones(tmp_path, in_process_
     assert not in_process_pool  # one worker: no pool
     r = run("convert", "kitti", src, two, "--workers", 2, "--shard-size", 4)
     assert r.exit_code == 0, r.output
-    assert tree_bytes(one) == tree_bytes(two) and len(tars(two)) == 4
+    assert tree_bytes(one, records=False) == tree_bytes(two, records=False) and len(tars(two)) == 4
     names = [name for name, _ in in_process_pool]
     # 4 shards of 2 frames: 2 whole, then the last 2 as their 2 parts each, then the wind-down
     assert names == ["task_and_sidecar"] * 2 + ["part_job"] * 4 + ["shutdown"]

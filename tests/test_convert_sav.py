@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from builders import rows as table_rows
+from builders import rejects, rows as table_rows
 from builders import sav_folder, sav_line, tars, tree_bytes
 from monobev_data import schemas
 from monobev_data.pipeline import convert as C
@@ -70,7 +70,7 @@ def test_recursive_folder_plan_and_determinism(tmp_path):
         r = run("convert", "sav", src, out, "--shard-size", 5, "--workers", w)
         assert r.exit_code == 0, r.output
         outs.append(out)
-    assert tree_bytes(outs[0]) == tree_bytes(outs[1])
+    assert tree_bytes(outs[0], records=False) == tree_bytes(outs[1], records=False)
     rows = table_rows(outs[0])
     assert len(rows) == 18 and len({r["key"] for r in rows}) == 18
     assert {r["frame"] for r in rows if r["source"] == "run_b/annotations.txt"} == {f"run_b/img/{i:06d}.jpg" for i in range(3)}
@@ -96,13 +96,13 @@ def test_bad_lines_skip_and_fail(tmp_path):
     assert r.output.strip().splitlines()[-1].endswith("annotations.txt:2: frontal frame path '../outside.jpg' escapes the source folder")
     r = run("convert", "sav", src, out, "--workers", 1, "--on-error", "skip")
     assert r.exit_code == 0, r.output
-    rejects = [json.loads(ln) for ln in (out / "rejects.jsonl").read_text().splitlines()]
-    assert [x["line"] for x in rejects] == [2, 3, 5, 4, 6]
-    reasons = " | ".join(x["reason"] for x in rejects)
+    got = rejects(out)
+    assert [x["line"] for x in got] == [2, 3, 5, 4, 6]
+    reasons = " | ".join(x["reason"] for x in got)
     for frag in ("escapes the source folder", "inverted", "expected 14 comma-separated fields", "frontal frame missing.jpg: file not found", "is empty after clipping"):
         assert frag in reasons
     m = json.loads((out / "manifest.json").read_text())
-    assert m["samples"] == 1 and m["rejected"] == 5
+    assert m["samples"] == 1 and m["rejected"] == {"objects": 5, "files": 0}
 
 
 def test_plan_streams_large_annotation_file_in_bounded_units(tmp_path):

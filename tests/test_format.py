@@ -114,7 +114,7 @@ def _samples(tmp_path, n: int = 7) -> list[dict]:
 
 def _written(tmp_path, name: str, fill) -> tuple[dict, bytes, bytes]:
     """(record, tar bytes, table bytes) of a shard that ``fill(writer)`` filled."""
-    from monobev_data.pipeline.format.manifest import staged, tar_staging
+    from monobev_data.pipeline.format.layout import staged, tar_staging
     from monobev_data.pipeline.format.shards import ShardWriter
     from monobev_data.pipeline.storage.store import Store
 
@@ -122,7 +122,7 @@ def _written(tmp_path, name: str, fill) -> tuple[dict, bytes, bytes]:
     w = ShardWriter(out, "training", 0)
     fill(w)
     rec = w.close()
-    return rec, out.read_bytes(tar_staging(out, rec["name"])), out.read_bytes(staged(rec["table"]["name"]))
+    return rec, out.read_bytes(tar_staging(out.local, rec["name"])), out.read_bytes(staged(rec["table"]["name"]))
 
 
 def test_a_shard_from_parts_is_the_shard_written_sample_by_sample(tmp_path):

@@ -17,7 +17,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-from builders import CALIB, car, cut_jpeg, cut_png, image, jpeg_with_size, kitti_tree, png_header_only, png_without_last_idat, sav_folder, sav_line
+from builders import CALIB, car, cut_jpeg, cut_png, image, jpeg_with_size, kitti_tree, n_rejected, png_header_only, png_without_last_idat, rejects, sav_folder, sav_line
 from monobev_data.pipeline.cli import app
 
 BOM = b"\xef\xbb\xbf"
@@ -252,8 +252,7 @@ CASES = {
 
 
 def _sav_frames_are(tmp, frames):
-    rows = [json.loads(ln) for ln in (tmp / "out" / "rejects.jsonl").read_text().splitlines()]
-    assert rows == []
+    assert rejects(tmp / "out") == []
     assert sorted(r["frame"] for r in pq.read_table(tmp / "out" / "tables").to_pylist()) == frames
 
 
@@ -278,10 +277,10 @@ def test_hostile_input(case, tmp_path):
     if callable(want):
         want(tmp_path)
         return
-    if (tmp_path / "out").exists():
-        manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())
-        for k, v in want.items():
-            assert manifest[k] == v, (k, manifest[k])
-        rejects = [json.loads(ln) for ln in (tmp_path / "out" / "rejects.jsonl").read_text().splitlines()]
-        assert len(rejects) == manifest["rejected"]
-        assert all(r["file"] and r["reason"] and "\n" not in r["reason"] for r in rejects)
+    manifest = json.loads((tmp_path / "out" / "manifest.json").read_text())  # every "ok" row converts into OUT
+    for k, v in want.items():
+        got = n_rejected(manifest) if k == "rejected" else manifest[k]
+        assert got == v, (k, got)
+    got = rejects(tmp_path / "out")
+    assert len(got) == n_rejected(manifest)
+    assert all(r["file"] and r["reason"] and "\n" not in r["reason"] for r in got)

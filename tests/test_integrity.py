@@ -79,16 +79,18 @@ def test_killed_rerun_keeps_the_committed_dataset(tmp_path):
             break
         os.killpg(p.pid, signal.SIGKILL)
         p.wait()
-        m = json.loads((out / "manifest.json").read_text())
-        if m["options"]["quality"] == 70:
-            break  # the re-run got past its commit point: a new committed dataset, also whole
+        if (out / "_versions/00000002.json").exists():
+            assert run("verify", out, "--repair").exit_code == 0  # killed past its commit point: finished
+            assert json.loads((out / "manifest.json").read_text())["options"]["quality"] == 70
+            break  # a new committed version, also whole
         assert run("verify", out).exit_code == 0  # uncommitted files are noted, not errors
         assert keys_and_bytes(out) == samples
         assert len(rows(out)) == 90  # a stock reader of tables/ sees the committed rows only
 
 
 def test_a_second_writer_is_refused_with_one_line(kitti, committed):
-    fd = os.open(committed / "_lock.json", os.O_RDWR)
+    assert not (committed / "_lock.json").exists()  # there only while a run writes
+    fd = os.open(committed / "_lock.json", os.O_RDWR | os.O_CREAT)
     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     os.pwrite(fd, json.dumps({"host": "elsewhere", "pid": 4242, "since": "2026-12-14T00:00:00+00:00"}).encode(), 0)
     try:
@@ -98,14 +100,14 @@ def test_a_second_writer_is_refused_with_one_line(kitti, committed):
     err = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
     assert r.exit_code == 1 and len(err) == 1 and "another conversion is writing this folder (host elsewhere, pid 4242" in err[0]
     assert run("convert", "kitti", kitti, committed, "--workers", 1, "--shard-size", 4).exit_code == 0  # released: fine
+    assert not (committed / "_lock.json").exists()
 
 
-def test_a_run_writing_other_splits_is_refused(kitti, committed):
-    (kitti / "ImageSets").mkdir()
-    (kitti / "ImageSets/val.txt").write_text("000001\n")
+def test_a_run_of_another_dataset_kind_is_refused(committed, tmp_path):
+    src = sav_folder(tmp_path / "s", [sav_line("000000.jpg", "000000_b.jpg")])
     before = tree_bytes(committed)
-    r = run("convert", "kitti", kitti, committed, "--split", "val", "--workers", 1)
-    assert r.exit_code == 1 and "holds a committed kitti dataset with splits training; this run writes kitti splits val" in r.output
+    r = run("convert", "sav", src, committed, "--workers", 1)
+    assert r.exit_code == 1 and "holds a kitti dataset; this run writes sav" in r.output
     assert tree_bytes(committed) == before
 
 
@@ -116,8 +118,10 @@ def test_reconvert_with_another_shard_size_leaves_no_stale_files(kitti, committe
     assert r.exit_code == 0, r.output
     m = json.loads((committed / "manifest.json").read_text())
     listed = {n for s in m["shards"] for n in (s["name"], s["table"]["name"])}
-    on_disk = {str(p.relative_to(committed)) for p in committed.rglob("*") if p.suffix in (".tar", ".parquet")}
+    on_disk = {str(p.relative_to(committed)) for d in ("shards", "tables") for p in (committed / d).iterdir()}
     assert on_disk == listed and len(m["shards"]) == 6
+    history = {str(p.relative_to(committed / "_history")) for p in (committed / "_history").rglob("*") if p.is_file()}
+    assert len(history) == 6 and not history & listed  # version 1's files: there until a vacuum
     assert len(rows(committed)) == 12 == m["samples"]  # the stock reader sees each row once
     assert not (committed / "_staging").exists() and run("verify", committed).exit_code == 0
 
@@ -203,7 +207,7 @@ def test_malformed_manifests_are_one_line(committed, edit, message):
         r = run(*cmd)
         err = [ln for ln in r.output.splitlines() if ln.startswith("error:")]
         assert r.exit_code == 1 and len(err) == 1 and "Traceback" not in r.output, r.output
-        assert err[0].startswith(f"error: {committed / 'manifest.json'}: not a valid version 2 manifest") or "listed twice" in err[0]
+        assert err[0].startswith(f"error: {committed / 'manifest.json'}: not a valid version 3 manifest") or "listed twice" in err[0]
     with pytest.raises(ValueError, match=message):
         open_dataset(str(committed))
 
@@ -216,7 +220,7 @@ def test_a_binary_manifest_is_one_line(committed):
 
 def test_version_1_folders_are_still_read(committed, tmp_path):
     """A folder written by format version 1: shards and tables flat in OUT, null fields in
-    the JSON, no member digests. Readers and verify take it; a new run replaces it."""
+    the JSON, no member digests. Readers and verify take it; a run into it is refused."""
     m = json.loads((committed / "manifest.json").read_text())
     v1 = tmp_path / "v1"
     v1.mkdir()
@@ -232,12 +236,15 @@ def test_version_1_folders_are_still_read(committed, tmp_path):
                        "table": {"name": f"{stem}.parquet", "rows": s["samples"], "bytes": len(tb), "sha256": hashlib.sha256(tb).hexdigest()}})
     v1m = {k: m[k] for k in ("format", "dataset", "tool_version", "splits", "samples", "normalization", "top_box_frames",
                              "rejected", "out_of_range", "dontcare", "options")}
-    v1m.update(version=1, sample_schema="monobev-sample/1", shards=shards)
+    v1m.update(version=1, sample_schema="monobev-sample/1", shards=shards, rejected=sum(m["rejected"].values()))
+    v1m["options"] = {k: v for k, v in m["options"].items() if k != "max_pixels"}
     (v1 / "manifest.json").write_text(json.dumps(v1m))
     assert keys_and_bytes(v1) == keys_and_bytes(committed)
     assert run("verify", v1).exit_code == 0
     r = run("head", v1, "-n", 2)
     assert r.exit_code == 0 and len(r.output.splitlines()) == 2
+    r = run("convert", "kitti", tmp_path / "k", v1, "--workers", 1)
+    assert r.exit_code == 1 and "holds a format version 1 dataset: convert into a new folder" in r.output
 
 
 # --- object storage fails fast and clean; workers die with their driver ----------------------
@@ -318,3 +325,35 @@ def test_a_changed_table_is_refused_by_every_reader(committed):
         assert r.exit_code == 1 and "Traceback" not in r.output, (cmd, r.output)
     r = run("stats", committed)
     assert r.output.strip() == f"error: {table}: table does not match the manifest (changed or torn)"
+
+
+def test_a_bad_split_name_is_refused_before_out_is_touched(tmp_path):
+    src = sav_folder(tmp_path / "s", [sav_line("000000.jpg", "000000_b.jpg")])
+    out = tmp_path / "out"
+    r = run("convert", "sav", src, out, "--split", "x" * 300)
+    assert r.exit_code == 1 and r.output.strip() == "error: split name 'xxxxxxxxxxxxxxxxxxxx'... is 300 characters long (at most 64)"
+    assert not out.exists()
+    (tmp_path / ("y" * 70 + ".txt")).write_text("000000\n")
+    r = run("convert", "kitti", kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 60, 50)]}), out,
+            "--split-file", tmp_path / ("y" * 70 + ".txt"))
+    assert r.exit_code == 1 and "is 70 characters long (at most 64)" in r.output and not out.exists()
+
+
+def test_the_interrupt_line_counts_every_staged_shard(tmp_path, monkeypatch):
+    """Ctrl-C while the driver has not yet taken a finished task: the count is what --resume keeps."""
+    from monobev_data.pipeline.convert import run as R
+
+    src = kitti_tree(tmp_path / "k", {f"{i:06d}": [car(5, 5, 60, 50)] for i in range(4)})
+    real = R.run_local
+
+    def interrupted(src_, out_, todo, opts, workers, done, progress):
+        for t in todo[:3]:  # three tasks finish (their sidecars are written) ...
+            real(src_, out_, [t], opts, 1, lambda *a: None, progress)
+        raise KeyboardInterrupt  # ... before the driver records any of them
+
+    monkeypatch.setattr(R, "run_local", interrupted)
+    r = run("convert", "kitti", src, tmp_path / "out", "--workers", 1, "--shard-size", 1)
+    assert r.exit_code == 130 and "interrupted: 3 of 4 shards finished and kept" in r.output
+    monkeypatch.setattr(R, "run_local", real)
+    r = run("convert", "kitti", src, tmp_path / "out", "--workers", 1, "--shard-size", 1, "--resume")
+    assert r.exit_code == 0 and "resume: kept 3 finished shards, wrote 1" in r.output, r.output

@@ -42,4 +42,4 @@ def test_readme_readers_snippet(tmp_path, monkeypatch):
     assert crops[0]["json"]["location"] is not None and crops[-1]["json"]["dataset"] == "sav"
     samples = list(ns["stream"])
     assert len(samples) == 14 and samples[0]["front.jpg"].shape == (224, 224, 3) and "top.jpg" in samples[-1]
-    assert ns["manifest"]["version"] == 2 and ns["manifest"]["samples"] == 8
+    assert ns["manifest"]["version"] == 3 and ns["manifest"]["samples"] == 8

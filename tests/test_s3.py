@@ -32,11 +32,18 @@ def test_convert_to_s3_same_bytes_as_local_and_verified(kitti_src, tmp_path, s3_
     fs = fsspec.filesystem("s3")
     here = tree_bytes(local)
     there = {p[len(remote) - 4:]: fs.cat_file(p) for p in sorted(fs.find(remote[5:]))}
-    assert set(there) == set(here) | {"_lock.json"} - {"_lock.json"}  # the lock is gone once the run ends
+    assert set(there) == set(here)  # the lock and the staging area are gone once the run ends
     for n in here:
-        assert there[n] == here[n], n
+        if not n.startswith("_versions/"):
+            assert there[n] == here[n], n
+    rec_here, rec_there = (json.loads(x["_versions/00000001.json"]) for x in (here, there))
+    assert set(rec_there["etags"]) == {s["name"] for s in json.loads(here["manifest.json"])["shards"]}
+    for rec in (rec_here, rec_there):  # the records differ in their time and the uploads' ETags only
+        for k in ("time", "digest", "etags"):
+            rec.pop(k)
+    assert rec_here == rec_there
     r = run("verify", remote)
-    assert r.exit_code == 0 and "ok: 7 files checked" in r.output, r.output
+    assert r.exit_code == 0 and "ok: version 1, 7 files checked" in r.output, r.output
     # corrupt one shard in the bucket: verify names it and fails
     m = json.loads(here["manifest.json"])
     fs.pipe_file(f"{remote[5:]}/{m['shards'][1]['name']}", b"not a tar")

@@ -15,6 +15,7 @@ from typer.testing import CliRunner
 from builders import sav_folder, sav_line, tars, tree_bytes
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.format.manifest import digest_of
 
 runner = CliRunner()
 CLI = [sys.executable, "-m", "monobev_data"]
@@ -25,7 +26,7 @@ def run(*args):
 
 
 def files(out: Path) -> dict[str, bytes]:
-    return tree_bytes(out)
+    return tree_bytes(out, records=False)
 
 
 @pytest.fixture(scope="module")
@@ -142,6 +143,14 @@ def test_verify_reports_extra_and_count_mismatch(src, tmp_path):
     m = json.loads((out / "manifest.json").read_text())
     m["shards"][0]["samples"] += 1
     (out / "manifest.json").write_text(json.dumps(m))
+    r = run("verify", out)  # an edited count: the manifest's own digest refuses it
+    assert r.exit_code == 1 and r.output.strip().endswith("content does not match its digest (the manifest was changed or is corrupt)")
+    # a forger who keeps the totals and the digest consistent still meets the table's row count
+    m["shards"][0]["table"]["rows"] += 1
+    m["samples"] += 1
+    m["splits"]["train"]["samples"] += 1
+    m["digest"] = digest_of(m)
+    (out / "manifest.json").write_text(json.dumps(m))
     r = run("verify", out)
     assert r.exit_code == 1
     # frames of 3 lines, shard size 50: the first shard closes at 51 samples
@@ -202,7 +211,7 @@ from torch.utils.data import DataLoader
 from monobev_data.pipeline.format.stream import open_dataset
 start_opencv_pool()
 streamed = sum(1 for _ in DataLoader(open_dataset(out + "/one"), batch_size=None, num_workers=2, multiprocessing_context="fork"))
-print(one["samples"], len(many["shards"]), streamed)
+print(one.manifest["samples"], len(many.manifest["shards"]), streamed)
 """
 
 

@@ -29,7 +29,7 @@ def test_torchrun_two_ranks(tmp_path):
         pytest.skip("torchrun not installed")
     synth_io.write_sav(tmp_path / "sav", 6, seed=5, size=(320, 180))
     # several shards, so each rank streams its own (uneven) share
-    m = convert_sav(tmp_path / "sav", tmp_path / "sh", Options("sav", shard_size=3), progress=False)
+    m = convert_sav(tmp_path / "sav", tmp_path / "sh", Options("sav", shard_size=3), progress=False).manifest
     out = tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     with socket.socket() as sock:  # a free port: parallel test runs must not share a rendezvous

@@ -73,10 +73,30 @@ def fail():
         raise typer.Exit(EXIT_FAILED) from None
 
 
-def report(out: str, manifest: dict) -> None:
-    """The short summary printed after a conversion."""
-    splits = ", ".join(f"{k}: {v['samples']} samples in {v['shards']} shards" for k, v in sorted(manifest["splits"].items()))
-    oor = manifest["out_of_range"]
-    typer.echo(f"{manifest['dataset']}: {manifest['samples']} samples ({splits}) -> {out}")
-    typer.echo(f"rejected: {manifest['rejected']}  out of range: {oor['samples']} samples "
-               f"({', '.join(f'{k} {v}' for k, v in oor.items() if k != 'samples' and v)})")
+def plural(n: int, word: str) -> str:
+    """``1 shard``, ``2 shards``."""
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def report(out: str, rep, resume: bool = False) -> None:
+    """The short summary printed after a conversion (``rep``: a :class:`~..convert.run.Report`)."""
+    m = rep.manifest
+    if rep.staged_before and not resume:
+        typer.echo(f"note: {plural(rep.staged_before, 'shard')} an earlier run staged in {out} were redone "
+                   "(--resume keeps those whose inputs and options still match)", err=True)
+    if rep.operation == "none":
+        why = (f"every frame of SRC is committed already ({plural(rep.skipped_duplicates, 'frame')} skipped)"
+               if rep.skipped_duplicates else "the run gave exactly the committed shards")
+        typer.echo(f"nothing to commit: {why}; {out} stays at version {m.get('commit', 0)}")
+        return
+    splits = ", ".join(f"{k}: {plural(v['samples'], 'sample')} in {plural(v['shards'], 'shard')}"
+                       for k, v in sorted(m["splits"].items()))
+    typer.echo(f"{m['dataset']}: {plural(m['samples'], 'sample')} ({splits}) -> {out}, version {m['commit']} ({rep.operation})")
+    if resume:
+        typer.echo(f"resume: kept {plural(rep.kept, 'finished shard')}, wrote {rep.written}")
+    if rep.skipped_duplicates:
+        typer.echo(f"skipped {plural(rep.skipped_duplicates, 'frame')} already committed (--on-duplicate skip)")
+    oor, rej = m["out_of_range"], m["rejected"]
+    fields = ", ".join(f"{k} {v}" for k, v in oor.items() if k != "samples" and v)
+    typer.echo(f"rejected: {plural(rej['objects'], 'object')}, {plural(rej['files'], 'file')}; "
+               f"out of range: {plural(oor['samples'], 'sample')}" + (f" ({fields})" if fields else ""))

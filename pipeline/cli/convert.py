@@ -33,6 +33,10 @@ RayAddress = Annotated[Optional[str], typer.Option(help="Ray cluster address (de
 BreakLock = Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if another run's lock file is there (that run was killed).")]
 IoTimeout = Annotated[float, typer.Option(min=0.1, help="Seconds one storage operation may keep retrying connection errors before failing.")]
 MaxPixels = Annotated[int, typer.Option(min=1, help="Refuse source frames larger than this (width x height, read from the header before decoding).")]
+Append = Annotated[bool, typer.Option(help="Add SRC's frames to OUT's dataset as a new version (the committed files stay untouched) instead of replacing its shard list.")]
+OnDuplicateChoice = choices("OnDuplicateChoice", "fail", "skip")
+OnDuplicate = Annotated[OnDuplicateChoice, typer.Option(help="--append and a key OUT has committed already: fail (one line naming it and its version) or skip those frames.")]
+RetryOnConflict = Annotated[bool, typer.Option(help="Another writer holds OUT, or commits first: wait for it, then commit on top of its version.")]
 
 
 def _classes(text: Optional[str]):
@@ -43,13 +47,13 @@ def _classes(text: Optional[str]):
     return names
 
 
-def _convert(fn, src, out, opts_args, run_kw, io_timeout, quiet_flag) -> None:
+def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> None:
     old = os.environ.get(IO_TIMEOUT_ENV)
     os.environ[IO_TIMEOUT_ENV] = str(io_timeout)  # read by every Store, in this process and in its workers
     try:
         with quiet(quiet_flag), fail():
             try:
-                manifest = fn(src, out, C.Options(*opts_args), **run_kw)
+                rep = fn(src, out, C.Options(**opts), **run)
             except Interrupted as e:
                 typer.echo(str(e), err=True)
                 raise typer.Exit(130) from None
@@ -58,15 +62,16 @@ def _convert(fn, src, out, opts_args, run_kw, io_timeout, quiet_flag) -> None:
             os.environ.pop(IO_TIMEOUT_ENV, None)
         else:
             os.environ[IO_TIMEOUT_ENV] = old
-    report(out, manifest)
+    report(out, rep, resume=run["resume"])
 
 
-def _run(workers, executor, ray_address, resume, break_lock, quiet_flag) -> dict:
+def _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry) -> dict:
     workers = workers or default_workers()
     if workers == 1 and executor.value == "local":
         worker_setup()  # this process converts every frame itself: set it up as a pool worker is
-    return {"workers": workers, "executor": executor.value, "ray_address": ray_address,
-            "resume": resume, "break_lock": break_lock, "progress": not quiet_flag}
+    return {"workers": workers, "executor": executor.value, "ray_address": ray_address, "resume": resume,
+            "break_lock": break_lock, "progress": not quiet_flag, "append": append, "on_duplicate": on_duplicate.value,
+            "retry_on_conflict": retry}
 
 
 @app.command("kitti")
@@ -87,14 +92,19 @@ def kitti_cmd(
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
+    append: Append = False,
+    on_duplicate: OnDuplicate = OnDuplicateChoice.fail,
+    retry_on_conflict: RetryOnConflict = False,
     quiet_flag: Quiet = False,
 ):
     """Convert a KITTI object tree: one 224x224 crop and annotation per labeled object."""
     keep = _classes(classes)
     names = [s.strip() for s in split.split(",") if s.strip()] if split else None
     _convert(lambda s, o, opts, **kw: C.convert_kitti(s, o, opts, splits=names, split_files=split_file, **kw), src, out,
-             ("kitti", keep, shard_size, on_error.value, image_format.value, quality, max_pixels),
-             _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)
+             dict(dataset="kitti", classes=keep, shard_size=shard_size, on_error=on_error.value,
+                  image_format=image_format.value, quality=quality, max_pixels=max_pixels),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict),
+             io_timeout, quiet_flag)
 
 
 @app.command("sav")
@@ -113,9 +123,14 @@ def sav_cmd(
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
+    append: Append = False,
+    on_duplicate: OnDuplicate = OnDuplicateChoice.fail,
+    retry_on_conflict: RetryOnConflict = False,
     quiet_flag: Quiet = False,
 ):
     """Convert SAV annotations: frontal and bird's-eye 224x224 crops per vehicle line."""
     _convert(lambda s, o, opts, **kw: C.convert_sav(s, o, opts, split=split, **kw), src, out,
-             ("sav", None, shard_size, on_error.value, image_format.value, quality, max_pixels),
-             _run(workers, executor, ray_address, resume, break_lock, quiet_flag), io_timeout, quiet_flag)
+             dict(dataset="sav", shard_size=shard_size, on_error=on_error.value, image_format=image_format.value,
+                  quality=quality, max_pixels=max_pixels),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict),
+             io_timeout, quiet_flag)

@@ -17,7 +17,7 @@ import typer
 
 from ..convert import Options, convert_kitti, convert_sav
 from ..format import tables
-from ..format.manifest import read_manifest
+from ..format.versions import read_version
 from ..storage.store import Store
 from ..synth.writers import write_kitti, write_sav
 from ..eval import top_view
@@ -103,7 +103,7 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
     results = {}
 
     def batch(data: str, split: str | None) -> int:
-        m = read_manifest(Store(data))
+        m = read_version(Store(data))
         return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
 
     echo(f"pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
@@ -161,12 +161,13 @@ def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 
     summary = {}
     for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {}),
                               ("sav_val", convert_sav, sv, {"split": "val"})):
-        m = fn(src, out / f"shards_{name}", Options(name.split("_")[0]), workers=workers, progress=False, **kw)
+        m = fn(src, out / f"shards_{name}", Options(name.split("_")[0]), workers=workers, progress=False, **kw).manifest
         summary[name] = {"samples": m["samples"], "shards": len(m["shards"]), "splits": {k: v["samples"] for k, v in m["splits"].items()},
                          "rejected": m["rejected"], "out_of_range": m["out_of_range"]["samples"]}
         echo(f"{name:5}: {m['samples']:5d} samples in {len(m['shards'])} shards "
              f"({', '.join(f'{k} {v}' for k, v in summary[name]['splits'].items())}), "
-             f"rejected {m['rejected']}, out of range {m['out_of_range']['samples']}")
+             f"rejected {m['rejected']['objects']} objects and {m['rejected']['files']} files, "
+             f"out of range {m['out_of_range']['samples']}")
     pics = pictures(out, ks, out / "shards_kitti", ss, out / "shards_sav")
     if train:
         ev = train_and_evaluate(out, epochs, echo)

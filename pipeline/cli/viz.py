@@ -18,6 +18,7 @@ from ..sources import crops
 from ..sources.images import decode_rgb
 from ..viz import plots
 from .common import fail
+from .shards import Version
 
 CANVAS_GREY = 96  # what no stored crop covers, in frames rebuilt from crops
 # Columns `stats` reads: the histograms' and the range report's (not the whole table).
@@ -32,7 +33,7 @@ def _paste(canvas: np.ndarray, crop: np.ndarray, window) -> None:
         canvas[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_AREA)
 
 
-def _canvas_from_crops(url: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarray | None]:
+def _canvas_from_crops(url: str, rows: list[dict], version: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """No source frame at hand: each stored crop pasted back into its window on grey.
 
     Returns (frontal (H, W, 3), SAV bird's-eye (H, W, 3) or None). The bird's-eye frame's
@@ -48,7 +49,8 @@ def _canvas_from_crops(url: str, rows: list[dict]) -> tuple[np.ndarray, np.ndarr
     bev = np.full((h, w, 3), CANVAS_GREY, np.uint8) if sav else None
     want = {r["key"]: r for r in rows}
     splits = {r["split"] for r in rows}
-    for item in open_dataset(url, splits.pop() if len(splits) == 1 else None, images=("front", "top") if sav else ("front",)):
+    for item in open_dataset(url, splits.pop() if len(splits) == 1 else None, images=("front", "top") if sav else ("front",),
+                             version=version):
         r = want.pop(item["__key__"], None)
         if r is None:
             continue
@@ -75,13 +77,14 @@ def show_cmd(
     out: Annotated[Path, typer.Option(dir_okay=False, help="PNG to write.")],
     src: Annotated[Optional[str], typer.Option(help="Source folder for the full frames when PATH is a shard dataset.")] = None,
     predictions: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="predictions.parquet from `predict`: drawn in blue, tagged with the ground truth's object index.")] = None,
+    version: Version = None,
 ):
     """The frontal frame with its 2D boxes beside its bird's-eye view (paper Figs. 6-7):
     the KITTI 80 m x 100 m grid with 3D footprints, or the real SAV bird's-eye frame."""
     with fail():
         bev, note = None, ""
         if tables.is_dataset(path):
-            table = tables.read_table(path)
+            table = tables.read_table(path, version=version)
             rows = table.filter(pc.equal(table["frame"], frame)).to_pylist()
             if not rows:
                 raise ValueError(f"{path}: no samples of frame {frame!r}")
@@ -91,7 +94,7 @@ def show_cmd(
                 if sf.birdseye is not None:
                     bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
             else:
-                img, bev = _canvas_from_crops(path, rows)
+                img, bev = _canvas_from_crops(path, rows, version)
                 note = "rebuilt from the stored top crops" if bev is not None else ""
         else:
             sf = frame_rows_from_source(path, frame)
@@ -115,11 +118,12 @@ def stats_cmd(
     url: Annotated[str, typer.Argument(help="A shard dataset (folder or URL with manifest.json).")],
     plots_dir: Annotated[Optional[Path], typer.Option("--plots", file_okay=False, help="Write the Figure 4 histograms (per class) here.")] = None,
     split: Annotated[Optional[str], typer.Option(help="Only this split.")] = None,
+    version: Version = None,
 ):
     """Distributions per class (paper Fig. 4: x, y, z, yaw, w, l, h with Eq. 1's window;
     SAV: distance, yaw) and the share of normalised values outside [-1, 1]."""
     with fail():
-        rows = tables.read_table(url, split, columns=STATS_COLUMNS).to_pylist()
+        rows = tables.read_table(url, split, columns=STATS_COLUMNS, version=version).to_pylist()
     typer.echo(f"{len(rows)} samples")
     typer.echo(f"{'field':8} {'known':>7} {'outside':>8} {'share':>7}   (normalised values outside [-1, 1])")
     for r in plots.range_report(rows):

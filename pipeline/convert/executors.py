@@ -20,6 +20,7 @@ import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, as_completed, wait
 
+from ..format import layout as L
 from ..format import manifest as M
 from ..format.shards import warm_arrow
 from ..sources.images import opencv_fork_safe, worker_setup
@@ -37,7 +38,7 @@ def leave_sidecar(out: Store, task: Task, opts: Options, result: TaskResult) -> 
     """Write a finished task's sidecar (the proof it finished) into the staging area;
     returns the result as plain data for ``done``."""
     doc = {"version": M.SIDECAR_VERSION, "fingerprint": task.fingerprint(opts), "result": result.to_json()}
-    out.write_bytes(M.sidecar_name(M.shard_stem(task.split, task.index)), canonical_json(doc))
+    out.write_bytes(L.sidecar_name(L.shard_stem(task.split, task.index)), canonical_json(doc))
     return doc["result"]
 
 

@@ -127,19 +127,20 @@ def _staged_bytes(read: list[tuple]) -> tuple[bytes, tuple]:
     return bytes(blob), tuple(spans)
 
 
-def _cut(units, split: str, shard_size: int, merge=tuple, stage=None) -> list[Task]:
+def _cut(units, split: str, shard_size: int, merge=tuple, stage=None, start: int = 0) -> list[Task]:
     """``units``: (unit, candidate objects, digest bytes of its inputs, what was read for
-    it as (file, first byte, bytes, whole file?) or None) in order -> tasks.
+    it as (file, first byte, bytes, whole file?) or None) in order -> tasks, numbered from
+    ``start`` (an append continues its split's numbering).
     ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined).
     ``stage(split, index, blob) -> name``: keeps a task's read bytes for it (see Task.cache)."""
     tasks, cur, counts, read, n, h = [], [], [], [], 0, hashlib.sha256()
 
     def close():
-        cache = ()
+        cache, index = (), start + len(tasks)
         if stage is not None and read:
             blob, spans = _staged_bytes(read)
-            cache = (stage(split, len(tasks), blob), spans)
-        tasks.append(Task(split, len(tasks), merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge), cache))
+            cache = (stage(split, index, blob), spans)
+        tasks.append(Task(split, index, merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge), cache))
 
     for unit, count, digest, got in units:
         cur.append(unit)
@@ -194,7 +195,9 @@ def _count_candidates(data, allowed: set[str]) -> int:
     return sum(1 for ln in text.splitlines() if (t := ln.split()) and t[0] in allowed)
 
 
-def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512, stage=None) -> list[Task]:
+def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512, stage=None,
+               first: dict[str, int] | None = None) -> list[Task]:
+    """Tasks of every split's frames, in split order; ``first``: split -> its first shard index."""
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
     stats = InputStats(src)
     tasks = []
@@ -213,7 +216,7 @@ def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: i
                     yield (f, _count_candidates(label, allowed), digest + stats(names["image"]) + stats(names["calib"]),
                            (names["label"], 0, label, True) if ok else None)
 
-        tasks += _cut(units(), split, opts.shard_size, stage=stage)
+        tasks += _cut(units(), split, opts.shard_size, stage=stage, start=(first or {}).get(split, 0))
     return tasks
 
 
@@ -264,7 +267,12 @@ def _merge_ranges(units: tuple) -> tuple:
     return tuple(out)
 
 
-def plan_sav(src: Store, files: list[str], split: str, opts: Options, stage=None) -> list[Task]:
+def plan_sav(src: Store, files: list[str], split: str, opts: Options, stage=None, first: int = 0,
+             keep=None) -> list[Task]:
+    """Tasks of the annotation files' frame groups, numbered from ``first``; ``keep(group)``
+    (an append's duplicate check) may leave groups out."""
     stats = InputStats(src)
     groups = (g for rel in files for g in sav_frame_groups(src, rel, stats))
-    return _cut(groups, split, opts.shard_size, _merge_ranges, stage)
+    if keep is not None:
+        groups = filter(keep, groups)
+    return _cut(groups, split, opts.shard_size, _merge_ranges, stage, start=first)

@@ -10,7 +10,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
-from ..format.manifest import shard_stem
+from ..format.layout import shard_stem
 from ..format.shards import ShardWriter, encode_sample
 from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import Store
@@ -24,6 +24,7 @@ class TaskResult:
     rejects: list[dict] = field(default_factory=list)
     out_of_range: dict = field(default_factory=dict)
     dontcare: int = 0
+    etag: str | None = None  # object stores: the tar's ETag after its upload
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -222,7 +223,7 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None)
     except BaseException:
         writer.abort()
         raise
-    return TaskResult(writer.close(), reject.items, dict(oor), dontcare)
+    return TaskResult(writer.close(), reject.items, dict(oor), dontcare, writer.etag)
 
 
 def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, report=None) -> PartResult:
@@ -254,4 +255,4 @@ def assemble(out_url: str, task: Task, parts) -> TaskResult:
     except BaseException:
         writer.abort()
         raise
-    return TaskResult(writer.close(), rejects, dict(oor), dontcare)
+    return TaskResult(writer.close(), rejects, dict(oor), dontcare, writer.etag)

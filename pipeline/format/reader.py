@@ -26,7 +26,7 @@ import numpy as np
 from ..errors import InputError
 from ..storage.store import Store
 from .shards import header_checksum, member_digest, tar_end, tar_headers
-from .tables import checked_table
+from .tables import checked_table, open_listed
 
 
 @dataclass(frozen=True)
@@ -206,7 +206,7 @@ def _wanted(ext: str, images: tuple[str, ...] | None) -> bool:
 
 def _open_checked(store: Store, shard: Shard):
     """The shard's file, open, once its size is the manifest's."""
-    f = store.open(shard.name, "rb", block_size=1 << 22)
+    f = open_listed(store, shard.name, block_size=1 << 22)
     size = getattr(f, "size", None)
     size = store.size(shard.name) if size is None else size
     if size != shard.bytes:

@@ -25,7 +25,8 @@ from monobev_data import schemas
 
 from ..storage.files import HashingWriter, canonical_json
 from ..storage.store import Store
-from .manifest import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
+from .commit import upload_note
+from .layout import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
 
 
 try:  # zlib's CRC-32, with SIMD: 0.3 instead of 5.2 us on a 20 KB crop (measured), the same values
@@ -215,6 +216,7 @@ class ShardWriter:
         self._tables: list[pa.Table] = []  # the rows before them, in order (rows_table's)
         self._keys: set[str] = set()
         self._validate = validate
+        self.etag: str | None = None  # object stores: the uploaded tar's ETag, once closed (resume compares it)
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
         first = not self._keys
@@ -273,7 +275,11 @@ class ShardWriter:
             os.chmod(self._tmp, 0o644)  # mkstemp makes 0600: a shard must be readable by others
             if tar_bytes != self._tmp.stat().st_size:
                 raise OSError(f"{self._tmp}: {self._tmp.stat().st_size} bytes on disk, {tar_bytes} written: the disk lost data")
-            self.out.put_file(self._tmp, tar_staging(self.out, name))
+            if not self.out.local:  # the tar goes to its final name: say so first, so a later run can remove it
+                upload_note(self.out, self.stem, name)
+            self.out.put_file(self._tmp, tar_staging(self.out.local, name))
+            if not self.out.local:
+                self.etag = self.out.etag(self.out.info(name))
         finally:
             self._file.close()
             self._tmp.unlink(missing_ok=True)  # gone already after a successful move

@@ -50,11 +50,11 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
 from ..storage.store import Store
-from . import manifest as M
+from .versions import read_version, shards_digest, version_of
 from .reader import Shard, read_shard, shards_of
 from .tensors import collate as default_collate
 
-STATE_VERSION = 2
+STATE_VERSION = 3
 META_FIELDS = ("__stream__", "__streams__", "__workers__")
 
 
@@ -92,13 +92,17 @@ class ShardStream(IterableDataset):
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True):
+                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None):
         self.shards: list[Shard] = []
         self.manifests = []
-        for url in urls:
-            m = M.read_manifest(Store(url))
+        versions = [None] * len(urls) if versions is None else list(versions)
+        if len(versions) != len(urls):
+            raise ValueError(f"{len(versions)} versions for {len(urls)} datasets: give one version per URL")
+        for url, version in zip(urls, versions):
+            m = read_version(Store(url), version)
             self.manifests.append(m)
             self.shards += shards_of(url, m, split)
+        self.urls = list(urls)
         if split is not None and not self.shards:
             have = sorted({s for m in self.manifests for s in m["splits"]})
             raise ValueError(f"split {split!r} not in {', '.join(urls)} (splits: {', '.join(have)})")
@@ -120,6 +124,12 @@ class ShardStream(IterableDataset):
         self._rotation: dict[int, int] = {}  # rank -> local stream served by worker 0
         self._next: dict[int, int] = {}
         self._tagged = False  # set by loader(): items travel as (position, item) pairs
+
+    def identity(self) -> list[dict]:
+        """What this stream reads, per dataset: URL, version and content digest (of every
+        listed file's sha256: :func:`.versions.shards_digest`). A run records it; a resume on
+        other content is refused."""
+        return [{"url": u, "version": version_of(m), "digest": shards_digest(m)} for u, m in zip(self.urls, self.manifests)]
 
     # --- bookkeeping ----------------------------------------------------------------
     def __len__(self) -> int:
@@ -160,14 +170,18 @@ class ShardStream(IterableDataset):
             pos[s] = pos.get(s, 0) + n
         excluded = {self.shards[i].id: base64.b64encode(np.packbits(m).tobytes()).decode()
                     for i, m in sorted(self._excluded.items()) if m.any()}
-        return {"version": STATE_VERSION, "epoch": self.epoch, "seed": self.seed, "shuffle": self.shuffle,
+        return {"version": STATE_VERSION, "datasets": self.identity(), "epoch": self.epoch, "seed": self.seed, "shuffle": self.shuffle,
                 "buffer_size": self.buffer_size, "layout": list(self._layout) if self._layout else None,
                 "consumed": {str(k): v for k, v in sorted(pos.items())},
                 "next_worker": {str(k): v for k, v in sorted({**self._rotation, **self._next}.items())},
                 "excluded": excluded}
 
     def load_state_dict(self, state: dict) -> None:
-        check_document(state, "stream state", versions=(1, STATE_VERSION))
+        check_document(state, "stream state", versions=(1, 2, STATE_VERSION))
+        if "datasets" in state and [d["digest"] for d in state["datasets"]] != [d["digest"] for d in self.identity()]:
+            was = ", ".join(f"{d['url']} version {d['version']}" for d in state["datasets"])
+            raise ValueError(f"stream state is of {was} (digests {', '.join(d['digest'][:12] for d in state['datasets'])}), "
+                             "this dataset's content differs: resume on the version the state was saved on")
         for k in ("seed", "shuffle", "buffer_size"):
             if state[k] != getattr(self, k):
                 raise ValueError(f"stream state has {k}={state[k]!r}, this dataset {getattr(self, k)!r}: resume with the same settings")
@@ -375,13 +389,16 @@ def merge_states(states: list[dict]) -> dict:
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True) -> ShardStream:
+                 images: tuple[str, ...] | None = None, verify: bool = True, version=None) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
+    ``version``: the version to read (an int, or one per URL; default: the current one),
+    verified as strictly; a stream keeps reading the version it opened while newer ones are committed.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     ``verify``: check every member read against its table row (default; see the module docstring).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
+    versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
-                       decode=decode, images=images, verify=verify)
+                       decode=decode, images=images, verify=verify, versions=versions)

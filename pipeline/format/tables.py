@@ -1,38 +1,112 @@
-"""Annotation rows read back from the Parquet tables a manifest lists."""
+"""Reading the files a manifest lists: wherever they are (:func:`open_listed`), the
+tables checked against their records, and the committed keys an append must not repeat."""
 
 from __future__ import annotations
 
 import hashlib
+from concurrent.futures import ThreadPoolExecutor
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError
 from ..storage.store import Store
-from . import manifest as S
+from .layout import locations
+from .versions import read_version
+
+
+def open_listed(store: Store, name: str, **kw):
+    """``store.open`` of a listed file at the first of its :func:`.layout.locations` (a
+    newer version may have moved an older one's files to the history since it was listed)."""
+    for where in locations(name):
+        try:
+            return store.open(where, "rb", **kw)
+        except FileNotFoundError:
+            continue
+    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+
+
+def read_listed(store: Store, name: str) -> bytes:
+    """The bytes of a listed file, wherever it is (see :func:`open_listed`)."""
+    for where in locations(name):
+        try:
+            return store.read_bytes(where)
+        except FileNotFoundError:
+            continue
+    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
 
 
 def is_dataset(url: str) -> bool:
-    return Store(url).exists(S.MANIFEST)
+    return Store(url).exists("manifest.json")
 
 
 def checked_table(store: Store, record: dict, columns: list[str] | None = None) -> pa.Table:
     """A shard's table as its manifest ``record`` (name, bytes, sha256) lists it; a changed
     or torn one raises InputError naming it."""
-    data = store.read_bytes(record["name"])
+    data = read_listed(store, record["name"])
     if len(data) != record["bytes"] or hashlib.sha256(data).hexdigest() != record["sha256"]:
         raise InputError(store.display(record["name"]), None, "table does not match the manifest (changed or torn)")
-    # ParquetFile.read, not pq.read_table: the latter's dataset layer costs ~1.3 ms a call,
-    # 4x the read itself for a 64-row table (measured), paid by every verified shard read
+    # ParquetFile.read, not pq.read_table: the latter's dataset layer costs several times
+    # the read itself for a small table, paid by every verified shard read (docs/benchmarks.md)
     return pq.ParquetFile(pa.BufferReader(data), pre_buffer=False).read(columns=columns, use_threads=False)
 
 
-def read_table(url: str, split: str | None = None, columns: list[str] | None = None) -> pa.Table:
-    """Every listed shard's table, concatenated in manifest order (only what the manifest
-    lists, each checked against its sha256 there: a changed table raises InputError)."""
+def read_table(url: str, split: str | None = None, columns: list[str] | None = None, *,
+               version: int | None = None) -> pa.Table:
+    """Every listed shard's table of ``version`` (default: the current one), concatenated
+    in manifest order (each checked against its sha256 there: a changed table raises InputError)."""
     store = Store(url)
-    m = S.read_manifest(store)
+    m = read_version(store, version)
     parts = [checked_table(store, s["table"], columns) for s in m["shards"] if split is None or s["split"] == split]
     if not parts:
         raise ValueError(f"{url}: no shards" + (f" in split {split!r}" if split else ""))
     return pa.concat_tables(parts)
+
+
+class CommittedKeys:
+    """The sample keys a manifest lists, by unit: a key ``<prefix>_<line>`` (KITTI: the
+    frame, SAV: the annotation file) is held as its line under its prefix, with the
+    version that committed it. Memory: a few bytes a key (numpy arrays per prefix)."""
+
+    def __init__(self, lines: dict[str, tuple[np.ndarray, np.ndarray]]):
+        self._lines = lines
+
+    @classmethod
+    def of(cls, store: Store, manifest: dict | None, threads: int = 8) -> CommittedKeys:
+        """Read the ``key`` column of every table ``manifest`` lists (in parallel: one or
+        two range reads each on an object store)."""
+        if manifest is None or not manifest["shards"]:
+            return cls({})
+
+        def keys(s: dict) -> tuple[list[str], int]:
+            with open_listed(store, s["table"]["name"]) as f:
+                return pq.ParquetFile(f).read(columns=["key"]).column("key").to_pylist(), s.get("commit", 0)
+
+        by: dict[str, tuple[list[int], list[int]]] = {}
+        with ThreadPoolExecutor(min(threads, len(manifest["shards"]))) as pool:
+            for names, commit in pool.map(keys, manifest["shards"]):
+                for k in names:
+                    prefix, _, line = k.rpartition("_")
+                    got = by.setdefault(prefix, ([], []))
+                    got[0].append(int(line))
+                    got[1].append(commit)
+        lines = {}
+        for prefix, (ls, cs) in by.items():
+            order = np.argsort(ls, kind="stable")
+            lines[prefix] = (np.asarray(ls, np.int64)[order], np.asarray(cs, np.int64)[order])
+        return cls(lines)
+
+    def __len__(self) -> int:
+        return sum(len(v[0]) for v in self._lines.values())
+
+    def first_in(self, prefix: str, lo: int = 0, hi: int | None = None) -> tuple[int, int] | None:
+        """(line, version) of the first committed key ``<prefix>_<line>`` with lo <= line < hi, if any."""
+        got = self._lines.get(prefix)
+        if got is None:
+            return None
+        ls, cs = got
+        i = int(np.searchsorted(ls, lo))
+        if i < len(ls) and (hi is None or ls[i] < hi):
+            return int(ls[i]), int(cs[i])
+        return None

@@ -1,94 +1,151 @@
-"""Check a shard dataset against its manifest: hashes, sample counts, every member against
-its table row, the rejects file, stray and uncommitted files."""
+"""Check a shard dataset against its manifest: the manifest's own digest and totals, every
+listed file's sha256 (read at most to its listed size), the rejects files against the shard
+records, every member against its table row, the version records, and what lies in the
+dataset's folders that the current version does not list."""
 
 from __future__ import annotations
 
-import re
+import json
+from collections import Counter
 from dataclasses import dataclass, field
 
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError
-from ..storage.files import read_document, sha256_stream
+from ..storage.files import sha256_stream
 from ..storage.store import Store
+from . import commit as K
+from .lock import writer_lock
+from . import layout as L
 from . import manifest as M
+from . import versions as V
 from .reader import read_shard, shards_of
-
-_V1_NAME = re.compile(r"^.+-\d{6}\.(tar|parquet|done\.json)$")
+from .tables import read_listed
 
 
 @dataclass
 class Report:
+    version: int = 0  # the version checked
     checked: int = 0
     missing: list[str] = field(default_factory=list)
     corrupt: list[str] = field(default_factory=list)  # "name: reason"
-    extra: list[str] = field(default_factory=list)  # files in the dataset's folders that no manifest lists
+    extra: list[str] = field(default_factory=list)  # files in the dataset's folders that the version does not list
     uncommitted: list[str] = field(default_factory=list)  # files of a run in progress or failed (its staging area)
+    unpublished: int | None = None  # a committed version whose publish a killed run left unfinished
+    repaired: int | None = None  # the version ``repair`` finished publishing
 
     @property
     def ok(self) -> bool:
-        return not (self.missing or self.corrupt or self.extra)
+        return not (self.missing or self.corrupt or self.extra or self.unpublished is not None)
 
 
-def _staged_names(out: Store) -> set[str]:
-    """Files that finished tasks of an uncommitted run name (shards/, and its staging area)."""
-    names = set()
-    for side in out.listdir(f"{M.STAGING}/tasks"):
-        try:
-            rec = read_document(out.read_bytes(side), out.display(side), versions=(M.SIDECAR_VERSION,))["result"]["record"]
-            names |= {rec["name"], M.staged(rec["table"]["name"])}
-        except (ValueError, KeyError, TypeError):
-            continue
-    return names
-
-
-def _check_file(out: Store, rep: Report, name: str, size: int, sha: str) -> bool:
+def _check_file(out: Store, rep: Report, name: str, size: int, sha: str, where: tuple[str, ...]) -> str | None:
+    """Hash a listed file (at most ``size`` + 1 bytes: a longer one is corrupt); where it is, if whole."""
     rep.checked += 1
-    if not out.exists(name):
+    at = next((w for w in where if out.exists(w)), None)
+    if at is None:
         rep.missing.append(name)
-        return False
-    with out.open(name, "rb") as f:
-        got, n = sha256_stream(f)
+        return None
+    with out.open(at, "rb") as f:
+        got, n = sha256_stream(f, limit=size + 1)
     if n != size:
-        rep.corrupt.append(f"{name}: {n} bytes, manifest says {size}")
+        rep.corrupt.append(f"{name}: {'more than ' if n > size else ''}{n} bytes, manifest says {size}")
     elif got != sha:
         rep.corrupt.append(f"{name}: sha256 {got[:12]}... does not match the manifest's {sha[:12]}...")
     else:
-        return True
-    return False
+        return at
+    return None
 
 
-def verify(url: str, deep: bool = True) -> Report:
-    """Re-hash every listed file; ``deep``: also read every shard through the checking
-    reader (sample counts and keys, every member against its table row)."""
-    out = Store(url)
-    m = M.read_manifest(out)
-    rep = Report()
-    for shard, rec in zip(shards_of(url, m), m["shards"]):
-        tar_ok = _check_file(out, rep, rec["name"], rec["bytes"], rec["sha256"])
-        table_ok = _check_file(out, rep, rec["table"]["name"], rec["table"]["bytes"], rec["table"]["sha256"])
-        if table_ok:
-            with out.open(rec["table"]["name"], "rb") as f:
-                rows = pq.ParquetFile(f).metadata.num_rows
-            if rows != rec["samples"] or rows != rec["table"]["rows"]:
-                rep.corrupt.append(f"{rec['table']['name']}: {rows} rows, manifest says {rec['samples']}")
-        if deep and tar_ok and table_ok:
-            try:
-                for _ in read_shard(shard):
-                    pass
-            except InputError as e:
-                rep.corrupt.append(f"{rec['name']}: {e.reason}")
-    names = {n for r in m["shards"] for n in (r["name"], r["table"]["name"])}
-    if m["version"] >= 2:
-        rj = m["rejects"]
-        _check_file(out, rep, rj["name"], rj["bytes"], rj["sha256"])
-        staged = _staged_names(out)
-        for name in out.listdir(M.SHARDS_DIR) + out.listdir(M.TABLES_DIR):
-            if name not in names and not name.rsplit("/", 1)[-1].startswith("."):
+def _check_rejects(out: Store, rep: Report, m: dict, files: list[dict], at: dict[str, str]) -> None:
+    """Every rejects line names a listed shard, and each shard's count is its lines' count."""
+    if m["version"] < 3:
+        return
+    lines: Counter = Counter()
+    for r in files:
+        if r["name"] not in at:
+            continue
+        data = out.read_bytes(at[r["name"]])
+        n = data.count(b"\n")
+        if n != r["lines"]:
+            rep.corrupt.append(f"{r['name']}: {n} lines, manifest says {r['lines']}")
+        for line in data.splitlines():
+            doc = json.loads(line)
+            lines[(doc.get("shard"), doc.get("line") is None)] += 1
+    stems = {L.shard_stem(s["split"], s["index"]) for s in m["shards"]}
+    for (stem, _), _n in sorted(lines.items(), key=str):
+        if stem not in stems:
+            rep.corrupt.append(f"rejects: lines name shard {stem!r}, which the manifest does not list")
+    for s in m["shards"]:
+        stem = L.shard_stem(s["split"], s["index"])
+        got = {"objects": lines[(stem, False)], "files": lines[(stem, True)]}
+        if got != s["rejected"] and all(r["name"] in at for r in files):
+            rep.corrupt.append(f"{s['name']}: the manifest counts {s['rejected']} rejects, its rejects lines {got}")
+
+
+def _check_records(out: Store, rep: Report) -> None:
+    for n in V.numbers(out):
+        rep.checked += 1
+        try:
+            V.read_record(out, n)
+        except ValueError as e:
+            rep.corrupt.append(f"{L.version_name(n)}: {str(e).split(': ', 1)[-1]}")
+
+
+def _strays(out: Store, rep: Report, m: dict) -> None:
+    """Files in shards/, tables/, rejects/ that the current version does not list."""
+    names = {f["name"] for f in M.listed_files(m)}
+    staged = set(K.uploads(out))
+    for folder in L.DATA_DIRS:
+        for name in out.find(folder) if out.isdir(folder) else []:
+            if name not in names:
                 (rep.uncommitted if name in staged else rep.extra).append(name)
-        if out.isdir(M.STAGING):
-            rep.uncommitted.append(f"{M.STAGING}/")
-    else:
-        listed = names | {M.MANIFEST, M.REJECTS} | {f"{r['name'][:-4]}.done.json" for r in m["shards"]}
-        rep.extra = [n for n in out.listdir() if _V1_NAME.match(n) and n not in listed]
+    if K.staged_files(out):
+        rep.uncommitted.append(f"{L.STAGING}/")
+
+
+def verify(url: str, deep: bool = True, version: int | None = None, repair: bool = False) -> Report:
+    """Check ``version`` (None: the current one) of the dataset at ``url``; ``deep``: also
+    read every shard through the checking reader (sample counts and keys, every member
+    against its table row). ``repair``: first finish publishing a commit a killed run left
+    unfinished (under the writer's lock)."""
+    out = Store(url)
+    rep = Report()
+    if repair:
+        with writer_lock(out):
+            before = V.read_version(out) if out.exists(L.MANIFEST) else None
+            after = K.roll_forward(out, before)
+            if after is not None and (before is None or V.version_of(after) != V.version_of(before)):
+                rep.repaired = V.version_of(after)
+    m = V.read_version(out, version)
+    rep.version = V.version_of(m)
+    current = version is None or (out.exists(L.MANIFEST) and V.version_of(V.read_version(out)) == rep.version)
+    if version is None:
+        rep.unpublished = K.pending(out, m)
+    where = (lambda n: (n,)) if current and rep.unpublished is None else L.locations
+    at: dict[str, str] = {}
+    for f in M.listed_files(m):
+        got = _check_file(out, rep, f["name"], f["bytes"], f["sha256"], where(f["name"]))
+        if got is not None:
+            at[f["name"]] = got
+    for s in m["shards"]:
+        table = s["table"]["name"]
+        if table in at:
+            rows = pq.ParquetFile(pa.BufferReader(read_listed(out, table))).metadata.num_rows
+            if rows != s["samples"]:
+                rep.corrupt.append(f"{table}: {rows} rows, manifest says {s['samples']}")
+    _check_rejects(out, rep, m, M.rejects_files(m), at)
+    if deep:
+        for shard, s in zip(shards_of(url, m), m["shards"]):
+            if s["name"] in at and s["table"]["name"] in at:
+                try:
+                    for _ in read_shard(shard):
+                        pass
+                except InputError as e:
+                    rep.corrupt.append(f"{s['name']}: {e.reason}")
+    if m["version"] >= 2:
+        _check_records(out, rep)
+        if current:
+            _strays(out, rep, m)
     return rep

@@ -21,12 +21,16 @@ from ..storage.store import Store, is_url
 from . import kitti
 
 SAV_PATTERN = ".txt"
-# A split name becomes part of shard file names (``<split>-NNNNNN.tar``): a plain stem.
+# A split name becomes part of shard file names (``<split>-NNNNNN-<sha12>.tar``, and their
+# temporary names): a plain stem, short enough for any filesystem's 255-byte file names.
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
+MAX_SPLIT_NAME = 64
 
 
 def check_split_name(name: str, what: str = "split name") -> str:
     """``name`` if it is a plain file stem (letters, digits, '_' and '-'), else ValueError."""
+    if len(name) > MAX_SPLIT_NAME:
+        raise ValueError(f"{what} {name[:20]!r}... is {len(name)} characters long (at most {MAX_SPLIT_NAME})")
     if not _SPLIT_NAME.fullmatch(name):
         raise ValueError(f"{what} {name!r} is not a plain name (allowed: letters, digits, '_' and '-', "
                          "starting with a letter or digit; no '/', '.' or '..')")

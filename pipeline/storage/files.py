@@ -1,7 +1,8 @@
 """The file idioms every writer and reader shares, written once.
 
 * :func:`atomic_open` / :func:`atomic_write`: a local file appears whole or not at all
-  (temporary sibling, fsync, ``os.replace``). Object stores get the same guarantee from a
+  (temporary sibling, fsync, ``os.replace``); :func:`exclusive_write` the same, only if
+  the file does not exist yet (a commit point). Object stores get the same guarantee from a
   single upload of a finished file (:meth:`.store.Store.put_file`).
 * :func:`sha256_stream`, :func:`sha256_file` and :class:`HashingWriter`: sha256 in
   1 MiB chunks, or while writing so a file is never read back to hash it.
@@ -59,10 +60,33 @@ def atomic_write(path: str | os.PathLike, data: bytes | None = None, *,
             write(f)
 
 
-def sha256_stream(f: BinaryIO, chunk: int = CHUNK) -> tuple[str, int]:
-    """(sha256 hex, bytes read) of a binary file object, read in chunks."""
+def exclusive_write(path: str | os.PathLike, data: bytes) -> bool:
+    """Create ``path`` holding ``data``, whole, only if it does not exist; False if it did.
+    The bytes go to a temporary sibling first, which is then hard-linked to ``path`` (a
+    link never replaces a file), so ``path`` never appears torn, even after a crash."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        return True
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def sha256_stream(f: BinaryIO, chunk: int = CHUNK, limit: int | None = None) -> tuple[str, int]:
+    """(sha256 hex, bytes read) of a binary file object, read in chunks; at most ``limit``
+    bytes (a check of a file of known size reads one byte more, never an endless one)."""
     h, n = hashlib.sha256(), 0
-    while b := f.read(chunk):
+    while b := f.read(chunk if limit is None else min(chunk, limit - n)):
         h.update(b)
         n += len(b)
     return h.hexdigest(), n

@@ -15,7 +15,7 @@ from pathlib import Path
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from .files import atomic_write
+from .files import atomic_write, exclusive_write
 
 # How long one operation may keep retrying transient errors (connection refused, timeouts,
 # 5xx), in seconds: an unreachable store fails within this budget, not after minutes.
@@ -175,6 +175,16 @@ class Store:
     def open(self, name: str, mode: str = "rb", **kw):
         return self._retry(self.fs.open, name, self.path(name), mode, **kw)
 
+    def info(self, name: str) -> dict:
+        """fsspec's info of a file: ``size``, and on object stores its ``ETag``."""
+        return self._retry(self.fs.info, name, self.path(name))
+
+    @staticmethod
+    def etag(info: dict) -> str | None:
+        """The ETag in an :meth:`info` (object stores), else None."""
+        tag = info.get("ETag") or info.get("etag")
+        return tag.strip('"') if isinstance(tag, str) else None
+
     def size(self, name: str) -> int:
         return self._retry(self.fs.size, name, self.path(name))
 
@@ -220,15 +230,13 @@ class Store:
             self._retry(self.fs.pipe_file, name, self.path(name), data)
 
     def create(self, name: str, data: bytes) -> bool:
-        """Write ``name`` only if it does not exist (S3 conditional put); False if it did."""
+        """Write ``name`` whole, only if it does not exist (S3: a conditional put; local: a
+        finished temporary file hard-linked to the name, which fails if it exists, so the
+        file never appears torn); False if it did exist."""
         if self.local:
-            try:
-                fd = os.open(self.path(name), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-            except FileExistsError:
-                return False
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            return True
+            path = self.path(name)
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            return exclusive_write(path, data)
         try:
             self._retry(self.fs.pipe_file, name, self.path(name), data, mode="create")
         except FileExistsError:
@@ -236,8 +244,10 @@ class Store:
         return True
 
     def move(self, src: str, dst: str) -> None:
-        """Rename ``src`` to ``dst`` (object stores: a server-side copy, then a delete)."""
+        """Rename ``src`` to ``dst``, replacing it (object stores: a server-side copy, then a
+        delete); local folders above ``dst`` are made."""
         if self.local:
+            os.makedirs(os.path.dirname(self.path(dst)), exist_ok=True)
             os.replace(self.path(src), self.path(dst))
         else:
             self._retry(self.fs.mv, src, self.path(src), self.path(dst))

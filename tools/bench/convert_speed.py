@@ -272,7 +272,7 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
     for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
         out = tmp / f"{dataset}-out-{r}"
         t = time.perf_counter()
-        manifest = conv(str(src), str(out), opts, workers=workers, progress=False)
+        manifest = conv(str(src), str(out), opts, workers=workers, progress=False).manifest
         o_s = time.perf_counter() - t
         files, naive_jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
         f_s, decoded = _pool_map(_decode_files, files, workers)

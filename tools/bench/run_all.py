@@ -1,6 +1,6 @@
 """Every benchmark in one run: one table of ratios next to their goals + bench.json.
 
-    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory]
+    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory,append]
 
 Sizes are each benchmark's flags; pass them through with e.g. ``--convert "--frames 400"``.
 Every ratio is measured against baselines measured in the same run, on this machine.
@@ -29,6 +29,7 @@ QUICK = {  # minimal sizes (the smoke test)
     "stream": "--frames 4 --repeat 2 --shard-size 16 --naive-samples 16 --workers 1 --repeats 1",
     "train": "--samples 32 --cache-epochs 1 --workers 0",
     "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
+    "append": "--frames 4 --base-samples 2000 --history 2 --repeats 1 --workers 1",
 }
 
 
@@ -89,6 +90,9 @@ def summarize(results: dict) -> list[dict]:
     if t:
         rows.append({"benchmark": "train", "ratio_is": "epoch w/o cache / with cache", "measured": t["ratio"],
                      "goal": ">= 20", "met": t["ratio"] >= 20})
+    for r in results.get("append", {}).get("rows", []):
+        rows.append({"benchmark": "versions", "ratio_is": r["what"], "measured": r["ratio"], "goal": r["goal"],
+                     "met": r["met"], "per_round": spread(r.get("rounds", []))})
     for r in results.get("memory", {}).get("rows", []):
         rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
                      "goal": r["goal"], "met": r["met"]})
@@ -98,13 +102,13 @@ def summarize(results: dict) -> list[dict]:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
-    ap.add_argument("--only", default="convert,stream,train,memory")
+    ap.add_argument("--only", default="convert,stream,train,memory,append")
     ap.add_argument("--quick", action="store_true", help="minimal sizes (smoke run; ratios mean little)")
     for name in QUICK:
         ap.add_argument(f"--{name}", default="", help=f"extra flags for the {name} benchmark (quoted)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py"}
+    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py"}
     results, seconds = {}, {}
     info = machine()
     for name in a.only.split(","):

@@ -285,7 +285,7 @@ def main(argv=None) -> dict:
         tmp = Path(tmp)
         src = make_source(tmp, a.frames, a.repeat, workers=a.workers)
         shards = tmp / "shards"
-        manifest = convert_sav(str(src), str(shards), Options("sav", shard_size=a.shard_size), workers=a.workers, progress=False)
+        manifest = convert_sav(str(src), str(shards), Options("sav", shard_size=a.shard_size), workers=a.workers, progress=False).manifest
         url = str(shards)
 
         def raw_items():
