@@ -7,10 +7,20 @@ The package is this repository's root: ``pipeline/`` (the library and the CLI),
 
 __version__ = "0.2.0"
 
-# The reader's public names, loaded on first use (PEP 562): importing monobev_data, and the
-# CLI, then starts without torch.
-_LAZY = {"open_dataset": "pipeline.format.stream", "to_tensors": "pipeline.format.tensors",
-         "collate": "pipeline.format.tensors", "normalize_images": "pipeline.format.tensors"}
+# Every public name, loaded on first use (PEP 562): importing monobev_data, and the CLI,
+# then starts without torch. name -> module under monobev_data.
+_LAZY = {
+    "open_dataset": "pipeline.format.stream", "register_webdataset_fsspec": "pipeline.format.stream",
+    "to_tensors": "pipeline.format.tensors", "collate": "pipeline.format.tensors",
+    "normalize_images": "pipeline.format.tensors",
+    "read_table": "pipeline.format.tables", "verify": "pipeline.format.verify", "read_version": "pipeline.format.versions",
+    "hf_features": "pipeline.format.interop",
+    "Options": "pipeline.convert.plan", "convert_kitti": "pipeline.convert.run", "convert_sav": "pipeline.convert.run",
+    "writer": "pipeline.convert.writer", "DatasetWriter": "pipeline.convert.writer",
+    "crop_sample": "pipeline.convert.writer", "crop": "pipeline.convert.writer",
+    "InputError": "pipeline.errors",
+}
+__all__ = ["__version__", *sorted(_LAZY)]
 
 
 def __getattr__(name: str):
@@ -19,3 +29,7 @@ def __getattr__(name: str):
 
         return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -2,7 +2,7 @@
 when stderr is a file or a pipe (no carriage-return frames in logs; runs shorter than one
 interval print nothing), nothing when quiet.
 
-Library code opens ``with bar("convert kitti", total, "obj") as b: b.update(n)``; the CLI's
+Library code opens ``with bar("convert kitti", total, "object") as b: b.update(n)``; the CLI's
 ``--quiet`` sets :data:`QUIET` for the whole command.
 """
 
@@ -14,6 +14,7 @@ import time
 from tqdm import tqdm
 
 QUIET = False
+_PLURAL: dict[str, str] = {}  # irregular plurals of the units in use (none yet)
 INTERVAL_S = 10.0  # between plain lines on a non-terminal
 
 
@@ -48,9 +49,11 @@ class Bar:
     def _line(self) -> None:
         self._last = now = time.monotonic()
         rate = (self.n - self._n0) / max(now - self._t0, 1e-9)
-        of = f"/{self.total}" if self.total is not None else ""
+        count = self.n if self.total is None else self.total
+        of = f" of {self.total}" if self.total is not None else ""
         pct = f" ({100 * self.n / self.total:.0f}%)" if self.total else ""
-        print(f"{self.desc}: {self.n}{of} {self.unit}{pct}, {rate:.1f} {self.unit}/s, {_fmt_s(now - self._t0)}",
+        unit = self.unit if count == 1 else _PLURAL.get(self.unit, self.unit + "s")
+        print(f"{self.desc}: {self.n}{of} {unit}{pct}, {rate:.1f} {self.unit}/s, {_fmt_s(now - self._t0)}",
               file=sys.stderr, flush=True)
 
     def close(self) -> None:

@@ -75,11 +75,11 @@ def test_a_one_process_conversion_sets_itself_up_as_a_worker(tmp_path, monkeypat
 
 def test_progress_is_plain_lines_off_a_terminal(capsys, monkeypatch):
     monkeypatch.setattr(P, "INTERVAL_S", 0.0)
-    with P.bar("convert kitti", 4, "obj") as b:
+    with P.bar("convert kitti", 4, "object") as b:
         for _ in range(4):
             b.update(1)
     err = capsys.readouterr().err
-    assert "\r" not in err and err.splitlines()[-1].startswith("convert kitti: 4/4 obj (100%)")
+    assert "\r" not in err and err.splitlines()[-1].startswith("convert kitti: 4 of 4 objects (100%)")
     monkeypatch.setattr(P, "QUIET", True)
     with P.bar("x", 2) as b:
         b.update(2)
@@ -90,8 +90,39 @@ def test_quiet_and_the_summary(tmp_path, monkeypatch):
     monkeypatch.setattr(P, "INTERVAL_S", 0.0)  # would print a line per frame
     src = kitti_tree(tmp_path / "k", {"000000": [car(5, 5, 50, 50)]})
     r = run("convert", "kitti", src, tmp_path / "o", "--workers", 1, "--quiet")
-    assert r.exit_code == 0 and "obj/s" not in r.output
-    assert r.output.splitlines() == [f"kitti: 1 sample (training: 1 sample in 1 shard) -> {tmp_path / 'o'}, version 1 (create)",
+    assert r.exit_code == 0 and "object/s" not in r.output
+    assert r.output.splitlines() == [f"kitti: 1 sample (train: 1 sample in 1 shard) -> {tmp_path / 'o'}, version 1 (create)",
                                      "rejected: 0 objects, 0 files; out of range: 0 samples"]
     r = run("synth", "sav", tmp_path / "s", "--frames", 2, "--size", "160x90", "-q")
     assert r.exit_code == 0 and "frame/s" not in r.output and r.output.startswith("sav: 2 frames")
+
+
+def _commands(cmd, path=()):
+    yield path, cmd
+    for name, sub in getattr(cmd, "commands", {}).items():
+        yield from _commands(sub, (*path, name))
+
+
+def test_every_commands_help_reads_at_80_columns():
+    from click.testing import CliRunner as ClickRunner
+
+    from monobev_data.pipeline.cli import SHORT_HELP, command
+
+    cmd = command()
+    seen = 0
+    for path, sub in _commands(cmd):
+        r = ClickRunner().invoke(cmd, [*path, "-h"], terminal_width=80, prog_name="monobev-data")
+        assert r.exit_code == 0, (path, r.output)
+        lines = r.output.splitlines()
+        assert lines[0].startswith(f"Usage: monobev-data {' '.join(path)}".rstrip()), lines[0]
+        for ln in lines:
+            assert len(ln) <= 80, (path, ln)
+            assert "…" not in ln and not re.search(r"<(str|bool|int|float|list|path)", ln), (path, ln)
+            assert not re.search(r"\{\w+\}", ln), (path, ln)  # arguments are SRC, not {src}
+            assert not ln.rstrip().endswith("...") or ln.startswith("Usage:"), (path, ln)  # no cut short help
+        if path:
+            assert " ".join(path) in SHORT_HELP, path
+        seen += 1
+    assert seen >= 20
+    usage = ClickRunner().invoke(cmd, ["convert", "kitti", "-h"], terminal_width=80).output
+    assert "[OPTIONS] SRC OUT" in usage and "--shard-size N " in usage and "--on-error [fail|skip]" in usage

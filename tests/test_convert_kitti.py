@@ -41,7 +41,7 @@ def test_real_manifest(real_out):
     schemas.validate(m, schemas.MANIFEST_SCHEMA)
     assert m["format"] == "monobev-shards" and m["version"] == 3 and m["commit"] == 1 and m["dataset"] == "kitti"
     # 000000: 1 Pedestrian; 000001: Truck Car Cyclist; 000002: Misc Car; 000003: Car; 000004: 2 Car; 000005: Pedestrian
-    assert m["samples"] == 10 and m["splits"] == {"training": {"samples": 10, "shards": 1}}
+    assert m["samples"] == 10 and m["splits"] == {"train": {"samples": 10, "shards": 1}}
     assert m["rejected"] == {"objects": 0, "files": 0} and m["rejects"] == [] and m["dontcare"] == 4 + 2 + 5 + 4
     # 000001's Truck is 12.34 m long: L = (12.34 - 3.5) / 3.5 > 1, counted, not clipped
     assert m["out_of_range"]["L"] == 1 and m["out_of_range"]["samples"] == 1

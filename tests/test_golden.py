@@ -2,8 +2,9 @@
 
 Every refactor and speed-up must keep them (the format's promise: same input and options,
 byte-identical output). The source hashes were recorded before the package was split into
-subpackages and hold after it; the shard hashes were recorded anew once, for format
-version 2 (JSON without null keys, member digests in the tables, hashed file names). They depend on the codecs of the installed opencv
+subpackages and hold after it; the shard hashes were recorded anew for format version 2
+(JSON without null keys, member digests in the tables, hashed file names), and those of
+KITTI's default split when it became ``train`` like SAV's (format version 3). They depend on the codecs of the installed opencv
 (libjpeg-turbo, libpng/zlib) and pyarrow (zstd): if a dependency upgrade changes them,
 check the bytes differ only by the codec, then record them anew, in a commit that says so.
 """
@@ -54,15 +55,15 @@ SOURCES = {  # synth kitti --frames 6 --seed 3 --size 320x120; synth sav --frame
     "ss/annotations.txt": "9c70f6a2b7e45227eba51b8430adce8008069f37f6d61674568caec92be9f2a1",
 }
 
-SHARDS = {  # every shard and table of five conversions (format version 2; see the test)
-    "k_jpg/shards/training-000000-aeb2331bd156.tar": "aeb2331bd156632566a02f609cb9ae689f37cf4dda78e80fbd05a79103fe704a",
-    "k_jpg/shards/training-000001-bd805fefb89e.tar": "bd805fefb89e635041b37b6b85fb4d8346e5b614492e0afd3f8ce78aba061794",
-    "k_jpg/shards/training-000002-c9eeec5daf2e.tar": "c9eeec5daf2ecdde2c51c24040082696b82f6c59bda19bbf2de421e17d87333d",
-    "k_jpg/tables/training-000000-fc7a6a498398.parquet": "fc7a6a498398b2905c830ead0d6530efd49e4cb561172d44cd6c12b5330df3f0",
-    "k_jpg/tables/training-000001-feb88da94405.parquet": "feb88da94405acf284236c826e0477fd1979d6668afd56b5627e838fece3bb3e",
-    "k_jpg/tables/training-000002-a9a62f54db3a.parquet": "a9a62f54db3a4648a82b0cb1101117abc750890cb7d89e2e676bf6e84e351572",
-    "k_png/shards/training-000000-525daa710f87.tar": "525daa710f87ba5cb23b0d4ee8456e46f276ce9d77711732cd1af1805546fdb6",
-    "k_png/tables/training-000000-17cd3762f0ae.parquet": "17cd3762f0ae3a06d38a09763de1aeb1b0ac7727ae079103ea6b308dd638241a",
+SHARDS = {  # every shard and table of five conversions (see the test)
+    "k_jpg/shards/train-000000-158e8c1471a1.tar": "158e8c1471a1dbecc421c4ae9d2f08f782793685eb4cbbd21653cac92a040e89",
+    "k_jpg/shards/train-000001-2f8fed493ac6.tar": "2f8fed493ac6756806e86592d4201190c9ee34069c238a567ff686a73c573c8d",
+    "k_jpg/shards/train-000002-06a5bb7d3bfb.tar": "06a5bb7d3bfbc292d3cbc6564f3f31d7f5e328ba2dc83ef30905f6e6f8d27a3a",
+    "k_jpg/tables/train-000000-095bdd39ac52.parquet": "095bdd39ac529c4f167c3a273faac9de8187569f286643da6819edd1984c548d",
+    "k_jpg/tables/train-000001-e49846e166d3.parquet": "e49846e166d309f428417b329de0b912a67c49382bd43e65deb134ea3269ed48",
+    "k_jpg/tables/train-000002-67140e31bcf0.parquet": "67140e31bcf05b5355aabc9f2d7fe6764a600678dd1d011ea7994cfeafa1daef",
+    "k_png/shards/train-000000-fc9caed2b84b.tar": "fc9caed2b84b4c1db6b9ed1499c74958a0e4bd832cfd0ef21932c18effc401d9",
+    "k_png/tables/train-000000-9c06d75db7dd.parquet": "9c06d75db7dd95c8b8bd683f2f70d545e8c3288d3fce3575d290c9030969f30c",
     "s_real/shards/train-000000-516460b2c89e.tar": "516460b2c89e86117a887c9d025982a7f35618760cc7070c032a158bac981d88",
     "s_real/tables/train-000000-192c1b103389.parquet": "192c1b1033894c94d682d773cc74a7c404ff71eff7e6cb872a412972c9115128",
     "sk_out/shards/train-000000-ed16f31c0767.tar": "ed16f31c0767135a4ee52d31da870d63e418de39faa57568615749dbddb293d4",

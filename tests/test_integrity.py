@@ -260,7 +260,7 @@ def test_s3_errors_are_one_line(tmp_path, s3_bucket, kitti, monkeypatch):
     finally:
         s3fs.S3FileSystem.clear_instance_cache()
     assert r.exit_code == 1 and "gave up after 1 s" in r.output and "Traceback" not in r.output, r.output
-    assert not list(Path(os.environ.get("TMPDIR", "/tmp")).glob(".training-000000.tar.tmp-*"))
+    assert not list(Path(os.environ.get("TMPDIR", "/tmp")).glob(".train-000000.tar.tmp-*"))
     monkeypatch.undo()  # the live server again, without credentials
     for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_SESSION_TOKEN"):
         monkeypatch.delenv(k, raising=False)

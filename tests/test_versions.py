@@ -81,8 +81,8 @@ def test_append_twice_and_read_every_version_as_the_runs_that_made_it(sources, t
     assert {n: (out / n).read_bytes() for n in v1_files} == v1_files  # the committed files untouched
     m = json.loads((out / "manifest.json").read_text())
     assert [(s["split"], s["index"], s["commit"]) for s in m["shards"]] == [
-        ("training", 0, 1), ("training", 1, 1), ("training", 2, 2), ("val", 0, 3), ("val", 1, 3)]  # after the committed ones
-    assert m["splits"] == {"training": {"samples": 12, "shards": 3}, "val": {"samples": 6, "shards": 2}}
+        ("train", 0, 1), ("train", 1, 1), ("train", 2, 2), ("val", 0, 3), ("val", 1, 3)]  # after the committed ones
+    assert m["splits"] == {"train": {"samples": 12, "shards": 3}, "val": {"samples": 6, "shards": 2}}
     assert m["rejected"] == {"objects": 1, "files": 0} and len(rejects(out)) == 1  # b's bad line, carried along
     assert len(rows(out)) == m["samples"] == 18  # a stock reader of tables/ sees the current version
     log = run("log", out).output.splitlines()
@@ -385,7 +385,7 @@ def test_random_byte_flips_in_the_manifest_never_pass(sources, tmp_path):
 
 @pytest.mark.parametrize("edit, message", [
     (lambda m: m["rejected"].update(objects=5), "'rejected' is .*, its shard records add up to"),
-    (lambda m: m["splits"]["training"].update(samples=99), "'splits' is .*, its shard records add up to"),
+    (lambda m: m["splits"]["train"].update(samples=99), "'splits' is .*, its shard records add up to"),
     (lambda m: m.update(dontcare=m["dontcare"] + 1), "'dontcare' is"),
     (lambda m: m["out_of_range"].update(samples=7), "'out_of_range' is"),
     (lambda m: m["shards"][0].update(split="other"), "'splits' is"),

@@ -90,7 +90,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",))
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
-    with torch.no_grad(), progress.bar("predict", len(ds), "obj") as bar:
+    with torch.no_grad(), progress.bar("predict", len(ds), "object") as bar:
         for b in loader:
             bar.update(len(b["meta"]))
             feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)

@@ -11,23 +11,39 @@ import typer
 from monobev_data import __version__
 
 from . import convert, demo, evaluate, shards, synth, train, viz
+from .common import new_app, tidy_help
 
-app = typer.Typer(help="monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
-                  no_args_is_help=True, pretty_exceptions_enable=False,
-                  context_settings={"help_option_names": ["-h", "--help"]})
-app.add_typer(convert.app, name="convert")
+app = new_app("monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
+              add_completion=False)
 app.add_typer(synth.app, name="synth")
-app.add_typer(train.app, name="train")
-app.command("predict")(train.predict_cmd)
+app.add_typer(convert.app, name="convert")
 app.command("verify")(shards.verify_cmd)
 app.command("head")(shards.head_cmd)
 app.command("log")(shards.log_cmd)
-app.command("vacuum")(shards.vacuum_cmd)
-app.command("eval-kitti")(evaluate.eval_kitti)
-app.command("eval")(evaluate.eval_cmd)
-app.command("show")(viz.show_cmd)
 app.command("stats")(viz.stats_cmd)
+app.command("show")(viz.show_cmd)
+app.add_typer(train.app, name="train")
+app.command("predict")(train.predict_cmd)
+app.command("eval")(evaluate.eval_cmd)
+app.command("eval-kitti")(evaluate.eval_kitti)
+app.command("vacuum")(shards.vacuum_cmd)
 app.command("demo")(demo.demo_cmd)
+
+# One line per command in the command lists (click would cut each docstring's first
+# sentence), in the order a user works.
+SHORT_HELP = {
+    "synth": "Synthetic scenes in the KITTI or SAV layout.", "synth kitti": "KITTI object layout.",
+    "synth sav": "SAV frontal/bird's-eye pairs.",
+    "convert": "KITTI or SAV into shards (a new version).", "convert kitti": "A KITTI object tree into shards.",
+    "convert sav": "SAV annotations into shards.",
+    "verify": "Check a dataset against its manifest.", "head": "Print the first samples' JSON.",
+    "log": "A dataset's versions, newest first.", "stats": "Distributions and out-of-range shares.",
+    "show": "A frame's boxes beside its bird's-eye view.", "train": "Train the paper's model on shards.",
+    "train backbone": "BR-1 pretraining (stage 0).", "train stage1": "Stage 1: BR-2 and BR-3, top-view boxes.",
+    "train stage2": "Stage 2: BR-4, the 8 targets.", "predict": "Predictions of a checkpoint.",
+    "eval": "Predict, then the paper's metrics.", "eval-kitti": "KITTI result files, devkit semantics.",
+    "vacuum": "Delete files of versions no longer kept.", "demo": "The main job on the synthetic default.",
+}
 
 
 def _version(value: bool):
@@ -41,5 +57,21 @@ def _main(version: bool = typer.Option(False, "--version", "-V", callback=_versi
     pass
 
 
+def command():
+    """The ``monobev-data`` command as click runs it: help placeholders tidied
+    (:func:`.common.tidy_help`), one short line per command in the lists."""
+    cmd = tidy_help(typer.main.get_command(app))
+
+    def short(group, prefix=""):
+        for name, sub in getattr(group, "commands", {}).items():
+            sub.short_help = SHORT_HELP.get(f"{prefix}{name}", sub.short_help)
+            short(sub, f"{prefix}{name} ")
+
+    short(cmd)
+    order = [n for n in SHORT_HELP if " " not in n]  # the lists in the order a user works
+    cmd.commands = {n: cmd.commands[n] for n in sorted(cmd.commands, key=lambda n: order.index(n) if n in order else 99)}
+    return cmd
+
+
 def main() -> None:
-    app()
+    command()(prog_name="monobev-data")

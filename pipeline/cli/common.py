@@ -15,13 +15,47 @@ from __future__ import annotations
 import contextlib
 import os
 from enum import Enum
-from typing import Annotated, Optional
+from typing import Annotated, Optional, get_args
 
 import typer
 
 from .. import progress
 
 EXIT_FAILED = 1
+HELP_WIDTH = 100  # help text wraps at the terminal's width, at most this
+
+
+def new_app(help: str, **kw) -> typer.Typer:
+    """A command group as every one of ours is made: plain-text help (it reads the same
+    piped, in a log and at 80 columns), ``-h``, no tracebacks for the user."""
+    return typer.Typer(help=help, no_args_is_help=True, pretty_exceptions_enable=False, rich_markup_mode=None,
+                       context_settings={"help_option_names": ["-h", "--help"], "max_content_width": HELP_WIDTH}, **kw)
+
+
+def _metavar(param) -> str:
+    """A value's placeholder in help: N, NUMBER, PATH, TEXT, or the choices."""
+    d = param.type_descriptor
+    if d.is_choice:
+        return "[" + "|".join(str(getattr(c, "value", c)) for c in d.choices or ()) + "]"
+    base = get_args(d.annotation)[0] if d.is_list else d.annotation
+    return {int: "N", float: "NUMBER"}.get(base, "PATH" if d.is_path else "TEXT")
+
+
+def tidy_help(command):
+    """Give every parameter of ``command`` and its subcommands a plain placeholder:
+    ``SRC`` for an argument (Typer writes ``{src} <str>``), ``N``/``TEXT``/... for an option
+    (``<int range>``, ``<list[str]>``). Returns ``command``."""
+    for p in command.params:
+        if getattr(p, "param_type_name", "") == "argument":
+            name = p.name.upper()
+            p.metavar = name
+            p._usage_display_name = lambda name=name, p=p: name + ("..." if p.nargs != 1 else "")
+            p.display_type_rich = lambda ctx: None
+        elif p.metavar is None and not getattr(p, "is_flag", False) and hasattr(p, "type_descriptor"):
+            p.metavar = _metavar(p)
+    for sub in getattr(command, "commands", {}).values():
+        tidy_help(sub)
+    return command
 
 
 def default_workers() -> int:

@@ -10,11 +10,12 @@ import typer
 from .. import convert as C
 from ..convert.run import Interrupted
 from ..sources.images import DEFAULT_MAX_PIXELS, worker_setup
+from ..sources.discover import DEFAULT_SPLIT
 from ..sources.kitti import LABELED_CLASSES
 from ..storage.store import IO_TIMEOUT_ENV
-from .common import Quiet, Workers, choices, default_workers, fail, quiet, report
+from .common import Quiet, Workers, choices, default_workers, fail, new_app, quiet, report
 
-app = typer.Typer(help="Convert a native dataset (KITTI, SAV) into monobev shards.", no_args_is_help=True)
+app = new_app("Convert a native dataset (KITTI, SAV) into monobev shards.")
 
 
 OnErrorChoice = choices("OnErrorChoice", "fail", "skip")
@@ -23,7 +24,7 @@ ExecutorChoice = choices("ExecutorChoice", "local", "ray")
 
 
 ShardSize = Annotated[int, typer.Option(min=1, help="Samples (objects) per shard; frames are never split.")]
-OnError = Annotated[OnErrorChoice, typer.Option(help="fail: stop at the first bad input, exit 1, commit nothing. skip: convert the rest, list rejects in OUT/rejects.jsonl.")]
+OnError = Annotated[OnErrorChoice, typer.Option(help="fail: stop at the first bad input, exit 1, commit nothing. skip: convert the rest, list each reject in OUT/rejects/.")]
 ImageFormat = Annotated[ImageFormatChoice, typer.Option(help="Encoding of the 224x224 crops.")]
 Quality = Annotated[int, typer.Option(min=1, max=100, help="JPEG quality of the crops.")]
 Out = Annotated[str, typer.Argument(help="Output folder or URL (s3://bucket/prefix, gs://, file://); created.")]
@@ -78,7 +79,7 @@ def _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append,
 def kitti_cmd(
     src: Annotated[str, typer.Argument(help="KITTI object root, a path or URL (holds training/ and ImageSets/).")],
     out: Out,
-    split: Annotated[Optional[str], typer.Option(help="Comma-separated split names read from SRC/ImageSets/NAME.txt (default: every frame under SRC/training, split 'training').")] = None,
+    split: Annotated[Optional[str], typer.Option(help="Comma-separated split names read from SRC/ImageSets/NAME.txt (default: every frame under SRC/training, split 'train').")] = None,
     split_file: Annotated[Optional[list[str]], typer.Option(help="A split list file (one frame id a line); split name = file stem. Repeatable.")] = None,
     classes: Annotated[Optional[str], typer.Option(help="Comma-separated classes to keep (default: every labeled class except DontCare).")] = None,
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
@@ -111,7 +112,7 @@ def kitti_cmd(
 def sav_cmd(
     src: Annotated[str, typer.Argument(help="An SAV annotation file, or a folder searched recursively for *.txt annotation files (path or URL).")],
     out: Out,
-    split: Annotated[str, typer.Option(help="Split name of the output shards.")] = "train",
+    split: Annotated[str, typer.Option(help="Split name of the output shards.")] = DEFAULT_SPLIT,
     shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
     workers: Workers = None,
     on_error: OnError = OnErrorChoice.fail,

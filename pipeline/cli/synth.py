@@ -10,10 +10,9 @@ import typer
 
 from ..synth import scenes, writers
 from ..synth.writers import MIN_SIZE
-from .common import Quiet, Workers, default_workers, fail, quiet
+from .common import Quiet, Workers, default_workers, fail, new_app, quiet
 
-app = typer.Typer(help="Synthetic, geometry-consistent scenes written in the native KITTI or SAV layout.",
-                  no_args_is_help=True, pretty_exceptions_enable=False)
+app = new_app("Synthetic, geometry-consistent scenes written in the native KITTI or SAV layout.")
 
 Out = Annotated[Path, typer.Argument(file_okay=False, help="Output folder (created).")]
 Frames = Annotated[int, typer.Option(min=1, help="Number of frames (SAV: frontal/bird's-eye pairs).")]

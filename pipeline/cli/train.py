@@ -13,11 +13,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import Quiet, choices, default_loader_workers, fail, quiet
+from .common import Quiet, choices, default_loader_workers, fail, new_app, quiet
 
-app = typer.Typer(help="Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; "
-                       "stage 2: 3D targets).", no_args_is_help=True, pretty_exceptions_enable=False,
-                  context_settings={"help_option_names": ["-h", "--help"]})
+app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
 
 RecipeChoice = choices("RecipeChoice", "learn", "paper")

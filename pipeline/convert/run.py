@@ -33,7 +33,7 @@ from ..format import manifest as M
 from ..format import versions as V
 from ..format.tables import CommittedKeys, read_listed
 from ..geometry import targets as T
-from ..sources.discover import check_split_name, kitti_splits, sav_source
+from ..sources.discover import DEFAULT_SPLIT, check_split_name, kitti_splits, sav_source
 from ..storage.files import canonical_json, read_document, sha256_stream
 from ..storage.store import Store
 from .executors import EXECUTORS, run_local, run_ray
@@ -280,7 +280,7 @@ def execute(src: Store, out: Store, tasks: list[Task], opts: Options, run: Run, 
     kept = len(results)
     todo = [t for i, t in enumerate(tasks) if i not in results]
     index = {(t.split, t.index): i for i, t in enumerate(tasks)}
-    with P.bar(f"convert {opts.dataset}", sum(t.planned for t in tasks), "obj", enabled=run.progress,
+    with P.bar(f"convert {opts.dataset}", sum(t.planned for t in tasks), "object", enabled=run.progress,
                initial=sum(tasks[i].planned for i in results)) as bar:
         def done(task: Task, result: dict) -> None:
             results[index[(task.split, task.index)]] = _finish_record(task, opts, TaskResult(**result))
@@ -411,7 +411,7 @@ def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **r
                    _command("convert kitti", src, opts, run, splits=sorted(chosen)))
 
 
-def convert_sav(src, out, opts: Options, *, split: str = "train", **run) -> Report:
+def convert_sav(src, out, opts: Options, *, split: str = DEFAULT_SPLIT, **run) -> Report:
     """SAV annotation file or folder (path or URL) -> shards at ``out``: a new version
     (see :func:`convert_kitti`)."""
     run = Run(**run)

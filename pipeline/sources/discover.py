@@ -25,6 +25,7 @@ SAV_PATTERN = ".txt"
 # temporary names): a plain stem, short enough for any filesystem's 255-byte file names.
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 MAX_SPLIT_NAME = 64
+DEFAULT_SPLIT = "train"  # the split of a KITTI conversion without split lists, and of an SAV one
 
 
 def check_split_name(name: str, what: str = "split name") -> str:
@@ -76,7 +77,7 @@ def read_source(src: Store, name: str, *, confined: bool = False) -> bytes:
 
 
 def kitti_splits(src: Store, split_names: list[str] | None, split_files: list | None) -> dict[str, list[str]]:
-    """Split name -> sorted frame ids. Default: every labeled frame, split 'training'.
+    """Split name -> sorted frame ids. Default: every labeled frame, split :data:`DEFAULT_SPLIT`.
 
     Refuses a split name that is not a plain stem, a split given twice, and a frame listed
     in two splits (train/val leakage), naming the frame and both split files.
@@ -105,7 +106,7 @@ def kitti_splits(src: Store, split_names: list[str] | None, split_files: list | 
         origin[stem] = str(p)
     _check_disjoint(out, origin)
     if not out:
-        out["training"] = list_kitti_frames(src)
+        out[DEFAULT_SPLIT] = list_kitti_frames(src)
     return out
 
 

@@ -54,9 +54,9 @@ def _fabricated_base(out: Path, samples: int, shard_size: int = 4096) -> None:
         pq.write_table(pa.table({"key": keys}), buf, compression="zstd")
         table = buf.getvalue().to_pybytes()
         tar = f"placeholder {i}".encode()
-        stem = L.shard_stem("training", i)
+        stem = L.shard_stem("train", i)
         tsha, sha = hashlib.sha256(table).hexdigest(), hashlib.sha256(tar).hexdigest()
-        rec = {"split": "training", "index": i, "name": L.shard_name(stem, sha), "samples": n, "bytes": len(tar),
+        rec = {"split": "train", "index": i, "name": L.shard_name(stem, sha), "samples": n, "bytes": len(tar),
                "sha256": sha, "fingerprint": "0" * 64, "commit": 1, "rejected": {"objects": 0, "files": 0},
                "dontcare": 0, "out_of_range": {},
                "table": {"name": L.table_name(stem, tsha), "rows": n, "bytes": len(table), "sha256": tsha}}
