@@ -341,9 +341,9 @@ def test_bad_input_in_a_whole_or_a_parted_shard_fails_the_run(tmp_path, frame):
 
 
 def test_parts_partition_a_task_in_the_weights_proportions():
-    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, _cut
+    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, Planned, _cut
 
-    units = [(f"{i:06d}", 1 + i % 3, b"", None) for i in range(400)]
+    units = [Planned(unit=f"{i:06d}", objects=1 + i % 3, digest=b"", read=None) for i in range(400)]
     (task,) = _cut(units, "train", 10_000)
     flat = [u for part in task.parts for u in part]
     assert tuple(flat) == task.units and len(task.parts) == len(PART_WEIGHTS)
@@ -356,8 +356,8 @@ def test_parts_partition_a_task_in_the_weights_proportions():
 
 
 def test_a_task_of_few_units_has_a_part_per_unit():
-    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, _cut
+    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, Planned, _cut
 
-    units = [(f"{i:06d}", 2, b"", None) for i in range(len(PART_WEIGHTS) - 1)]
+    units = [Planned(unit=f"{i:06d}", objects=2, digest=b"", read=None) for i in range(len(PART_WEIGHTS) - 1)]
     (task,) = _cut(units, "train", 10_000)
-    assert task.parts == tuple((u[0],) for u in units)
+    assert task.parts == tuple((u.unit,) for u in units)

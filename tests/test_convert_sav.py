@@ -63,7 +63,7 @@ def test_recursive_folder_plan_and_determinism(tmp_path):
     tasks = plan_sav(root, files, "train", C.Options("sav", shard_size=5))
     # frames never split: run_a's 3-line frames give shards of 6; run_b's 2-line frames follow
     assert [t.planned for t in tasks] == [6, 6, 6]
-    assert [[u[0] for u in t.units] for t in tasks] == [["run_a/annotations.txt"]] * 2 + [["run_b/annotations.txt"]]
+    assert [[u.rel for u in t.units] for t in tasks] == [["run_a/annotations.txt"]] * 2 + [["run_b/annotations.txt"]]
     outs = []
     for i, w in enumerate((1, 2)):
         out = tmp_path / f"o{i}"
@@ -117,9 +117,9 @@ def test_plan_streams_large_annotation_file_in_bounded_units(tmp_path):
     assert sum(t.planned for t in tasks) == 50_000 and len(tasks) == 13
     assert all(len(t.units) == 1 for t in tasks)
     # ranges tile the file exactly, cut at frame boundaries (multiples of 5 lines)
-    assert tasks[0].units[0][1] == 0 and tasks[-1].units[0][2] == ann.stat().st_size
-    assert all(a.units[0][2] == b.units[0][1] for a, b in zip(tasks, tasks[1:]))
-    assert all(t.units[0][3] % 5 == 0 for t in tasks)
+    assert tasks[0].units[0].start == 0 and tasks[-1].units[0].end == ann.stat().st_size
+    assert all(a.units[0].end == b.units[0].start for a, b in zip(tasks, tasks[1:]))
+    assert all(t.units[0].first_line % 5 == 0 for t in tasks)
 
 
 def test_every_source_file_is_read_once(tmp_path, monkeypatch):

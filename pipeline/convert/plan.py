@@ -19,6 +19,7 @@ import json
 import os
 from collections import OrderedDict
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 
 from ... import __version__
 from ..sources import fields, images, kitti
@@ -61,10 +62,53 @@ class Options:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
+class SavRange(NamedTuple):
+    """A run of lines of one SAV annotation file, the unit an SAV task reads."""
+
+    rel: str  # the annotation file, relative to SRC
+    start: int  # its first byte
+    end: int  # the byte after its last
+    first_line: int  # the 0-based line number at ``start``
+
+
+class Read(NamedTuple):
+    """What planning read of a source file for one unit (and stages for its task)."""
+
+    rel: str  # the file, relative to SRC
+    start: int  # the first byte read
+    data: bytes
+    whole: bool  # the whole file (a KITTI label), else a range (SAV lines)
+
+
+class Planned(NamedTuple):
+    """One unit as planning saw it (see :func:`_cut`)."""
+
+    unit: object  # a KITTI frame id or a :class:`SavRange`
+    objects: int  # candidate objects, for progress and shard sizes
+    digest: bytes  # of its inputs (the module docstring)
+    read: Read | None  # what planning read for it, or None (a missing file: its task reports it)
+
+
+class Span(NamedTuple):
+    """A staged piece of a source file: where it came from and where it lies in the staged object."""
+
+    rel: str
+    start: int  # its first byte in the source file
+    offset: int  # its first byte in the staged object
+    length: int
+    whole: bool
+
+
+class Staged(NamedTuple):
+    """Where planning staged a task's source bytes: an object in OUT's staging area, and its spans."""
+
+    name: str  # relative to OUT
+    spans: tuple[Span, ...]
+
+
 @dataclass(frozen=True)
 class Task:
-    """One shard. KITTI ``units``: frame ids. SAV ``units``: (annotation file relative to
-    SRC, first byte, end byte, first 0-based line) ranges, read in order."""
+    """One shard. KITTI ``units``: frame ids. SAV ``units``: :class:`SavRange` runs, read in order."""
 
     split: str
     index: int
@@ -76,9 +120,8 @@ class Task:
     # They partition ``units`` and do not change the output, so the fingerprint ignores them.
     parts: tuple = ()
     # Where planning staged the label/annotation bytes it read for this task, so the task
-    # reads each source file no second time: (name relative to OUT, spans), each span
-    # (file relative to SRC, first byte, offset in the staged object, length, whole file?).
-    cache: tuple = ()
+    # reads each source file no second time.
+    cache: Staged | None = None
 
     def fingerprint(self, opts: Options) -> str:
         """Identifies the work: a resumed run keeps a shard only if this matches."""
@@ -113,42 +156,43 @@ def _parts(units: list, counts: list[int], merge) -> tuple:
     return tuple(parts)
 
 
-def _staged_bytes(read: list[tuple]) -> tuple[bytes, tuple]:
-    """(blob, spans) of what a task's planning read: (file, first byte, bytes, whole file?)
-    in order; adjacent pieces of one file become one span."""
-    spans, blob = [], bytearray()
-    for rel, start, data, whole in read:
+def _staged_bytes(read: list[Read]) -> tuple[bytes, tuple[Span, ...]]:
+    """(blob, spans) of what a task's planning read, in order; adjacent pieces of one file
+    become one span."""
+    spans: list[Span] = []
+    blob = bytearray()
+    for r in read:
         last = spans[-1] if spans else None
-        if last and last[0] == rel and not whole and not last[4] and last[1] + last[3] == start:
-            spans[-1] = (rel, last[1], last[2], last[3] + len(data), False)
+        if last and last.rel == r.rel and not r.whole and not last.whole and last.start + last.length == r.start:
+            spans[-1] = last._replace(length=last.length + len(r.data))
         else:
-            spans.append((rel, start, len(blob), len(data), whole))
-        blob += data
+            spans.append(Span(rel=r.rel, start=r.start, offset=len(blob), length=len(r.data), whole=r.whole))
+        blob += r.data
     return bytes(blob), tuple(spans)
 
 
 def _cut(units, split: str, shard_size: int, merge=tuple, stage=None, start: int = 0) -> list[Task]:
-    """``units``: (unit, candidate objects, digest bytes of its inputs, what was read for
-    it as (file, first byte, bytes, whole file?) or None) in order -> tasks, numbered from
-    ``start`` (an append continues its split's numbering).
+    """:class:`Planned` units in order -> tasks, numbered from ``start`` (an append
+    continues its split's numbering).
     ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined).
     ``stage(split, index, blob) -> name``: keeps a task's read bytes for it (see Task.cache)."""
     tasks, cur, counts, read, n, h = [], [], [], [], 0, hashlib.sha256()
 
     def close():
-        cache, index = (), start + len(tasks)
+        cache, index = None, start + len(tasks)
         if stage is not None and read:
             blob, spans = _staged_bytes(read)
-            cache = (stage(split, index, blob), spans)
-        tasks.append(Task(split, index, merge(tuple(cur)), n, h.hexdigest(), _parts(cur, counts, merge), cache))
+            cache = Staged(name=stage(split, index, blob), spans=spans)
+        tasks.append(Task(split=split, index=index, units=merge(tuple(cur)), planned=n, inputs=h.hexdigest(),
+                          parts=_parts(cur, counts, merge), cache=cache))
 
-    for unit, count, digest, got in units:
-        cur.append(unit)
-        counts.append(count)
-        if got is not None:
-            read.append(got)
-        n += count
-        h.update(digest)
+    for p in units:
+        cur.append(p.unit)
+        counts.append(p.objects)
+        if p.read is not None:
+            read.append(p.read)
+        n += p.objects
+        h.update(p.digest)
         if n >= shard_size:
             close()
             cur, counts, read, n, h = [], [], [], 0, hashlib.sha256()
@@ -213,8 +257,9 @@ def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: i
                     label = got[names["label"]]
                     ok = isinstance(label, bytes)
                     digest = hashlib.sha256(label if ok else b"missing").digest()
-                    yield (f, _count_candidates(label, allowed), digest + stats(names["image"]) + stats(names["calib"]),
-                           (names["label"], 0, label, True) if ok else None)
+                    yield Planned(unit=f, objects=_count_candidates(label, allowed),
+                                  digest=digest + stats(names["image"]) + stats(names["calib"]),
+                                  read=Read(rel=names["label"], start=0, data=label, whole=True) if ok else None)
 
         tasks += _cut(units(), split, opts.shard_size, stage=stage, start=(first or {}).get(split, 0))
     return tasks
@@ -223,9 +268,9 @@ def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: i
 # --- SAV ---------------------------------------------------------------------------------
 
 def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
-    """Stream one annotation file: yield ((rel, start, end, first_line), lines, digest) per
-    run of consecutive lines with the same frontal frame. Only byte offsets are kept; the
-    digest covers the run's bytes and the versions (``stats``) of the frames it names."""
+    """Stream one annotation file: yield a :class:`Planned` :class:`SavRange` per run of
+    consecutive lines with the same frontal frame. Only byte offsets are kept; the digest
+    covers the run's bytes and the versions (``stats``) of the frames it names."""
     stats = stats or InputStats(src)
     ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
 
@@ -243,7 +288,7 @@ def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
                 frame = parts[0].strip()
                 if frame != cur:
                     if n:
-                        yield (rel, start, pos, first), n, digest(h, frames), (rel, start, b"".join(raws), False)
+                        yield _group(rel, start, pos, first, n, digest(h, frames), raws)
                     start, first, n, cur, h, frames, raws = pos, line_no, 0, frame, hashlib.sha256(), set(), []
                 frames.update(x.strip() for x in parts[:2])
                 n += 1
@@ -253,17 +298,22 @@ def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
             pos += len(raw)
             line_no += 1
         if n:
-            yield (rel, start, pos, first), n, digest(h, frames), (rel, start, b"".join(raws), False)
+            yield _group(rel, start, pos, first, n, digest(h, frames), raws)
 
 
-def _merge_ranges(units: tuple) -> tuple:
+def _group(rel: str, start: int, end: int, first: int, n: int, digest: bytes, raws: list[bytes]) -> Planned:
+    return Planned(unit=SavRange(rel=rel, start=start, end=end, first_line=first), objects=n, digest=digest,
+                   read=Read(rel=rel, start=start, data=b"".join(raws), whole=False))
+
+
+def _merge_ranges(units: tuple[SavRange, ...]) -> tuple[SavRange, ...]:
     """Adjacent byte ranges of the same file -> one range (keeps the plan small)."""
-    out: list[tuple] = []
-    for rel, a, b, first in units:
-        if out and out[-1][0] == rel and out[-1][2] == a:
-            out[-1] = (rel, out[-1][1], b, out[-1][3])
+    out: list[SavRange] = []
+    for u in units:
+        if out and out[-1].rel == u.rel and out[-1].end == u.start:
+            out[-1] = out[-1]._replace(end=u.end)
         else:
-            out.append((rel, a, b, first))
+            out.append(u)
     return tuple(out)
 
 

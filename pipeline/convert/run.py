@@ -38,7 +38,7 @@ from ..storage.files import canonical_json, read_document, sha256_stream
 from ..storage.store import Store
 from .executors import EXECUTORS, run_local, run_ray
 from ..format.lock import writer_lock
-from .plan import Options, Task, plan_kitti, plan_sav
+from .plan import Options, Planned, Task, plan_kitti, plan_sav
 from .samples import escape_key_part
 from .tasks import TaskResult
 
@@ -159,12 +159,11 @@ class Duplicates:
     def keep_frame(self, frame: str) -> bool:
         return not self._hit(f"kitti_{escape_key_part(frame)}")
 
-    def keep_group(self, group) -> bool:
-        (rel, _, _, first), _, _, read = group
-        stem = rel[:-4] if rel.endswith(".txt") else rel
-        data = read[2]
+    def keep_group(self, group: Planned) -> bool:
+        u, data = group.unit, group.read.data
+        stem = u.rel[:-4] if u.rel.endswith(".txt") else u.rel
         lines = data.count(b"\n") + (0 if data.endswith(b"\n") else 1)
-        return not self._hit(f"sav_{escape_key_part(stem)}", first, first + lines)
+        return not self._hit(f"sav_{escape_key_part(stem)}", u.first_line, u.first_line + lines)
 
 
 def first_indices(committed: dict | None) -> dict[str, int]:
@@ -261,8 +260,11 @@ def staged_count(out: Store) -> int:
 def _finish_record(task: Task, opts: Options, r: TaskResult) -> TaskResult:
     """The manifest's record of a finished task: where its files are, what it held and saw."""
     files = sum(1 for x in r.rejects if x.get("line") is None)
-    r.record.update(fingerprint=task.fingerprint(opts), rejected={"objects": len(r.rejects) - files, "files": files},
-                    dontcare=r.dontcare, out_of_range=dict(sorted(r.out_of_range.items())))
+    commit = r.record.get("commit")  # a committed shard kept by --resume keeps the version that wrote it
+    r.record = M.shard_record(r.record, fingerprint=task.fingerprint(opts), dontcare=r.dontcare,
+                              rejected={"objects": len(r.rejects) - files, "files": files}, out_of_range=r.out_of_range)
+    if commit is not None:
+        r.record["commit"] = commit
     return r
 
 

@@ -14,7 +14,7 @@ from ..format.layout import shard_stem
 from ..format.shards import ShardWriter, encode_sample
 from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import Store
-from .plan import Options, Task
+from .plan import Options, Staged, Task
 from .samples import kitti_sample, sav_sample
 
 
@@ -46,11 +46,11 @@ class Inputs:
     """A task's view of SRC: the label/annotation bytes its planning staged in OUT (so each
     source file is read once: see ``Task.cache``), everything else from SRC itself."""
 
-    def __init__(self, src: Store, out_url: str | None, cache: tuple):
+    def __init__(self, src: Store, out_url: str | None, cache: Staged | None):
         self.src, self.display = src, src.display
         self._out, self._blob = out_url, None
-        self._name, spans = cache if cache else (None, ())
-        self._spans = {rel: (start, off, n, whole) for rel, start, off, n, whole in spans}
+        self._name = cache.name if cache else None
+        self._spans = {s.rel: s for s in cache.spans} if cache else {}
 
     def _staged(self) -> bytes:
         if self._blob is None:
@@ -60,14 +60,14 @@ class Inputs:
     def read(self, name: str, confined: bool = False) -> bytes:
         """A whole source file (:class:`InputError` naming it if missing or unreadable)."""
         span = self._spans.get(name)
-        if span is not None and span[3]:
-            return self._staged()[span[1]:span[1] + span[2]]
+        if span is not None and span.whole:
+            return self._staged()[span.offset:span.offset + span.length]
         return discover.read_source(self.src, name, confined=confined)
 
     def read_range(self, name: str, start: int, end: int) -> bytes:
         span = self._spans.get(name)
-        if span is not None and span[0] <= start and end <= span[0] + span[2]:
-            at = span[1] + start - span[0]
+        if span is not None and span.start <= start and end <= span.start + span.length:
+            at = span.offset + start - span.start
             return self._staged()[at:at + end - start]
         return self.src.read_range(name, start, end)
 
@@ -154,10 +154,11 @@ def _sav_group(src: Inputs, rel: str, objs: list[sav.SavObject], split: str, opt
 
 def _sav_groups(src: Inputs, units: tuple, reject):
     """Yield (rel, [SavObject]) per run of lines with the same frontal frame."""
-    for rel, start, end, first in units:
-        data = src.read_range(rel, start, end)
+    for u in units:
+        rel = u.rel
+        data = src.read_range(rel, u.start, u.end)
         group: list[sav.SavObject] = []
-        for i, obj in sav.parse_lines(data.splitlines(keepends=True), src.display(rel), first):
+        for i, obj in sav.parse_lines(data.splitlines(keepends=True), src.display(rel), u.first_line):
             if isinstance(obj, InputError):
                 reject(obj)
                 continue

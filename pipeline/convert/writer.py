@@ -29,7 +29,7 @@ import numpy as np
 from ... import __version__, schemas
 from ..errors import InputError
 from ..format import commit as K
-from ..format import versions as V
+from ..format import manifest as M
 from ..format.lock import writer_lock
 from ..format.shards import ShardWriter, json_doc
 from ..geometry import targets as T
@@ -169,10 +169,9 @@ class DatasetWriter:
     def _close(self, split: str) -> None:
         w = self._writers.pop(split)
         _, tally = self._open.pop(split)
-        rec = w.close()
-        rec.update(fingerprint=rec["sha256"], rejected={"objects": 0, "files": 0}, dontcare=0,
-                   out_of_range=dict(sorted(tally.items())))
-        self._records.append(rec)
+        written = w.close()
+        self._records.append(M.shard_record(written, fingerprint=written["sha256"], rejected={"objects": 0, "files": 0},
+                                            dontcare=0, out_of_range=tally))
 
     def commit(self) -> dict:
         """Close the open shards and commit them as a new version; its manifest."""

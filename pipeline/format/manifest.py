@@ -57,6 +57,15 @@ def totals(shards: list[dict], rejects: list[dict]) -> dict:
             "dontcare": sum(s["dontcare"] for s in shards)}
 
 
+def shard_record(written: dict, *, fingerprint: str, rejected: dict, dontcare: int, out_of_range: dict) -> dict:
+    """A manifest's record of one shard: what its writer wrote (:meth:`.shards.ShardWriter.close`:
+    split, index, name, samples, bytes, sha256, table) and what its task met. The one place
+    a record is made (its ``commit`` is set when it is committed)."""
+    return {**{k: written[k] for k in ("split", "index", "name", "samples", "bytes", "sha256", "table")},
+            "fingerprint": fingerprint, "rejected": {"objects": rejected["objects"], "files": rejected["files"]},
+            "dontcare": dontcare, "out_of_range": dict(sorted(out_of_range.items()))}
+
+
 def build_manifest(*, dataset: str, commit: int, shards: list[dict], rejects: list[dict], options: dict,
                    tool_version: str, normalization: dict, top_box_frames: dict) -> dict:
     """A version 3 manifest: the listing, its totals and its digest. Shards in (split, index)
