@@ -8,6 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..errors import InputError
@@ -67,46 +68,46 @@ def read_table(url: str, split: str | None = None, columns: list[str] | None = N
 class CommittedKeys:
     """The sample keys a manifest lists, by unit: a key ``<prefix>_<line>`` (KITTI: the
     frame, SAV: the annotation file) is held as its line under its prefix, with the
-    version that committed it. Memory: a few bytes a key (numpy arrays per prefix)."""
+    version that committed it. Built with Arrow's kernels and numpy, never a Python loop
+    over the keys: a few bytes and well under a microsecond a key."""
 
-    def __init__(self, lines: dict[str, tuple[np.ndarray, np.ndarray]]):
-        self._lines = lines
+    def __init__(self, prefixes: list[str], bounds: np.ndarray, lines: np.ndarray, commits: np.ndarray):
+        self._index = {p: i for i, p in enumerate(prefixes)}
+        self._bounds, self._lines, self._commits = bounds, lines, commits
 
     @classmethod
     def of(cls, store: Store, manifest: dict | None, threads: int = 8) -> CommittedKeys:
         """Read the ``key`` column of every table ``manifest`` lists (in parallel: one or
         two range reads each on an object store)."""
         if manifest is None or not manifest["shards"]:
-            return cls({})
+            return cls([], np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
 
-        def keys(s: dict) -> tuple[list[str], int]:
+        def keys(s: dict) -> tuple[pa.Array, int]:
             with open_listed(store, s["table"]["name"]) as f:
-                return pq.ParquetFile(f).read(columns=["key"]).column("key").to_pylist(), s.get("commit", 0)
+                return pq.ParquetFile(f).read(columns=["key"]).column("key").combine_chunks(), s.get("commit", 0)
 
-        by: dict[str, tuple[list[int], list[int]]] = {}
         with ThreadPoolExecutor(min(threads, len(manifest["shards"]))) as pool:
-            for names, commit in pool.map(keys, manifest["shards"]):
-                for k in names:
-                    prefix, _, line = k.rpartition("_")
-                    got = by.setdefault(prefix, ([], []))
-                    got[0].append(int(line))
-                    got[1].append(commit)
-        lines = {}
-        for prefix, (ls, cs) in by.items():
-            order = np.argsort(ls, kind="stable")
-            lines[prefix] = (np.asarray(ls, np.int64)[order], np.asarray(cs, np.int64)[order])
-        return cls(lines)
+            got = list(pool.map(keys, manifest["shards"]))
+        key = pa.concat_arrays([k for k, _ in got])
+        commits = np.repeat([c for _, c in got], [len(k) for k, _ in got]).astype(np.int64)
+        parts = pc.extract_regex(key, r"^(?P<prefix>.*)_(?P<line>[0-9]+)$")  # the writer's keys all match
+        coded = pc.dictionary_encode(parts.field("prefix"))
+        unit = coded.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+        lines = pc.cast(parts.field("line"), pa.int64()).to_numpy(zero_copy_only=False)
+        order = np.lexsort((lines, unit))
+        bounds = np.searchsorted(unit[order], np.arange(len(coded.dictionary) + 1))
+        return cls(coded.dictionary.to_pylist(), bounds, lines[order], commits[order])
 
     def __len__(self) -> int:
-        return sum(len(v[0]) for v in self._lines.values())
+        return len(self._lines)
 
     def first_in(self, prefix: str, lo: int = 0, hi: int | None = None) -> tuple[int, int] | None:
         """(line, version) of the first committed key ``<prefix>_<line>`` with lo <= line < hi, if any."""
-        got = self._lines.get(prefix)
-        if got is None:
+        i = self._index.get(prefix)
+        if i is None:
             return None
-        ls, cs = got
-        i = int(np.searchsorted(ls, lo))
-        if i < len(ls) and (hi is None or ls[i] < hi):
-            return int(ls[i]), int(cs[i])
+        a, b = int(self._bounds[i]), int(self._bounds[i + 1])
+        j = a + int(np.searchsorted(self._lines[a:b], lo))
+        if j < b and (hi is None or self._lines[j] < hi):
+            return int(self._lines[j]), int(self._commits[j])
         return None
