@@ -32,6 +32,7 @@ from ..format import commit as K
 from ..format import manifest as M
 from ..format.lock import writer_lock
 from ..format.shards import ShardWriter, json_doc
+from ..format.tables import checked_table
 from ..geometry import targets as T
 from ..sources import crops, images, kitti
 from ..sources.discover import DEFAULT_SPLIT, check_split_name
@@ -190,8 +191,6 @@ class DatasetWriter:
 
 def _keys(out: Store, committed: dict | None) -> dict[str, int]:
     """key -> the version that committed it, of every committed sample."""
-    from ..format.tables import checked_table
-
     if committed is None:
         return {}
     got = {}
