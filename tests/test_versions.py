@@ -457,3 +457,16 @@ def test_resume_on_s3_compares_the_content(sources, tmp_path, s3_bucket):
     rep = C.convert_kitti(a, url, C.Options("kitti", shard_size=4), workers=1, progress=False, resume=True)
     assert rep.kept == 1 and rep.written == 1  # the changed shard is redone, the other kept
     assert run("verify", url).exit_code == 0
+
+
+def test_a_staging_area_without_its_journal_is_still_ours(sources, tmp_path):
+    """A run killed after it staged a file but before its journal: the folder is still ours."""
+    out = tmp_path / "out"
+    (out / "_staging/plan").mkdir(parents=True)
+    (out / "_staging/plan/train-000000.src").write_bytes(b"staged label bytes")
+    convert(sources[0], out)
+    assert not (out / "_staging").exists() and run("verify", out).exit_code == 0
+    (tmp_path / "theirs/_staging").mkdir(parents=True)
+    (tmp_path / "theirs/_staging/notes.txt").write_text("not ours")
+    r = run("convert", "kitti", sources[0], tmp_path / "theirs", "--workers", 1)
+    assert r.exit_code == 1 and "it holds '_staging/'" in r.output

@@ -88,8 +88,8 @@ def _ours(out: Store) -> list[str]:
             continue
         if base in L.DATA_DIRS and not out.find(name):
             continue  # an empty folder of ours
-        if base == L.STAGING and out.exists(L.staged("journal.json")):
-            continue
+        if base == L.STAGING and (K.staged_files(out) or not out.find(name)):
+            continue  # a staging area of ours (a run killed before its journal is one too), or empty
         foreign.append(base + ("/" if out.isdir(name) else ""))
     return foreign
 
@@ -345,6 +345,7 @@ def _convert_locked(dataset: str, src: Store, out: Store, plan, opts: Options, r
             raise ValueError(f"{out.display()} holds a format version 1 dataset: convert into a new folder")
         staged_before = staged_count(out)
         fresh = not K.staged_files(out)
+        K.write_journal(out, committed, command)  # first: the staging area is ours from its first file
         dup = Duplicates(out, committed, run.on_duplicate, dataset) if run.append else None
         base = committed if run.append else None
         etags = committed_etags(out, committed) if run.resume else {}
@@ -354,7 +355,6 @@ def _convert_locked(dataset: str, src: Store, out: Store, plan, opts: Options, r
             if fresh:  # refused while planning: what this run staged is of no use to a --resume
                 K.clean_staging(out, committed)
             raise
-        K.write_journal(out, committed, command)
         if run.append:
             tasks = [t for t in tasks if t.units]  # a split with nothing new gets no empty shard
             if committed is not None and not tasks:
