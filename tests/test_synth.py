@@ -191,6 +191,28 @@ def test_occlusion_car_behind_car():
     assert [o.occluded for o in objs] == [0, 0]
 
 
+def test_near_car_cut_by_the_edge_is_labelled_with_its_truncation():
+    """KITTI labels the near cars the image edge cuts (with their truncation); DontCare is
+    for what is too small or hidden. Frame 000059 of a default run (seed 0) once wrote its
+    nearest car, 191 px tall, as `DontCare ... 0.00 183.13 313.08 374.00`."""
+    size = synth.KITTI_SIZE
+    P = synth.kitti_calib(size)["P2"]
+    scene = synth.sample_kitti_scene(np.random.default_rng([0, 59]), size)
+    objs = parse_label_file("\n".join(synth_io.kitti_frame(scene, P, size)[1]))
+    (near,) = [o for o in objs if o.bbox[0] == 0.0 and o.bbox[3] == 374.0]
+    assert near.cls == "Car" and near.truncated > 0.5 and near.location == (-3.26, 1.6, 3.7), near
+    assert near.bbox == pytest.approx((0.0, 183.13, 313.08, 374.0))
+    # the same car alone, and one left of the image more and more: labelled while its part
+    # inside is tall enough, whatever the share outside
+    for x in (-3.26, -4.5, -5.5):
+        lines = synth_io.kitti_frame(_scene(_car(x, 3.7, 1.64)), P, size)[1]
+        (o,) = parse_label_file("\n".join(lines))
+        assert o.cls == "Car" and o.truncated > 0.85 and o.bbox[0] == 0.0, (x, lines)
+    # too small to label is still DontCare: a car 120 m ahead is about 9 px tall
+    lines = synth_io.kitti_frame(_scene(_car(0.0, 120.0, -1.57)), P, size)[1]
+    assert [ln.split()[0] for ln in lines] == ["DontCare"]
+
+
 def test_front_and_back_look_different():
     """Facing the camera: bright headlights and no red; driving away: red tail lights."""
     size = synth.KITTI_SIZE

@@ -60,11 +60,12 @@ CLASS_MEANS_HWL = {
 }
 DIM_SPREAD = 0.05  # relative standard deviation of sampled dimensions (clipped at 3 sigma)
 
-# Labeling thresholds (KITTI-like).
-MIN_LABEL_HEIGHT_PX = 20.0  # below: DontCare
+# Labeling thresholds (KITTI-like). DontCare marks what is too small or too hidden to label;
+# an object cut by the image edge is labelled, with its truncation, as KITTI labels the near
+# cars it cuts (a truncation limit once made the nearest, largest vehicles DontCare).
+MIN_LABEL_HEIGHT_PX = 20.0  # clipped box height below: DontCare
 MIN_LABEL_VISIBLE = 0.10  # visible share below: DontCare
 MIN_ANY_VISIBLE = 0.02  # visible share below: no line at all
-MAX_LABEL_TRUNCATION = 0.85  # above: DontCare
 
 # SAV frontal camera and bird's-eye frame.
 SAV_CAM_HEIGHT = 1.5  # m (a GTA V bonnet camera)
@@ -264,7 +265,10 @@ def kitti_labels(scene: Scene, P, size, visible) -> list[str]:
     """Label lines of a frame: labelled objects first (scene order), then DontCare.
 
     ``visible`` (n,) = visible share of each object's own silhouette in the image (from
-    the renderer's ID buffer). Objects entirely outside the image, or hidden, get no line.
+    the renderer's ID buffer). Objects entirely outside the image, or hidden, get no line;
+    a DontCare line marks an object whose part in the image is under
+    :data:`MIN_LABEL_HEIGHT_PX` tall or under :data:`MIN_LABEL_VISIBLE` visible. Truncation
+    (the share of the projected box outside the image) never makes an object DontCare.
     """
     lines, dontcare = [], []
     for obj, vis in zip(scene.objects, visible):
@@ -273,7 +277,7 @@ def kitti_labels(scene: Scene, P, size, visible) -> list[str]:
         if box[2] - box[0] <= 0 or box[3] - box[1] <= 0 or vis < MIN_ANY_VISIBLE:
             continue
         trunc = truncation(raw, size)
-        if box[3] - box[1] < MIN_LABEL_HEIGHT_PX or vis < MIN_LABEL_VISIBLE or trunc > MAX_LABEL_TRUNCATION:
+        if box[3] - box[1] < MIN_LABEL_HEIGHT_PX or vis < MIN_LABEL_VISIBLE:
             dontcare.append(dontcare_line(box))
         else:
             lines.append(kitti_label_line(obj, box, trunc, occlusion_level(vis)))
