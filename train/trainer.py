@@ -474,7 +474,7 @@ def end_epoch(run: Run, prog: Progress, train_loss: float, val_loss: float | Non
                 state = resnet_state(run.best["model"])
                 atomic_write(run.out / "backbone.pt", write=lambda f: torch.save(state, f))
             run.best = None
-        loss_curves(metrics).savefig(run.out / "loss.png")
+        loss_curves(metrics, cfg.data, cfg.split, cfg.val_data, cfg.val_split).savefig(run.out / "loss.png")
     vl = f"{val_loss:.5f}" if val_loss is not None else "-"
     print(f"stage {cfg.stage} epoch {prog.epoch}/{cfg.epochs} step {prog.step} train {train_loss:.5f} val {vl} "
           f"lr {record['lr']:.2g} {record['samples_per_s']} samples/s", flush=True)

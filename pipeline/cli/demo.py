@@ -10,7 +10,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import cv2
 import numpy as np
 import pyarrow.parquet as pq
 import typer
@@ -24,59 +23,60 @@ from ..eval import top_view
 from ..sources import kitti
 from ..sources.images import decode_rgb
 from ..storage.files import atomic_write, pretty_json
-from ..viz import plots
+from ..viz import frames, plots
 from .common import fail
 from ..convert.frame_rows import frame_rows_from_source  # pictures(): the SAV bird's-eye frame, as `show` finds it
-from .viz import read_predictions
+from .viz import kitti_dontcare, read_predictions
 
 
 def _rgb(path: Path) -> np.ndarray:
     return decode_rgb(path.read_bytes(), str(path))
 
 
-def _save(path: Path, rgb: np.ndarray) -> None:
-    cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-
-
 def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_shards: Path) -> list[Path]:
     """Frames with 2D boxes, a frame beside its bird's-eye map (KITTI grid, SAV real frame),
     a contact sheet, Fig. 4 per class for both sets. The frame/bird's-eye figures are
-    `show`'s (``plots.frame_and_bev``), drawn from the same source frames."""
+    `show`'s (``frames.frame_and_bev``), drawn from the same source frames; every picture
+    is titled with its dataset and frame, KITTI's DontCare regions hatched."""
     pic = out / "pictures"
     pic.mkdir(parents=True, exist_ok=True)
     written = []
     krows = tables.read_table(str(kitti_shards)).to_pylist()
-    frames = sorted({r["frame"] for r in krows})
-    by_frame = {f: sorted((r for r in krows if r["frame"] == f), key=lambda r: r["object_index"]) for f in frames}
-    busiest = sorted(frames, key=lambda f: (-len(by_frame[f]), f))[:3]
-    strips = [plots.draw_boxes(_rgb(kitti_src / kitti.frame_names(f)["image"]), [r["front_box_px"] for r in by_frame[f]],
-                               [f"{r['object_index']} {r['class']}" for r in by_frame[f]]) for f in busiest]
-    _save(pic / "kitti_frames_2d_boxes.png", np.concatenate(strips, axis=0))
+    names = sorted({r["frame"] for r in krows})
+    by_frame = {f: sorted((r for r in krows if r["frame"] == f), key=lambda r: r["object_index"]) for f in names}
+    busiest = sorted(names, key=lambda f: (-len(by_frame[f]), f))[:3]
+    panels = [(_rgb(kitti_src / kitti.frame_names(f)["image"]), by_frame[f], kitti_dontcare(str(kitti_src), f),
+               frames.dataset_title(by_frame[f], f)) for f in busiest]
+    fig = frames.frames_with_boxes(panels, title=f"KITTI-format demo set: the {len(busiest)} frames with the most objects")
+    fig.savefig(pic / "kitti_frames_2d_boxes.png")
     written.append(pic / "kitti_frames_2d_boxes.png")
 
-    fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(busiest[0])["image"]), by_frame[busiest[0]], title=f"KITTI-format frame {busiest[0]}")
-    fig.savefig(pic / "kitti_frame_and_bev.png")
+    img, rows, dontcare, _ = panels[0]
+    frames.frame_and_bev(img, rows, dontcare=dontcare).savefig(pic / "kitti_frame_and_bev.png")
     written.append(pic / "kitti_frame_and_bev.png")
 
     srows = tables.read_table(str(sav_shards)).to_pylist()
     sframe = max(sorted({r["frame"] for r in srows}), key=lambda f: sum(r["frame"] == f for r in srows))
     rows = sorted((r for r in srows if r["frame"] == sframe), key=lambda r: r["object_index"])
     sf = frame_rows_from_source(str(sav_src), sframe, rows[0]["source"])  # the bird's-eye frame its annotation line names
-    fig = plots.frame_and_bev(decode_rgb(sf.image, sframe), rows, title=f"SAV-format frame {sframe}",
-                              birdseye=decode_rgb(sf.birdseye, sf.birdseye_path))
+    fig = frames.frame_and_bev(decode_rgb(sf.image, sframe), rows, birdseye=decode_rgb(sf.birdseye, sf.birdseye_path))
     fig.savefig(pic / "sav_front_and_birdseye.png")
     written.append(pic / "sav_front_and_birdseye.png")
 
-    crops, caps = [], []
     from ..format.stream import open_dataset  # torch
 
-    for url, n in ((kitti_shards, 24), (sav_shards, 16)):
+    groups = []
+    for name, url, n in (("KITTI-format demo set", kitti_shards, 24), ("SAV-format demo set", sav_shards, 16)):
+        crops, caps = [], []
         for i, item in enumerate(open_dataset(str(url), shuffle=True, seed=0, buffer_size=64, images=("front",))):
             if i >= n:
                 break
+            j = item["json"]
             crops.append(item["front"])
-            caps.append(item["json"]["class"])
-    _save(pic / "crops_contact_sheet.png", plots.contact_sheet(crops, cols=8, captions=caps))
+            caps.append(f"{j['class']}\n{Path(j['frame']).stem} #{j['object_index']}")
+        groups.append((f"{name} ({url.name}), shuffled", crops, caps))
+    fig = plots.contact_sheet(groups, cols=8, title="Front crops as stored (224 px, shown at 112): class, frame #object index")
+    fig.savefig(pic / "crops_contact_sheet.png")
     written.append(pic / "crops_contact_sheet.png")
 
     for name, rs in (("kitti", krows), ("sav", srows)):
@@ -144,7 +144,8 @@ def show_predictions(out: Path, kitti_src: Path) -> Path:
     frame = max(sorted({r["frame"] for r in rows}), key=lambda f: sum(r["frame"] == f for r in rows))
     mine = sorted((r for r in rows if r["frame"] == frame), key=lambda r: r["object_index"])
     preds = read_predictions(out / "eval/kitti/predictions.parquet", {r["key"] for r in mine})
-    fig = plots.frame_and_bev(_rgb(kitti_src / kitti.frame_names(frame)["image"]), mine, preds, title=f"KITTI-format val frame {frame}")
+    fig = frames.frame_and_bev(_rgb(kitti_src / kitti.frame_names(frame)["image"]), mine, preds, dontcare=kitti_dontcare(str(kitti_src), frame),
+                               title=f"{frames.dataset_title(mine, frame)} (val split): stage-2 predictions")
     path = out / "pictures" / "kitti_val_predictions_bev.png"
     fig.savefig(path)
     return path

@@ -14,9 +14,11 @@ import typer
 from ..convert.frame_rows import frame_rows_from_source
 from ..format import tables
 from ..geometry import targets as T
-from ..sources import crops
+from ..sources import crops, kitti
+from ..sources.discover import read_source
 from ..sources.images import decode_rgb
-from ..viz import plots
+from ..storage.store import Store
+from ..viz import frames, plots
 from .common import fail
 from .shards import Version
 
@@ -71,6 +73,17 @@ def read_predictions(path: Path, keys: set[str]) -> dict[str, dict]:
     return {r["key"]: r for r in table.to_pylist()}
 
 
+def kitti_dontcare(src: str, frame: str) -> list[list[float]]:
+    """The DontCare boxes (x1, y1, x2, y2) px of frame ``frame`` in the KITTI root ``src``
+    (the converter leaves them out of the shards); [] for an SAV folder."""
+    store = Store(src)
+    if not store.isdir(kitti.LABEL_DIR):
+        return []
+    name = kitti.frame_names(frame)["label"]
+    objs = kitti.parse_label_file(read_source(store, name), store.display(name))
+    return [list(o.bbox) for o in objs if o.cls == "DontCare"]
+
+
 def show_cmd(
     path: Annotated[str, typer.Argument(help="A shard dataset (folder/URL with manifest.json), or a KITTI root / SAV folder.")],
     frame: Annotated[str, typer.Option(help="Frame id (KITTI '000123') or SAV frontal frame path relative to SRC.")],
@@ -82,7 +95,7 @@ def show_cmd(
     """The frontal frame with its 2D boxes beside its bird's-eye view (paper Figs. 6-7):
     the KITTI 80 m x 100 m grid with 3D footprints, or the real SAV bird's-eye frame."""
     with fail():
-        bev, note = None, ""
+        bev, note, dontcare = None, "", None
         if tables.is_dataset(path):
             table = tables.read_table(path, version=version)
             rows = table.filter(pc.equal(table["frame"], frame)).to_pylist()
@@ -93,6 +106,7 @@ def show_cmd(
                 img = decode_rgb(sf.image, f"{src} frame {frame}")
                 if sf.birdseye is not None:
                     bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
+                dontcare = kitti_dontcare(src, frame)
             else:
                 img, bev = _canvas_from_crops(path, rows, version)
                 note = "rebuilt from the stored top crops" if bev is not None else ""
@@ -102,10 +116,11 @@ def show_cmd(
             img = decode_rgb(sf.image, f"{path} frame {frame}")
             if sf.birdseye is not None:
                 bev = decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
+            dontcare = kitti_dontcare(path, frame)
         rows = sorted(rows, key=lambda r: r["object_index"])
         preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None
-        title = f"{path} frame {frame}" + ("" if src or not tables.is_dataset(path) else " (rebuilt from the stored crops)")
-        fig = plots.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note)
+        title = f"{frames.dataset_title(rows, frame)} in {path}" + ("" if src or not tables.is_dataset(path) else " (rebuilt from the stored crops)")
+        fig = frames.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note, dontcare=dontcare)
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out)
     predicted = f", {len(preds)} predicted" if preds is not None else ""

@@ -1,7 +1,7 @@
-"""Pictures: frames with 2D boxes, bird's-eye maps (paper Figs. 6-7), histograms (Fig. 4),
-contact sheets of crops, loss curves. Pure drawing on arrays and matplotlib figures; callers
-save them. Figures are ``matplotlib.figure.Figure`` objects, not pyplot's: no global
-backend is switched and nothing needs closing.
+"""Pictures: histograms (paper Fig. 4), contact sheets of crops, loss curves (frames with
+their boxes and bird's-eye maps, Figs. 6-7: :mod:`.frames`). Pure drawing on arrays and
+matplotlib figures; callers save them. Figures are ``matplotlib.figure.Figure`` objects,
+not pyplot's: no global backend is switched and nothing needs closing.
 
 Figures carry their own dpi (:data:`FIG_DPI`): ``fig.savefig(path)`` writes them at the
 size their labels were laid out for (:data:`LABEL_PT` points, about 14 px tall).
@@ -16,13 +16,11 @@ import cv2
 import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Patch, Polygon, Rectangle
-from matplotlib.ticker import MaxNLocator
+from matplotlib.patches import Patch, Rectangle
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from ..geometry import targets as T
 
-GT_COLOR, PRED_COLOR = "red", "blue"
-_RGB = {"red": (230, 40, 40), "blue": (30, 90, 230), "green": (60, 200, 60)}
 FIG_DPI = 100
 LABEL_PT = 10  # labels of boxes and panels: 10 pt at 100 dpi, about 14 px tall in the PNG
 
@@ -42,245 +40,55 @@ def class_colors(classes) -> dict[str, str]:
     return {c: CLASS_COLORS[c] if c in CLASS_COLORS else next(spare) for c in sorted(set(classes))}
 
 
-def draw_boxes(img_rgb: np.ndarray, boxes_px, labels=None, color: str = GT_COLOR) -> np.ndarray:
-    """(H, W, 3) RGB -> a copy with (N, 4) pixel boxes x1 y1 x2 y2 drawn and labelled.
-
-    Labels are white on a filled tag of the box colour, about 2.5 % of the frame's larger
-    side tall (17 px on a KITTI frame, 26 px on a 1920x1080 SAV frame), above the box where
-    there is room and clear of the tags already placed, else below it."""
-    out = img_rgb.copy()
-    rgb = _RGB[color]
-    h_img, w_img = out.shape[:2]
-    scale = max(0.6, max(w_img, h_img) / 1600)
-    t = max(1, round(scale * 2))  # box and stroke thickness grow with the frame
-    placed: list[tuple[int, int, int, int]] = []
-    for i, b in enumerate(boxes_px):
-        x1, y1, x2, y2 = (int(round(v)) for v in b)
-        cv2.rectangle(out, (x1, y1), (x2, y2), rgb, t)
-        if not labels:
-            continue
-        text = str(labels[i])
-        (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, t)
-        tw, th = tw + 2 * t, th + base + 2 * t
-        tx = min(max(0, x1), max(0, w_img - tw))
-        for ty in (y1 - th - 1, y2 + 1, y1 - 2 * th - 2, y2 + th + 2, y1 + 1):  # above, below, then stacked
-            rect = (tx, ty, tx + tw, ty + th)
-            if ty >= 0 and ty + th <= h_img and not any(_overlap(rect, p) for p in placed):
-                break
-        else:
-            rect = (tx, max(0, y1 - th - 1), tx + tw, max(0, y1 - th - 1) + th)
-        placed.append(rect)
-        cv2.rectangle(out, rect[:2], (rect[2], rect[3]), rgb, -1)
-        cv2.putText(out, text, (rect[0] + t, rect[3] - base - t), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), t, cv2.LINE_AA)
-    return out
-
-
-def _overlap(a, b) -> bool:
-    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
-
-
-def contact_sheet(crops: list[np.ndarray], cols: int = 8, cell: int = 112, captions=None) -> np.ndarray:
+def _tiles(crops: list[np.ndarray], cols: int, cell: int, captions=None) -> np.ndarray:
     """Crops (each (h, w, 3) RGB) tiled into one (rows*cell, cols*cell, 3) image; captions
-    in white on a dark strip along the bottom of each tile."""
-    cols = max(1, min(cols, len(crops)))
+    (one or two lines, split at "\\n") in white on a dark strip along each tile's bottom."""
     rows = max(1, math.ceil(len(crops) / cols))
     sheet = np.full((rows * cell, cols * cell, 3), 255, np.uint8)
     for i, c in enumerate(crops):
         r, k = divmod(i, cols)
         tile = cv2.resize(c, (cell - 2, cell - 2), interpolation=cv2.INTER_AREA)
         if captions:
-            tile[-16:] = (tile[-16:] * 0.35).astype(np.uint8)
-            cv2.putText(tile, str(captions[i])[:14], (3, cell - 7), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+            lines = str(captions[i]).split("\n")[:2]
+            strip = 4 + 14 * len(lines)
+            tile[-strip:] = (tile[-strip:] * 0.35).astype(np.uint8)
+            for j, ln in enumerate(lines):
+                cv2.putText(tile, ln[:15], (3, cell - strip + 13 + 14 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
         sheet[r * cell + 1:(r + 1) * cell - 1, k * cell + 1:(k + 1) * cell - 1] = tile
     return sheet
 
 
-# --- the frame and its bird's-eye view (Figs. 6-7) -------------------------------------
+def contact_sheet(groups: list[tuple[str, list[np.ndarray], list[str] | None]], cols: int = 8, cell: int = 112,
+                  title: str = "") -> Figure:
+    """Figure: one block of tiles per group, titled with the group's name (e.g. which
+    dataset its crops come from), so a reader knows which rows are which.
 
-def bev_axes(ax, frame: str, birdseye: np.ndarray | None = None) -> None:
-    """A bird's-eye map, ego at the bottom centre and far up: the KITTI window in metres,
-    or the SAV frame in top-box units (u, v in [-1, 1]) over the bird's-eye image
-    ``birdseye`` ((h, w, 3) RGB, drawn with square pixels) where there is one."""
-    if frame == T.KITTI_TOP_FRAME:
-        ax.set_xlim(-T.BEV_HALF_WIDTH_M, T.BEV_HALF_WIDTH_M)
-        ax.set_ylim(0, T.BEV_DEPTH_M)
-        ax.set_xticks(range(-40, 41, 10))
-        ax.set_yticks(range(0, 101, 10))
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("z (m)")
-        ax.plot([0], [0], marker="^", color="k", markersize=10, clip_on=False)
-        ax.grid(True, color="0.8", linewidth=0.6)
-        ax.set_aspect("equal")
-        return
-    if birdseye is not None:
-        h, w = birdseye.shape[:2]
-        ax.imshow(birdseye, extent=(-1, 1, 1, -1), interpolation="antialiased")
-        ax.set_aspect(h / w)  # square pixels: 2 units of u span w px, 2 of v span h px
-        ax.grid(True, color="white", linewidth=0.5, alpha=0.35)
-    else:
-        ax.set_aspect("equal")
-        ax.grid(True, color="0.8", linewidth=0.6)
-    ax.set_xlim(-1, 1)
-    ax.set_ylim(1, -1)  # image rows: far (v = -1) up
-    ax.set_xticks(np.linspace(-1, 1, 5))
-    ax.set_yticks(np.linspace(-1, 1, 5))
-    ax.set_xlabel("u (top-box units, 2c - 1)")
-    ax.set_ylabel("v")
-    ax.plot([0], [1], marker="^", color="k", markersize=10, clip_on=False)
+    ``groups``: (name, crops (each (h, w, 3) RGB), captions or None). Tiles are ``cell`` px,
+    drawn at their pixel size (the figure's dpi is :data:`FIG_DPI`)."""
+    groups = [g for g in groups if g[1]]
+    if not groups:
+        raise ValueError("contact_sheet: no crops in any group")
+    cols = max(1, min(cols, max(len(g[1]) for g in groups)))
+    sheets = [_tiles(crops, cols, cell, caps) for _, crops, caps in groups]
+    head = LABEL_PT * 2.4 / 72  # inches a block's title takes
+    top = (LABEL_PT + 2) * 3 / 72 if title else 0.1
+    fig = Figure(figsize=(cols * cell / FIG_DPI + 0.2, sum(s.shape[0] / FIG_DPI + head for s in sheets) + top), dpi=FIG_DPI)
+    axes = np.atleast_1d(fig.subplots(len(sheets), 1, gridspec_kw={"height_ratios": [s.shape[0] for s in sheets]}))
+    for ax, sheet, (name, crops, _) in zip(axes, sheets, groups):
+        ax.imshow(sheet, interpolation="nearest")
+        ax.set_axis_off()
+        ax.set_title(f"{name} ({len(crops)} crop{'s' * (len(crops) != 1)})", fontsize=LABEL_PT + 1, loc="left")
+    if title:
+        fig.suptitle(title, fontsize=LABEL_PT + 2)
+    fig.tight_layout(pad=0.3, h_pad=0.6)
+    return fig
 
 
-def _top_rect(box, frame: str) -> tuple[float, float, float, float]:
-    """A top box as (x0, y0, x1, y1) in the bird's-eye axes' data units (metres for KITTI)."""
+def top_rect(box, frame: str) -> tuple[float, float, float, float]:
+    """A top box as (x0, y0, x1, y1) in a bird's-eye map's data units (metres for KITTI)."""
     if frame == T.KITTI_TOP_FRAME:
         return T.top_box_to_metres(box)
     return tuple(box)
-
-
-def bev_box(ax, box, frame: str, color: str, label=None, footprint=None, dashed: bool = False, gid: str | None = None) -> None:
-    """Draw one top box (u1, v1, u2, v2); for KITTI optionally the rotated (4, 2) footprint
-    in metres. A ``label`` is placed at the box's top-left (see :func:`frame_and_bev` for
-    labels kept clear of each other)."""
-    x0, y0, x1, y1 = _top_rect(box, frame)
-    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec=color, lw=1.5, ls="--" if dashed else "-", gid=gid))
-    if footprint is not None:
-        ax.add_patch(Polygon(footprint, closed=True, fc=color, alpha=0.25, ec="none"))
-    if label is not None:
-        ax.text(x0, y1 if frame == T.KITTI_TOP_FRAME else y0, str(label), color=color, fontsize=LABEL_PT)
-
-
-def _label_box(ax, text: str, box_data, color: str, placed: list, gid: str, prefer: str = "above"):
-    """Write ``text`` beside a box (x0, y0, x1, y1 in data units) where it lies inside the
-    axes and clear of the tags in ``placed`` (display bboxes, appended to): above the box,
-    below it, right, left, inside, then stacked further above or below with a thin leader
-    to the box; the first place if none is clear. Needs the final layout (display px)."""
-    to_disp = ax.transData.transform
-    (ax0, ay0), (ax1, ay1) = to_disp((box_data[0], box_data[1])), to_disp((box_data[2], box_data[3]))
-    x0, x1, y0, y1 = min(ax0, ax1), max(ax0, ax1), min(ay0, ay1), max(ay0, ay1)  # display px, y up
-    step = LABEL_PT * ax.figure.dpi / 72 * 1.5  # one tag height and a gap
-    spots = {"above": (x0, y1 + 3, "left", "bottom"), "below": (x0, y0 - 3, "left", "top"),
-             "right": (x1 + 4, y1, "left", "top"), "left": (x0 - 4, y1, "right", "top"),
-             "inside": (x0 + 2, y1 - 2, "left", "top")}
-    order = [spots[prefer]] + [v for k, v in spots.items() if k != prefer]
-    for k in range(1, 9):  # crowded: stack outwards, preferred side first
-        up, down = (x0, y1 + 3 + k * step, "left", "bottom"), (x0, y0 - 3 - k * step, "left", "top")
-        order += [down, up] if prefer == "below" else [up, down]
-    frame_bb = ax.get_window_extent()
-    inv = ax.transData.inverted()
-    kw = dict(color=color, fontsize=LABEL_PT, gid=gid, zorder=6,
-              bbox=dict(boxstyle="round,pad=0.15", fc="white", ec=color, lw=0.6, alpha=0.85))
-    for n, (px, py, ha, va) in enumerate(order):
-        t = ax.text(*inv.transform((px, py)), text, ha=ha, va=va, **kw)
-        bb = t.get_window_extent().padded(3)  # the tag's rounded box reaches past the glyphs
-        inside = frame_bb.x0 <= bb.x0 and bb.x1 <= frame_bb.x1 and frame_bb.y0 <= bb.y0 and bb.y1 <= frame_bb.y1
-        if inside and not any(bb.overlaps(p) for p in placed):
-            placed.append(bb)
-            if n >= len(spots):  # stacked away from its box: a leader joins them
-                ya = y1 if py > y1 else y0
-                ax.plot(*inv.transform([(px + 2, py), (px + 2, ya)]).T, color=color, lw=0.6, zorder=5)
-            return t
-        t.remove()
-    px, py, ha, va = order[0]
-    t = ax.text(*inv.transform((px, py)), text, ha=ha, va=va, **kw)
-    placed.append(t.get_window_extent().padded(3))
-    return t
-
-
-def _pred_of(preds: dict | None, key: str):
-    """(top box or None, KITTI footprint (4, 2) m or None) of one prediction: a bare top box
-    or a ``predictions.parquet`` row (stage 2 adds pred_location / dimensions / rotation)."""
-    if not preds or key not in preds or preds[key] is None:
-        return None, None
-    p = preds[key]
-    if not isinstance(p, dict):
-        return list(p), None
-    fp = None
-    if p.get("pred_location") is not None and p.get("pred_dimensions_hwl") is not None and p.get("pred_rotation_y") is not None:
-        fp = T.footprint_corners(p["pred_location"], p["pred_dimensions_hwl"], p["pred_rotation_y"])
-    return p.get("pred_top_box"), fp
-
-
-def frame_and_bev(img_rgb: np.ndarray, rows: list[dict], preds: dict | None = None, title: str = "",
-                  birdseye: np.ndarray | None = None, bev_note: str = "") -> Figure:
-    """Figure: the frontal frame with its 2D boxes beside the bird's-eye view with
-    ground-truth (red, solid) and predicted (blue, dashed) top boxes.
-
-    ``img_rgb``: (H, W, 3) uint8, the frame ``front_box_px`` is in. ``rows``: that frame's
-    sample rows (optional fields read with ``.get``). ``preds``: key -> prediction (a top
-    box, or a predictions.parquet row; stage-2 rows also draw the predicted 3D footprint).
-    ``birdseye``: SAV only, (h, w, 3) uint8 bird's-eye frame drawn under the top boxes.
-    Every box is tagged with its ``object_index``: a prediction carries the id of the
-    ground truth it was made for, joined to it by a thin line, so pairs read at a glance.
-    KITTI front tags also give the class. Artists' gids: tags ``front-<id>``, ``gt-<id>``,
-    ``pred-<id>``; bird's-eye boxes ``gt-box-<id>``, ``pred-box-<id>``.
-    """
-    frame = rows[0]["top_box_frame"] if rows else T.KITTI_TOP_FRAME
-    h, w = img_rgb.shape[:2]
-    if frame == T.KITTI_TOP_FRAME:
-        bev_aspect = T.BEV_HALF_WIDTH_M * 2 / T.BEV_DEPTH_M * 1.15  # and room for the axis labels
-    else:
-        bev_aspect = birdseye.shape[1] / birdseye.shape[0] if birdseye is not None else 1.0
-    fig = Figure(figsize=(16, 5.6), dpi=FIG_DPI)
-    a, b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [w / h, bev_aspect]})
-    a.imshow(img_rgb, interpolation="antialiased")
-    a.set_axis_off()
-    a.set_title(title or (rows[0].get("frame", "") if rows else ""), fontsize=LABEL_PT + 1)
-    for r in rows:
-        x1, y1, x2, y2 = r["front_box_px"]
-        a.add_patch(Rectangle((x1, y1), x2 - x1, y2 - y1, fill=False, ec=GT_COLOR, lw=1.5))
-
-    bev_axes(b, frame, birdseye)
-    drawn = []  # (row, gt rect, pred rect) in data units, labelled after the layout is fixed
-    n_pred = n_outside = n_footprints = 0
-    for r in rows:
-        gt = r.get("top_box")
-        if gt is None:
-            continue
-        n_outside += bool(T.out_of_range(gt).any())
-        fp = None
-        if r.get("location") is not None and r.get("dimensions_hwl") is not None and r.get("rotation_y") is not None:
-            fp = T.footprint_corners(r["location"], r["dimensions_hwl"], r["rotation_y"])
-            n_footprints += 1
-        bev_box(b, gt, frame, GT_COLOR, footprint=fp, gid=f"gt-box-{r['object_index']}")
-        pbox, pfp = _pred_of(preds, r["key"])
-        prect = None
-        if pbox is not None:
-            n_pred += 1
-            bev_box(b, pbox, frame, PRED_COLOR, footprint=pfp, dashed=True, gid=f"pred-box-{r['object_index']}")
-            prect = _top_rect(pbox, frame)
-            g = _top_rect(gt, frame)
-            b.plot([(g[0] + g[2]) / 2, (prect[0] + prect[2]) / 2], [(g[1] + g[3]) / 2, (prect[1] + prect[3]) / 2],
-                   color=PRED_COLOR, lw=0.8, ls=":")
-        drawn.append((r, _top_rect(gt, frame), prect))
-    where = {T.KITTI_TOP_FRAME: "bird's-eye grid, KITTI window 80 m x 100 m",
-             T.SAV_TOP_FRAME: "SAV bird's-eye frame" if birdseye is not None else "SAV bird's-eye (no frame)"}[frame]
-    extra = [bev_note] if bev_note else []
-    if n_outside:
-        extra.append(f"{n_outside} outside the window")
-    # the notes on a line of their own: beside the name they ran off the figure's right edge
-    b.set_title(where + (f"\n({'; '.join(extra)})" if extra else ""), fontsize=LABEL_PT + 1)
-
-    with_class = frame == T.KITTI_TOP_FRAME  # every SAV object is a "Vehicle": its tag is the index alone
-    handles = [Patch(fill=False, ec=GT_COLOR, lw=1.5, label="ground truth (tag: object index" + (", class)" if with_class else ")"))]
-    if n_footprints:
-        handles.append(Patch(fc=GT_COLOR, alpha=0.25, label="ground-truth 3D footprint"))
-    if preds:
-        handles.append(Line2D([], [], color=PRED_COLOR, ls="--", lw=1.5, label=f"predicted top box, same index ({n_pred} of {len(drawn)})"))
-        if any(_pred_of(preds, r["key"])[1] is not None for r, _, _ in drawn):
-            handles.append(Patch(fc=PRED_COLOR, alpha=0.25, label="predicted 3D footprint (stage 2)"))
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=LABEL_PT, frameon=False)
-    fig.tight_layout(rect=(0, 0.07, 1, 1))
-
-    placed: list = []
-    for r in rows:
-        x1, y1, x2, y2 = r["front_box_px"]
-        tag = f"{r['object_index']} {r.get('class') or ''}".strip() if with_class else str(r["object_index"])
-        _label_box(a, tag, (x1, y2, x2, y1), GT_COLOR, placed, f"front-{r['object_index']}")
-    placed = []
-    for r, g, p in drawn:
-        _label_box(b, str(r["object_index"]), g, GT_COLOR, placed, f"gt-{r['object_index']}")
-        if p is not None:
-            _label_box(b, str(r["object_index"]), p, PRED_COLOR, placed, f"pred-{r['object_index']}", prefer="below")
-    return fig
 
 
 # --- statistics (Fig. 4) ----------------------------------------------------------------
@@ -337,7 +145,8 @@ def _by_class(rows, get) -> dict[str, list[float]]:
 def histograms(rows: list[dict], title: str = "", max_points: int = 20000) -> Figure:
     """Figure 4 of the paper, per class: the panels a dataset has data for.
 
-    * 3D labels (KITTI): x, y, z, rotation_y, w, l, h in raw units, each of Eq. 1's with its
+    * 3D labels (KITTI): x, y, z, rotation_y, w, l, h in raw units (m; rotation_y in rad,
+      as labelled, ticks at multiples of pi/2), each of Eq. 1's with its
       [-1, 1] window marked (dashed lines at offset -+ scale, outside shaded) and the count
       outside in the panel title.
     * SAV: distance (m) and yaw (deg, as annotated: GTA's heading).
@@ -353,8 +162,8 @@ def histograms(rows: list[dict], title: str = "", max_points: int = 20000) -> Fi
     if has_3d:
         for name in HIST_FIELDS:
             if name == "yaw":
-                vals = _by_class(rows, lambda r: math.degrees(r["rotation_y"]) if r.get("rotation_y") is not None else None)
-                panels.append((f"rotation_y (deg)  n={sum(map(len, vals.values()))}", _angle_panel(vals, colors, (-180, 180))))
+                vals = _by_class(rows, lambda r: r.get("rotation_y"))
+                panels.append((f"rotation_y (rad)  n={sum(map(len, vals.values()))}", _radian_panel(vals, colors)))
                 continue
             field, i, label = _EQ1_FIELDS[name]
             vals = _by_class(rows, lambda r, f=field, i=i: r[f][i] if r.get(f) is not None else None)
@@ -427,6 +236,19 @@ def _angle_panel(vals, colors, span):
     return draw
 
 
+def _pi_label(x: float, _pos=None) -> str:
+    k = round(x / (math.pi / 2))  # ticks sit at multiples of pi/2
+    return {0: "0", 1: "\u03c0/2", -1: "-\u03c0/2", 2: "\u03c0", -2: "-\u03c0"}.get(k, f"{k / 2:g}\u03c0")
+
+
+def _radian_panel(vals, colors):
+    def draw(ax):
+        _class_hist(ax, vals, colors, -math.pi, math.pi, bins=36)
+        ax.set_xticks(np.arange(-2, 3) * math.pi / 2)
+        ax.xaxis.set_major_formatter(FuncFormatter(_pi_label))
+    return draw
+
+
 def _plain_panel(vals, colors, lo, hi):
     return lambda ax: _class_hist(ax, vals, colors, lo, hi)
 
@@ -445,7 +267,7 @@ def _centres_panel(rows, frame, colors):
     def draw(ax):
         pts: dict[str, list] = {}
         for r in rows:
-            x0, y0, x1, y1 = _top_rect(r["top_box"], frame)
+            x0, y0, x1, y1 = top_rect(r["top_box"], frame)
             pts.setdefault(r.get("class") or "?", []).append(((x0 + x1) / 2, (y0 + y1) / 2))
         for c, p in sorted(pts.items(), key=lambda kv: -len(kv[1])):
             p = np.asarray(p)
@@ -481,20 +303,39 @@ def range_report(rows: list[dict]) -> list[dict]:
     return out
 
 
-def loss_curves(metrics: list[dict]) -> Figure:
+STAGE_NAMES = {0: "BR-1 pretraining", 1: "BR-2 + BR-3 learn top-view boxes", 2: "BR-4 learns the 3D box"}
+
+
+def _data_names(urls, split) -> str:
+    """"shards_kitti (split val)": the datasets' folder names, as a reader recognises them."""
+    names = ", ".join(str(u).rstrip("/").rsplit("/", 1)[-1] or str(u) for u in urls)
+    return names + (f" (split {split})" if split else "")
+
+
+def loss_curves(metrics: list[dict], data=(), split: str | None = None, val_data=(), val_split: str | None = None) -> Figure:
     """Train and validation loss per epoch (log scale where positive), like the paper's
-    figures; ``metrics`` are the trainer's ``metrics.jsonl`` records."""
-    fig = Figure(figsize=(6, 4), dpi=100)
+    figures; ``metrics`` are the trainer's ``metrics.jsonl`` records. Epochs count from 1,
+    as the trainer's log does (a record's ``epoch`` counts from 0). The title names the
+    stage and, when given, the datasets trained (``data``, ``split``) and validated on."""
+    fig = Figure(figsize=(6.4, 4.4), dpi=FIG_DPI)
     ax = fig.subplots()
-    ep = [m["epoch"] for m in metrics]
-    ax.plot(ep, [m["train_loss"] for m in metrics], label="train")
-    val = [(m["epoch"], m["val_loss"]) for m in metrics if m.get("val_loss") is not None]
+    ep = [m["epoch"] + 1 for m in metrics]
+    marker = "o" if len(ep) <= 30 else None  # a few epochs: each one seen
+    ax.plot(ep, [m["train_loss"] for m in metrics], label="train", marker=marker, ms=3)
+    val = [(m["epoch"] + 1, m["val_loss"]) for m in metrics if m.get("val_loss") is not None]
     if val:
-        ax.plot(*zip(*val), label="validation")
+        ax.plot(*zip(*val), label="validation", marker=marker, ms=3)
     stage = metrics[-1]["stage"] if metrics else "?"
+    title = f"stage {stage}: {STAGE_NAMES[stage]}" if stage in STAGE_NAMES else f"stage {stage}"
+    if data:
+        title += f"\ntrain: {_data_names(data, split)}"
+        title += f"; validation: {_data_names(val_data, val_split)}" if val_data else "; no validation set"
     # stage 0 (BR-1 pretraining) adds a cross-entropy term to its masked MSE (train/backbone.py)
-    ax.set(xlabel="epoch", ylabel="masked MSE + weighted cross-entropy" if stage == 0 else "MSE loss",
-           title="stage 0 (BR-1 pretraining)" if stage == 0 else f"stage {stage}")
+    ax.set(xlabel="epoch", ylabel="masked MSE + weighted cross-entropy" if stage == 0 else "MSE loss")
+    ax.set_title(title, fontsize=LABEL_PT + 1)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    if ep:
+        ax.set_xlim(1 - 0.02 * max(1, ep[-1] - 1), ep[-1] + 0.02 * max(1, ep[-1] - 1))
     if all(m["train_loss"] > 0 for m in metrics) and all(v > 0 for _, v in val):
         ax.set_yscale("log")
     ax.grid(alpha=0.3)
