@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # pip on these machines warns once per missing local index folder; keep real messages
 QUIET := sed -e '/WARNING: Location .* is ignored/d' 
 
-.PHONY: demo test bench bench-scale bench-learn clean
+.PHONY: demo test test-fast bench bench-scale bench-learn clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -21,6 +21,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest
+
+# the edit-test loop: everything but the slow, benchmark, torchrun and S3 tests (make test runs all)
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not slow and not bench and not torchrun and not s3"
 
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[test,bench]' 2>&1 | $(QUIET)

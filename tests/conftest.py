@@ -65,3 +65,12 @@ def s3_bucket():
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+
+
+# What `make test-fast` leaves out (`make test` runs everything). A module or test that
+# spends most of its time training, killing processes or timing code says so itself
+# (`pytestmark` or `@pytest.mark.slow`); what uses the S3 server is marked from its fixture.
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if "s3_bucket" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.s3)

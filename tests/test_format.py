@@ -11,7 +11,7 @@ import zlib
 import pytest
 
 from monobev_data.pipeline.format.reader import MalformedTar, TarStream
-from monobev_data.pipeline.format.shards import TarWriter, header_checksum, member_digest, tar_end, tar_header, tar_headers, tar_member
+from monobev_data.pipeline.format.tar import TarWriter, header_checksum, member_digest, tar_end, tar_header, tar_headers, tar_member
 
 MEMBERS = [("a.json", b"{}"), ("kitti_000000_000.front.jpg", b"\xff" * 511), ("b.top.png", b"x" * 512),
            ("c.json", b"y" * 513), ("e" * 100, b""), ("f" * 101 + ".json", b"z" * 7), ("sav_caf\u00e9_0000001.json", b"1")]

@@ -65,6 +65,7 @@ def test_failing_rerun_keeps_the_committed_dataset(kitti, committed):
     assert run("verify", committed).exit_code == 0 and keys_and_bytes(committed) == samples
 
 
+@pytest.mark.slow
 def test_killed_rerun_keeps_the_committed_dataset(tmp_path):
     lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(30) for v in range(3)]
     src = sav_folder(tmp_path / "src", lines, size=(320, 180))

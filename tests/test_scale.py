@@ -17,6 +17,8 @@ from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.cli import app
 from monobev_data.pipeline.format.manifest import digest_of
 
+pytestmark = pytest.mark.slow
+
 runner = CliRunner()
 CLI = [sys.executable, "-m", "monobev_data"]
 

@@ -116,5 +116,6 @@ def test_code_cites_the_format_page_not_a_file_outside_the_repository():
     from conftest import ROOT
 
     hits = [f"{p.relative_to(ROOT)}:{i}" for top in ("pipeline", "train", "schemas") for p in (ROOT / top).rglob("*.py")
-            for i, line in enumerate(p.read_text().splitlines(), 1) if "SPEC" in line]
+            for i, line in enumerate(p.read_text().splitlines(), 1)
+            if "SPEC" in line or "shared/data" in line or "../shared" in line]
     assert not hits, hits

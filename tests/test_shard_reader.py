@@ -13,7 +13,7 @@ from builders import kitti_tree, sav_folder, sav_line, tars
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.errors import InputError
 from monobev_data.pipeline.format import reader as R
-from monobev_data.pipeline.format.shards import tar_header
+from monobev_data.pipeline.format.tar import tar_header
 from monobev_data.pipeline.format.stream import open_dataset
 
 

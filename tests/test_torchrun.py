@@ -15,6 +15,8 @@ import torch
 
 from monobev_data.pipeline.convert import Options, convert_sav
 
+pytestmark = pytest.mark.torchrun
+
 synth_io = pytest.importorskip("monobev_data.pipeline.synth.writers")
 
 

@@ -22,6 +22,8 @@ from monobev_data.train.model import ModelConfig
 from monobev_data.train.predict import predict
 from monobev_data.train.trainer import TrainConfig, train
 
+pytestmark = pytest.mark.slow
+
 
 SMALL = ModelConfig(backbone="resnet18", top_hidden=128, target_hidden=128, dropout=0.0)  # memorise fast
 

@@ -163,6 +163,7 @@ def _convert_process(src, out, size, append, **env):
                           env={**os.environ, **env}, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("append", [False, True], ids=["replace", "append"])
 def test_a_commit_killed_at_every_step_leaves_a_whole_dataset(sources, tmp_path, append):
     a, b, _ = sources

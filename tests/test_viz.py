@@ -503,6 +503,7 @@ def test_range_report_counts_only_known_values():
     assert rep["top_box"] == {"field": "top_box", "known": 1, "outside": 1, "share": 1.0}
 
 
+@pytest.mark.slow
 def test_demo_end_to_end(tmp_path):
     r = run("demo", "--out", tmp_path / "d", "--kitti-frames", 6, "--sav-frames", 4, "--workers", 1, "--epochs", 2)
     assert r.exit_code == 0, r.output

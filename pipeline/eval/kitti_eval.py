@@ -31,7 +31,7 @@ Two protocols (``protocol=``), which differ only in the rules below; the matchin
   ``height <= MIN_HEIGHT``; float detection heights; DontCare regions for bbox only; AOS
   skipped when the first detection has alpha -10.
 
-Reproduced on ``../shared/data/kitti_devkit_case`` (tests/test_kitti_eval.py).
+Reproduced on the KITTI devkit's reference case (tests/test_kitti_eval.py).
 """
 
 from __future__ import annotations
@@ -265,7 +265,7 @@ def frame_overlaps(gts: Sequence[Annos], dts: Sequence[Annos], metric: int) -> l
     a = np.concatenate(da) if da else np.zeros((0, 7))
     b = np.concatenate(ga) if ga else np.zeros((0, 7))
     if metric == 1:
-        flat = _iou._ratio(_iou.bev_intersection_pairs(_iou.boxes3d_to_bev(a), _iou.boxes3d_to_bev(b)),
+        flat = _iou.overlap_ratio(_iou.bev_intersection_pairs(_iou.boxes3d_to_bev(a), _iou.boxes3d_to_bev(b)),
                            a[:, 2] * a[:, 1], b[:, 2] * b[:, 1], -1)
     elif metric == 2:
         flat = _iou.iou3d_pairs(a, b)

@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..storage.store import Store
-from .shards import header_checksum, member_digest, tar_end, tar_headers
+from .tar import BLOCK, header_checksum, member_digest, tar_end, tar_headers
 from .tables import checked_table, open_listed
 
 
@@ -62,8 +62,7 @@ class MalformedTar(ValueError):
     """Bytes that are not a tar as this format writes it."""
 
 
-_BLOCK = 512
-_ZERO = bytes(_BLOCK)
+_ZERO = bytes(BLOCK)
 
 
 def _octal(field: bytes) -> int:
@@ -96,7 +95,7 @@ class TarStream:
         name = None
         while True:
             at = self.pos
-            hdr = self._read(_BLOCK)
+            hdr = self._read(BLOCK)
             if hdr == _ZERO:
                 return None
             if _octal(hdr[148:156]) != header_checksum(hdr):
@@ -119,11 +118,11 @@ class TarStream:
 
     def data(self, size: int) -> bytes:
         """The member's ``size`` bytes (its padding read with them, in one call)."""
-        pad = -size % _BLOCK
+        pad = -size % BLOCK
         return self._read(size + pad)[:size] if pad else self._read(size)
 
     def skip(self, size: int) -> None:
-        n = size + (-size % _BLOCK)
+        n = size + (-size % BLOCK)
         if self._seek:
             self.f.seek(n, 1)
             self.pos += n
@@ -170,7 +169,7 @@ def _plan(exp: dict, total: int) -> _Plan | None:
     sizes = np.fromiter(itertools.chain.from_iterable(exp["member_bytes"]), np.int64, len(names))
     if sizes.min() < 0 or sizes.max() >= 8 ** 11:
         return None
-    step = _BLOCK + sizes + (-sizes % _BLOCK)
+    step = BLOCK + sizes + (-sizes % BLOCK)
     at = np.concatenate(([0], np.cumsum(step)[:-1]))
     end = int(at[-1] + step[-1])
     if tar_end(end) != total:
@@ -230,14 +229,14 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
     with _open_checked(store, shard) as f:
         for j0, j1 in zip(bounds, bounds[1:]):
             m0, m1 = first[j0], first[j1]
-            if m1 > h0 + len(headers) // _BLOCK:
+            if m1 > h0 + len(headers) // BLOCK:
                 h0, headers = m0, plan.headers(m0, min(len(at), max(m1, m0 + HEADERS)))
             a, b = at[m0], at[m1] if j1 < shard.samples else shard.bytes
             f.seek(a)
             data = f.read(b - a)
-            got = b"".join([data[o - a:o - a + _BLOCK] for o in at[m0:m1]])
+            got = b"".join([data[o - a:o - a + BLOCK] for o in at[m0:m1]])
             tail = data[plan.end - a:] if j1 == shard.samples else b""
-            if len(data) != b - a or got != headers[(m0 - h0) * _BLOCK:(m1 - h0) * _BLOCK] or tail.count(0) != len(tail):
+            if len(data) != b - a or got != headers[(m0 - h0) * BLOCK:(m1 - h0) * BLOCK] or tail.count(0) != len(tail):
                 fault = j0
                 break
             for j in range(j0, j1):
@@ -246,7 +245,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
                 members = {}
                 for m in range(first[j], first[j + 1]):
                     if wanted[m]:
-                        o = at[m] + _BLOCK - a
+                        o = at[m] + BLOCK - a
                         piece = data[o:o + sizes[m]]
                         if member_digest(piece) != crc[m]:
                             raise InputError(store.display(shard.name), None,

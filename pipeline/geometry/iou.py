@@ -48,7 +48,7 @@ def _check_criterion(criterion: int) -> None:
         raise ValueError(f"criterion must be one of {_CRITERIA}, got {criterion!r}")
 
 
-def _ratio(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray, criterion: int) -> np.ndarray:
+def overlap_ratio(inter: np.ndarray, area_a: np.ndarray, area_b: np.ndarray, criterion: int) -> np.ndarray:
     """inter / denominator by criterion; 0 where there is no intersection (as the devkit)."""
     if criterion == -1:
         den = area_a + area_b - inter
@@ -77,12 +77,8 @@ def box2d_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1) -> 
     inter = np.where((iw > 0) & (ih > 0), iw * ih, 0.0)
     area_a = ((a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1]))[:, None]
     area_b = ((b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]))[None, :]
-    return _ratio(inter, area_a, area_b, criterion)
+    return overlap_ratio(inter, area_a, area_b, criterion)
 
-
-def box2d_iou(boxes: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Pairwise IoU of image boxes ``(N, 4)`` x ``(K, 4)`` -> ``(N, K)``."""
-    return box2d_overlap(boxes, query, -1)
 
 
 def box2d_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -219,12 +215,8 @@ def bev_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1) -> np
     a, b = _check(boxes, 5, "boxes"), _check(query, 5, "query")
     ii, jj = _pairwise(len(a), len(b))
     inter = bev_intersection_pairs(a[ii], b[jj]).reshape(len(a), len(b))
-    return _ratio(inter, (a[:, 2] * a[:, 3])[:, None], (b[:, 2] * b[:, 3])[None, :], criterion)
+    return overlap_ratio(inter, (a[:, 2] * a[:, 3])[:, None], (b[:, 2] * b[:, 3])[None, :], criterion)
 
-
-def bev_iou(boxes: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Pairwise rotated bird's-eye IoU ``(N, 5)`` x ``(K, 5)`` -> ``(N, K)``."""
-    return bev_overlap(boxes, query, -1)
 
 
 # ------------------------------------------------------------------------------ 3D boxes
@@ -249,7 +241,7 @@ def iou3d_pairs(a: np.ndarray, b: np.ndarray, criterion: int = -1) -> np.ndarray
     inter = np.where((area > 0) & (ih > 0), area * ih, 0.0)
     vol_a = a[:, 0] * a[:, 1] * a[:, 2]
     vol_b = b[:, 0] * b[:, 1] * b[:, 2]
-    return _ratio(inter, vol_a, vol_b, criterion)
+    return overlap_ratio(inter, vol_a, vol_b, criterion)
 
 
 def iou3d_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1) -> np.ndarray:
@@ -258,7 +250,3 @@ def iou3d_overlap(boxes: np.ndarray, query: np.ndarray, criterion: int = -1) -> 
     ii, jj = _pairwise(len(a), len(b))
     return iou3d_pairs(a[ii], b[jj], criterion).reshape(len(a), len(b))
 
-
-def iou3d(boxes: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Pairwise 3D IoU ``(N, 7)`` x ``(K, 7)`` -> ``(N, K)``."""
-    return iou3d_overlap(boxes, query, -1)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -73,10 +72,6 @@ def spread(ratios: list[float]) -> str:
     r = sorted(ratios)
     med = r[len(r) // 2] if len(r) % 2 else (r[len(r) // 2 - 1] + r[len(r) // 2]) / 2
     return f"{r[0]:.3g}" if len(r) == 1 else f"{r[0]:.3g}-{r[-1]:.3g}, median {med:.3g}"
-
-
-def self_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def profile_rows(prof, top: int = 15) -> list[dict]:
