@@ -8,11 +8,10 @@ this module's own RNG, and applied to the image (``cv2.flip``) and to the annota
 an ``A.Compose`` with its own seed, the noise last, from a third stream; none touches the
 annotation.
 
-Cost: this runs once per sample in every DataLoader worker, beside a 224x224 JPEG decode
-(0.25 ms here). albumentations' ``GaussNoise`` draws its 150k normals with numpy (1.25 ms
-when it fires, three quarters of the augmentation's mean cost); ``cv2.randn`` draws the
-same per-pixel, per-channel Gaussian in 0.42 ms. ``np.fliplr`` plus a contiguous copy is
-0.21 ms, ``cv2.flip`` 0.005 ms (same pixels).
+Cost: this runs once per sample in every DataLoader worker, beside a 224x224 JPEG decode,
+so the noise is ``cv2.randn`` rather than albumentations' ``GaussNoise`` (numpy normals)
+and the flip ``cv2.flip`` rather than ``np.fliplr`` plus a copy: the same pixels, a
+fraction of the time (docs/benchmarks.md, "Behind the code").
 
 Seeding: ``make_augment(seed)`` is deterministic for a given seed and call order. Give
 every DataLoader worker (and every DDP rank, and every cached view) its own seed, e.g.
@@ -65,8 +64,8 @@ _ATOMS = (str, int, float, bool, type(None))
 
 
 def copy_annotation(value):
-    """A deep copy of a JSON-shaped annotation (dicts, lists, scalars), 3.5x faster than
-    ``copy.deepcopy`` on a sample dict (0.005 vs 0.018 ms, per sample in every worker);
+    """A deep copy of a JSON-shaped annotation (dicts, lists, scalars), several times faster
+    than ``copy.deepcopy`` on a sample dict (it runs per sample in every worker);
     anything else inside is deep-copied by ``copy.deepcopy``."""
     t = type(value)
     if t is dict:

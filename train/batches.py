@@ -2,7 +2,7 @@
 
 The augmentation of a sample is reseeded from (seed, epoch, view, key), so a sample's
 augmented views do not depend on the worker, rank or position that delivers it; that
-keeps resume and DDP exact (1.7 ms per reseed; a ResNet forward costs far more).
+keeps resume and DDP exact (a reseed costs far less than a ResNet forward).
 """
 
 from __future__ import annotations

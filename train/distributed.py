@@ -33,7 +33,7 @@ def setup(device: str) -> tuple[int, int, torch.device]:
         torch.cuda.set_device(local)
         return rank, world, torch.device("cuda", local)
     # CPU ranks on one node share its cores: more threads than cores makes OpenMP spin
-    # (measured here: 9 ms vs 530 ms per head step with two 2-thread processes on 2 cores).
+    # (docs/benchmarks.md, "Behind the code")
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", world))))
     return rank, world, torch.device("cpu")
 

@@ -180,9 +180,8 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
 
 def pool_context():
     """fork where it is safe, else spawn. A forked worker starts in milliseconds with every
-    module already imported; a spawned one imports cv2, numpy and pyarrow again (~0.3 s
-    each, measured: 1.45x -> 1.17x of the decode floor for 200 KITTI frames on 2 workers).
-    Forking is safe only from a single-threaded process (a thread's held locks would be
+    module already imported; a spawned one imports cv2, numpy and pyarrow again
+    (docs/benchmarks.md, "Behind the code"). Forking is safe only from a single-threaded process (a thread's held locks would be
     inherited) that has not loaded torch (its OpenMP pool does not survive a fork). OpenCV's
     pool threads, which ``threading`` does not see, are stopped for the fork instead: the
     pool forks inside :func:`~..sources.images.opencv_fork_safe`."""
@@ -194,8 +193,8 @@ def pool_context():
 class _RaySink:
     """Progress from a Ray task: fire-and-forget calls on the driver's counter actor. A task
     that waited on a call (``ray.util.queue.Queue.put`` does) would count as blocked, and
-    Ray would start another worker on its CPU: measured, 3+ processes on 2 cores and a new
-    worker's imports every few shards, 1.5x slower than the local pool."""
+    Ray would start another worker on its CPU and pay a new worker's imports every few
+    shards (docs/benchmarks.md, "Behind the code")."""
 
     def __init__(self, counter):
         self.counter = counter

@@ -132,8 +132,7 @@ class Task:
 
 # A task's parts by their share of its objects: equal ones, then halving, so that the last
 # parts a pool runs are small and its workers finish together. The run ends when the
-# slowest worker does: with 16 equal parts of an 800-frame KITTI shard, one of 2 workers
-# sat idle at the end for a median 224 ms (8 runs), with these 37 ms. The first part is
+# slowest worker does, and equal parts leave one idle at the end (docs/benchmarks.md, "Behind the code"). The first part is
 # 1/15.5 of the task, so up to 15 workers still share a single task evenly.
 PART_WEIGHTS = (1.0,) * 12 + (0.5,) * 4 + (0.25,) * 4 + (0.125,) * 4
 

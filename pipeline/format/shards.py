@@ -29,7 +29,7 @@ from .tar import TarWriter, member_digest, tar_member
 
 def warm_arrow() -> None:
     """Make the process's first Arrow conversion now: where pandas is installed, pyarrow
-    imports it on the first one (0.2-0.4 s measured, pyarrow's pandas shim), which a driver
+    imports it on the first one (pyarrow's pandas shim; a visible pause), which a driver
     can pay in a thread while its workers run instead of at its first table."""
     pa.array([0])
 
@@ -151,7 +151,7 @@ class ShardWriter:
             self._file.flush()
             tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             name = shard_name(self.stem, tar_sha)
-            # the tar's fsync (9-10 ms for an 11 MB shard here, measured) waits on the disk
+            # the tar's fsync waits on the disk
             # while the table is built; leaving the block waits for it, result() raises its error
             with ThreadPoolExecutor(1) as sync:
                 synced = sync.submit(os.fsync, self._file.fileno())

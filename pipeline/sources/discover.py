@@ -41,7 +41,7 @@ def check_split_name(name: str, what: str = "split name") -> str:
 @functools.lru_cache(maxsize=4096)
 def _realpath(folder: str) -> str:
     """realpath of a folder, cached: a conversion asks for the same few folders per frame
-    (realpath costs one lstat per path component, ~0.2 ms)."""
+    (realpath costs one lstat per path component)."""
     return os.path.realpath(folder)
 
 
