@@ -130,6 +130,7 @@ def test_stage2_alpha_loss_uses_alpha_targets():
 
 # --- train backbone --------------------------------------------------------------------------
 
+@pytest.mark.slow
 def test_backbone_pt_loads_strictly_into_torchvision_and_changes_features(backbone_run):
     sd = torch.load(backbone_run / "backbone.pt", weights_only=True)
     net = torchvision.models.resnet18(num_classes=sd["fc.weight"].shape[0])
@@ -154,6 +155,7 @@ def test_backbone_pt_loads_strictly_into_torchvision_and_changes_features(backbo
     assert m[1]["steps"] == 2 * m[0]["epoch_steps"] == 2 * m[0]["steps"] > 0
 
 
+@pytest.mark.slow
 def test_backbone_resume_is_exact(shards, tmp_path, backbone_run):
     train(bb_cfg(shards, tmp_path / "b", epochs=2, max_steps=3))
     assert torch.load(tmp_path / "b" / "last.pt", weights_only=True)["resume"]["epoch_step"] == 3
@@ -165,6 +167,7 @@ def test_backbone_resume_is_exact(shards, tmp_path, backbone_run):
         assert torch.equal(v, kb["model"][k]), k
 
 
+@pytest.mark.slow
 def test_stage1_on_the_pretrained_backbone_then_predict_refuses_stage0(shards, backbone_run, tmp_path):
     from monobev_data.train.predict import predict
 
@@ -221,6 +224,7 @@ def test_backbone_of_file_refuses_other_files(tmp_path):
         backbone_of_file(tmp_path / "none.pt")
 
 
+@pytest.mark.slow
 def test_cli_backbone(shards, tmp_path):
     from typer.testing import CliRunner
 

@@ -42,6 +42,7 @@ def test_error_summary_wraps_yaw():
     assert e["length_m"]["mean"] == pytest.approx(0.5) and e["yaw_deg"]["mean"] == pytest.approx(math.degrees(2 * math.pi - 6.2))
 
 
+@pytest.mark.slow
 def test_eval_end_to_end_stage1_and_stage2(tmp_path):
     from builders import car, kitti_tree
     from monobev_data.pipeline import convert as C
