@@ -11,8 +11,6 @@ from __future__ import annotations
 import sys
 import time
 
-from tqdm import tqdm
-
 QUIET = False
 _PLURAL: dict[str, str] = {}  # irregular plurals of the units in use (none yet)
 INTERVAL_S = 10.0  # between plain lines on a non-terminal
@@ -35,6 +33,8 @@ class Bar:
         self._t0 = self._last = time.monotonic()
         self._n0 = initial
         if self.enabled and sys.stderr.isatty():
+            from tqdm import tqdm  # a terminal's bar only: every command imports this module
+
             tqdm.monitor_interval = 0  # no monitor thread: a single-threaded driver may fork its pool
             self._tqdm = tqdm(total=total, initial=initial, desc=desc, unit=unit, leave=False, dynamic_ncols=True,
                               mininterval=0.5)

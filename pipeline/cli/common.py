@@ -13,6 +13,7 @@ Errors, one idiom for every command:
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 from enum import Enum
 from typing import Annotated, Optional, get_args
@@ -23,6 +24,20 @@ from .. import progress
 
 EXIT_FAILED = 1
 HELP_WIDTH = 100  # help text wraps at the terminal's width, at most this
+
+
+class lazy:
+    """A module imported on its first attribute access.
+
+    A command module names what its commands use (NumPy, OpenCV, pyarrow, matplotlib, the
+    converter) with this, so building the app - ``-V``, ``--help``, any one command - loads
+    only what the command that runs needs: ``convert`` never loads matplotlib or torch."""
+
+    def __init__(self, name: str, package: str | None = None):
+        self._name, self._package = name, package
+
+    def __getattr__(self, attr: str):
+        return getattr(importlib.import_module(self._name, self._package), attr)
 
 
 def new_app(help: str, **kw) -> typer.Typer:

@@ -7,13 +7,14 @@ from typing import Annotated, Optional
 
 import typer
 
-from .. import convert as C
-from ..convert.run import Interrupted
-from ..sources.images import DEFAULT_MAX_PIXELS, worker_setup
-from ..sources.discover import DEFAULT_SPLIT
-from ..sources.kitti import LABELED_CLASSES
-from ..storage.store import IO_TIMEOUT_ENV
-from .common import Quiet, Workers, choices, default_workers, fail, new_app, quiet, report
+from ..defaults import DEFAULT_MAX_PIXELS, DEFAULT_SHARD_SIZE, DEFAULT_SPLIT
+from .common import Quiet, Workers, choices, default_workers, fail, lazy, new_app, quiet, report
+
+C = lazy("..convert", __package__)
+R = lazy("..convert.run", __package__)
+images = lazy("..sources.images", __package__)
+kitti = lazy("..sources.kitti", __package__)
+stores = lazy("..storage.store", __package__)
 
 app = new_app("Convert a native dataset (KITTI, SAV) into monobev shards.")
 
@@ -42,28 +43,32 @@ RetryOnConflict = Annotated[bool, typer.Option(help="Another writer holds OUT, o
 
 def _classes(text: Optional[str]):
     names = tuple(c.strip() for c in text.split(",") if c.strip()) if text else None
-    bad = [c for c in names or () if c not in LABELED_CLASSES]
+    bad = [c for c in names or () if c not in kitti.LABELED_CLASSES]
     if bad:
-        raise typer.BadParameter(f"unknown class {bad[0]!r} (allowed: {', '.join(LABELED_CLASSES)})", param_hint="'--classes'")
+        raise typer.BadParameter(f"unknown class {bad[0]!r} (allowed: {', '.join(kitti.LABELED_CLASSES)})", param_hint="'--classes'")
     return names
 
 
 def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> None:
-    old = os.environ.get(IO_TIMEOUT_ENV)
-    os.environ[IO_TIMEOUT_ENV] = str(io_timeout)  # read by every Store, in this process and in its workers
+    old = os.environ.get(stores.IO_TIMEOUT_ENV)
+    os.environ[stores.IO_TIMEOUT_ENV] = str(io_timeout)  # read by every Store, in this process and in its workers
     try:
         with quiet(quiet_flag), fail():
             try:
                 rep = fn(src, out, C.Options(**opts), **run)
-            except Interrupted as e:
+            except R.Interrupted as e:
                 typer.echo(str(e), err=True)
                 raise typer.Exit(130) from None
     finally:
         if old is None:
-            os.environ.pop(IO_TIMEOUT_ENV, None)
+            os.environ.pop(stores.IO_TIMEOUT_ENV, None)
         else:
-            os.environ[IO_TIMEOUT_ENV] = old
+            os.environ[stores.IO_TIMEOUT_ENV] = old
     report(out, rep, resume=run["resume"])
+
+
+def worker_setup() -> None:
+    images.worker_setup()
 
 
 def _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry) -> dict:
@@ -82,7 +87,7 @@ def kitti_cmd(
     split: Annotated[Optional[str], typer.Option(help="Comma-separated split names read from SRC/ImageSets/NAME.txt (default: every frame under SRC/training, split 'train').")] = None,
     split_file: Annotated[Optional[list[str]], typer.Option(help="A split list file (one frame id a line); split name = file stem. Repeatable.")] = None,
     classes: Annotated[Optional[str], typer.Option(help="Comma-separated classes to keep (default: every labeled class except DontCare).")] = None,
-    shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
+    shard_size: ShardSize = DEFAULT_SHARD_SIZE,
     workers: Workers = None,
     on_error: OnError = OnErrorChoice.fail,
     image_format: ImageFormat = ImageFormatChoice.jpg,
@@ -113,7 +118,7 @@ def sav_cmd(
     src: Annotated[str, typer.Argument(help="An SAV annotation file, or a folder searched recursively for *.txt annotation files (path or URL).")],
     out: Out,
     split: Annotated[str, typer.Option(help="Split name of the output shards.")] = DEFAULT_SPLIT,
-    shard_size: ShardSize = C.DEFAULT_SHARD_SIZE,
+    shard_size: ShardSize = DEFAULT_SHARD_SIZE,
     workers: Workers = None,
     on_error: OnError = OnErrorChoice.fail,
     image_format: ImageFormat = ImageFormatChoice.jpg,

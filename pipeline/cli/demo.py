@@ -10,27 +10,29 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
-import pyarrow.parquet as pq
 import typer
 
-from ..convert import Options, convert_kitti, convert_sav
-from ..format import tables
-from ..format.versions import read_version
-from ..storage.store import Store
-from ..synth.writers import write_kitti, write_sav
-from ..eval import top_view
-from ..sources import kitti
-from ..sources.images import decode_rgb
 from ..storage.files import atomic_write, pretty_json
-from ..viz import frames, plots
-from .common import fail
-from ..convert.frame_rows import frame_rows_from_source  # pictures(): the SAV bird's-eye frame, as `show` finds it
+from .common import fail, lazy
 from .viz import kitti_dontcare, read_predictions
+
+np = lazy("numpy")
+pq = lazy("pyarrow.parquet")
+C = lazy("..convert", __package__)
+tables = lazy("..format.tables", __package__)
+versions = lazy("..format.versions", __package__)
+stores = lazy("..storage.store", __package__)
+writers = lazy("..synth.writers", __package__)
+top_view = lazy("..eval.top_view", __package__)
+kitti = lazy("..sources.kitti", __package__)
+images = lazy("..sources.images", __package__)
+frames = lazy("..viz.frames", __package__)
+plots = lazy("..viz.plots", __package__)
+frame_rows = lazy("..convert.frame_rows", __package__)  # pictures(): the SAV bird's-eye frame, as `show` finds it
 
 
 def _rgb(path: Path) -> np.ndarray:
-    return decode_rgb(path.read_bytes(), str(path))
+    return images.decode_rgb(path.read_bytes(), str(path))
 
 
 def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_shards: Path) -> list[Path]:
@@ -58,8 +60,8 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
     srows = tables.read_table(str(sav_shards)).to_pylist()
     sframe = max(sorted({r["frame"] for r in srows}), key=lambda f: sum(r["frame"] == f for r in srows))
     rows = sorted((r for r in srows if r["frame"] == sframe), key=lambda r: r["object_index"])
-    sf = frame_rows_from_source(str(sav_src), sframe, rows[0]["source"])  # the bird's-eye frame its annotation line names
-    fig = frames.frame_and_bev(decode_rgb(sf.image, sframe), rows, birdseye=decode_rgb(sf.birdseye, sf.birdseye_path))
+    sf = frame_rows.frame_rows_from_source(str(sav_src), sframe, rows[0]["source"])  # the bird's-eye frame its annotation line names
+    fig = frames.frame_and_bev(images.decode_rgb(sf.image, sframe), rows, birdseye=images.decode_rgb(sf.birdseye, sf.birdseye_path))
     fig.savefig(pic / "sav_front_and_birdseye.png")
     written.append(pic / "sav_front_and_birdseye.png")
 
@@ -103,7 +105,7 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
     results = {}
 
     def batch(data: str, split: str | None) -> int:
-        m = read_version(Store(data))
+        m = versions.read_version(stores.Store(data))
         return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
 
     echo(f"pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
@@ -156,13 +158,13 @@ def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 
     out = Path(out)
     ks, ss, sv = out / "synth_kitti", out / "synth_sav", out / "synth_sav_val"
     echo(f"synthesizing {kitti_frames} KITTI-format frames and {sav_frames} (+{max(1, sav_frames // 4)} held-out) SAV-format pairs ...")
-    write_kitti(ks, kitti_frames, seed, workers=workers)
-    write_sav(ss, sav_frames, seed + 1, workers=workers)
-    write_sav(sv, max(1, sav_frames // 4), seed + 2, workers=workers)
+    writers.write_kitti(ks, kitti_frames, seed, workers=workers)
+    writers.write_sav(ss, sav_frames, seed + 1, workers=workers)
+    writers.write_sav(sv, max(1, sav_frames // 4), seed + 2, workers=workers)
     summary = {}
-    for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {}),
-                              ("sav_val", convert_sav, sv, {"split": "val"})):
-        m = fn(src, out / f"shards_{name}", Options(name.split("_")[0]), workers=workers, progress=False, **kw).manifest
+    for name, fn, src, kw in (("kitti", C.convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", C.convert_sav, ss, {}),
+                              ("sav_val", C.convert_sav, sv, {"split": "val"})):
+        m = fn(src, out / f"shards_{name}", C.Options(name.split("_")[0]), workers=workers, progress=False, **kw).manifest
         summary[name] = {"samples": m["samples"], "shards": len(m["shards"]), "splits": {k: v["samples"] for k, v in m["splits"].items()},
                          "rejected": m["rejected"], "out_of_range": m["out_of_range"]["samples"]}
         echo(f"{name:5}: {m['samples']:5d} samples in {len(m['shards'])} shards "

@@ -14,10 +14,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..eval import kitti_eval, top_view
-from ..eval.kitti_files import json_safe, load_frames, markdown_table
+from ..defaults import DEFAULT_PROTOCOL
 from ..storage.files import atomic_write, pretty_json
-from .common import Quiet, default_loader_workers, fail, quiet
+from .common import Quiet, default_loader_workers, fail, lazy, quiet
+
+kitti_eval = lazy("..eval.kitti_eval", __package__)
+top_view = lazy("..eval.top_view", __package__)
+kitti_files = lazy("..eval.kitti_files", __package__)
 
 
 def _list(text: str, what: str, conv) -> list:
@@ -45,7 +48,7 @@ def eval_kitti(
     iou: Annotated[str, typer.Option("--iou", help="extra IoU thresholds, comma-separated (the official ones are always included)")] = "0.5,0.75,0.9",
     classes: Annotated[str, typer.Option("--classes", help="classes, comma-separated")] = "Car,Pedestrian,Cyclist",
     protocol: Annotated[str, typer.Option("--protocol", help="devkit: the KITTI devkit's C++ evaluator (GT boxes of exactly the minimum height count). "
-                                          "python-port: OpenPCDet/mmdetection3d, what most papers report (they do not).")] = kitti_eval.DEFAULT_PROTOCOL,
+                                          "python-port: OpenPCDet/mmdetection3d, what most papers report (they do not).")] = DEFAULT_PROTOCOL,
 ) -> None:
     """Evaluate KITTI result files with the official devkit's semantics (bbox, bev, 3d, aos)."""
     ious, cls = _list(iou, "--iou", float), _list(classes, "--classes", str)
@@ -57,11 +60,11 @@ def eval_kitti(
             raise IsADirectoryError(f"--out {out} is a folder: give the results file, e.g. --out {out / 'results.json'}")
         if out.with_suffix(".md").is_dir():
             raise IsADirectoryError(f"{out.with_suffix('.md')} is a folder: results.md cannot be written beside --out {out}")
-        frames, gts, dts, stray = load_frames(gt_dir, pred_dir)
+        frames, gts, dts, stray = kitti_files.load_frames(gt_dir, pred_dir)
         rows = kitti_eval.evaluate(gts, dts, cls, ious, protocol=protocol)
-        table = markdown_table(rows)
+        table = kitti_files.markdown_table(rows)
         out.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write(out, pretty_json({"protocol": protocol, "rows": json_safe(rows), "n_frames": len(frames)}))
+        atomic_write(out, pretty_json({"protocol": protocol, "rows": kitti_files.json_safe(rows), "n_frames": len(frames)}))
         atomic_write(out.with_suffix(".md"), table.encode())
     if stray:
         typer.echo(f"note: {len(stray)} prediction file(s) have no label and were ignored (e.g. {stray[0]}.txt)", err=True)

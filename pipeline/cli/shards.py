@@ -7,11 +7,12 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..format import vacuum as vac
-from ..format import versions as V
-from ..format.verify import verify
-from ..storage.store import Store
-from .common import fail, plural
+from .common import fail, lazy, plural
+
+vac = lazy("..format.vacuum", __package__)
+V = lazy("..format.versions", __package__)
+verify_ = lazy("..format.verify", __package__)
+stores = lazy("..storage.store", __package__)
 
 Url = Annotated[str, typer.Argument(help="A shard dataset: folder or URL holding manifest.json.")]
 Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Read this version (default: the current one; `monobev-data log` lists them).")]
@@ -22,7 +23,7 @@ def verify_cmd(url: Url, shallow: Annotated[bool, typer.Option("--shallow", help
                repair: Annotated[bool, typer.Option("--repair", help="First finish publishing a commit that a killed run left unfinished.")] = False):
     """Check every shard, table and rejects file against the manifest and its digest; report missing, corrupt and extra files."""
     with fail():
-        rep = verify(url, deep=not shallow, version=version, repair=repair)
+        rep = verify_.verify(url, deep=not shallow, version=version, repair=repair)
     if rep.repaired is not None:
         typer.echo(f"repaired: finished publishing version {rep.repaired}", err=True)
     for kind, names in (("missing", rep.missing), ("corrupt", rep.corrupt), ("extra", rep.extra)):
@@ -57,7 +58,7 @@ def head_cmd(url: Url, n: Annotated[int, typer.Option("-n", min=0, help="How man
 def log_cmd(url: Url):
     """The dataset's history: one line per version, newest first."""
     with fail():
-        out = Store(url)
+        out = stores.Store(url)
         current = V.version_of(V.read_version(out))
         numbers = V.numbers(out)
         gone = V.vacuumed(out)

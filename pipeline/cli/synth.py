@@ -8,9 +8,10 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..synth import scenes, writers
-from ..synth.writers import MIN_SIZE
-from .common import Quiet, Workers, default_workers, fail, new_app, quiet
+from .common import Quiet, Workers, default_workers, fail, lazy, new_app, quiet
+
+scenes = lazy("..synth.scenes", __package__)
+writers = lazy("..synth.writers", __package__)
 
 app = new_app("Synthetic, geometry-consistent scenes written in the native KITTI or SAV layout.")
 
@@ -27,8 +28,8 @@ def _size(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
     if not m:
         raise typer.BadParameter(f"must look like WIDTHxHEIGHT (e.g. 1242x375), got {text!r}", param_hint="'--size'")
     size = int(m.group(1)), int(m.group(2))
-    if min(size) < MIN_SIZE:
-        raise typer.BadParameter(f"must be at least {MIN_SIZE}x{MIN_SIZE}, got {text!r}", param_hint="'--size'")
+    if min(size) < writers.MIN_SIZE:
+        raise typer.BadParameter(f"must be at least {writers.MIN_SIZE}x{writers.MIN_SIZE}, got {text!r}", param_hint="'--size'")
     return size
 
 

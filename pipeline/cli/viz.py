@@ -5,22 +5,25 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Optional
 
-import cv2
-import numpy as np
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import typer
 
-from ..convert.frame_rows import frame_rows_from_source
-from ..format import tables
-from ..geometry import targets as T
-from ..sources import crops, kitti
-from ..sources.discover import read_source
-from ..sources.images import decode_rgb
-from ..storage.store import Store
-from ..viz import frames, plots
-from .common import fail
+from .common import fail, lazy
 from .shards import Version
+
+cv2 = lazy("cv2")
+np = lazy("numpy")
+pc = lazy("pyarrow.compute")
+pq = lazy("pyarrow.parquet")
+frame_rows = lazy("..convert.frame_rows", __package__)
+tables = lazy("..format.tables", __package__)
+T = lazy("..geometry.targets", __package__)
+crops = lazy("..sources.crops", __package__)
+kitti = lazy("..sources.kitti", __package__)
+discover = lazy("..sources.discover", __package__)
+images = lazy("..sources.images", __package__)
+stores = lazy("..storage.store", __package__)
+frames = lazy("..viz.frames", __package__)
+plots = lazy("..viz.plots", __package__)
 
 CANVAS_GREY = 96  # what no stored crop covers, in frames rebuilt from crops
 # Columns `stats` reads: the histograms' and the range report's (not the whole table).
@@ -76,11 +79,11 @@ def read_predictions(path: Path, keys: set[str]) -> dict[str, dict]:
 def kitti_dontcare(src: str, frame: str) -> list[list[float]]:
     """The DontCare boxes (x1, y1, x2, y2) px of frame ``frame`` in the KITTI root ``src``
     (the converter leaves them out of the shards); [] for an SAV folder."""
-    store = Store(src)
+    store = stores.Store(src)
     if not store.isdir(kitti.LABEL_DIR):
         return []
     name = kitti.frame_names(frame)["label"]
-    objs = kitti.parse_label_file(read_source(store, name), store.display(name))
+    objs = kitti.parse_label_file(discover.read_source(store, name), store.display(name))
     return [list(o.bbox) for o in objs if o.cls == "DontCare"]
 
 
@@ -102,20 +105,20 @@ def show_cmd(
             if not rows:
                 raise ValueError(f"{path}: no samples of frame {frame!r}")
             if src:
-                sf = frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None)
-                img = decode_rgb(sf.image, f"{src} frame {frame}")
+                sf = frame_rows.frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None)
+                img = images.decode_rgb(sf.image, f"{src} frame {frame}")
                 if sf.birdseye is not None:
-                    bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
+                    bev = images.decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
                 dontcare = kitti_dontcare(src, frame)
             else:
                 img, bev = _canvas_from_crops(path, rows, version)
                 note = "rebuilt from the stored top crops" if bev is not None else ""
         else:
-            sf = frame_rows_from_source(path, frame)
+            sf = frame_rows.frame_rows_from_source(path, frame)
             rows = sf.rows
-            img = decode_rgb(sf.image, f"{path} frame {frame}")
+            img = images.decode_rgb(sf.image, f"{path} frame {frame}")
             if sf.birdseye is not None:
-                bev = decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
+                bev = images.decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
             dontcare = kitti_dontcare(path, frame)
         rows = sorted(rows, key=lambda r: r["object_index"])
         preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None

@@ -25,7 +25,7 @@ from ... import __version__
 from ..sources import fields, images, kitti
 from ..storage.store import Store
 
-DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
+from ..defaults import DEFAULT_SHARD_SIZE  # noqa: E402 (re-exported)
 
 
 @dataclass(frozen=True)

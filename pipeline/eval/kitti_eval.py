@@ -56,7 +56,7 @@ NO_DETECTION = -10000000
 # GT of a neighbouring class is "ignored" (neither TP nor FN) for the evaluated class.
 _NEIGHBOUR = {"car": "van", "pedestrian": "person_sitting"}
 PROTOCOLS = ("devkit", "python-port")
-DEFAULT_PROTOCOL = "devkit"
+from ..defaults import DEFAULT_PROTOCOL  # noqa: E402 (re-exported)
 
 
 def check_protocol(protocol: str) -> None:

@@ -25,7 +25,7 @@ SAV_PATTERN = ".txt"
 # temporary names): a plain stem, short enough for any filesystem's 255-byte file names.
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 MAX_SPLIT_NAME = 64
-DEFAULT_SPLIT = "train"  # the split of a KITTI conversion without split lists, and of an SAV one
+from ..defaults import DEFAULT_SPLIT  # noqa: E402 (re-exported)
 
 
 def check_split_name(name: str, what: str = "split name") -> str:

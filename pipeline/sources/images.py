@@ -31,9 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 
-# Larger than any camera frame in use (8K UHD is 33 MP; KITTI 0.47 MP, SAV 2.1 MP): a
-# bigger header is a hostile or broken file. 100 MP decodes to 300 MB of BGR.
-DEFAULT_MAX_PIXELS = 100_000_000
+from ..defaults import DEFAULT_MAX_PIXELS  # noqa: F401 (re-exported)
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOI = b"\xff\xd8"
