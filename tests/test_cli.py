@@ -39,9 +39,10 @@ def test_version_three_ways():
     assert re.fullmatch(r"\d+\.\d+\.\d+", monobev_data.__version__)
     for flag in ("-V", "--version"):
         r = run(flag)
-        assert r.exit_code == 0 and r.output.strip() == monobev_data.__version__
+        assert r.exit_code == 0 and r.output.splitlines()[0] == monobev_data.__version__
+        assert r.output.splitlines()[1].startswith("decoders: ") and "OpenCV" in r.output  # the second line
     p = subprocess.run([sys.executable, "-m", "monobev_data", "--version"], capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0 and p.stdout.strip() == monobev_data.__version__
+    assert p.returncode == 0 and p.stdout.splitlines()[0] == monobev_data.__version__
 
 
 def test_choices_are_shown_and_a_bad_choice_names_the_flag():

@@ -69,9 +69,9 @@ def test_refusals_name_the_file(make, reason):
 
 
 def test_the_pixel_limit_is_checked_before_decoding(monkeypatch):
-    def boom(buf):
+    def boom(*args, **kw):
         raise AssertionError("decoded")
-    monkeypatch.setattr(images, "_decode", boom)
+    monkeypatch.setattr(images.decode, "pixels", boom)
     with pytest.raises(InputError, match="above the limit"):
         images.decode_image(png_header_only(60000, 60000), "big.png")
     with pytest.raises(InputError, match="above the limit"):
@@ -93,17 +93,21 @@ def test_opencv_errors_become_input_errors():
         images.decode_image(png_header_only(40000, 40000), "x", max_pixels=10**10)
 
 
-def test_stderr_is_restored_and_other_output_passed_on(capfd, monkeypatch):
+@pytest.mark.parametrize("fast", [True, False], ids=["simplejpeg", "opencv"])
+def test_stderr_is_restored_and_other_output_passed_on(capfd, monkeypatch, fast):
+    if not fast:  # OpenCV's path (CMYK files take it): libjpeg's warnings read from the C stderr
+        monkeypatch.setattr(images.decode, "simplejpeg", None)
     with pytest.raises(InputError):
         images.decode_image(cut_jpeg(_jpeg()), "x")
     images.decode_image(_jpeg(), "x")
     os.write(2, b"after\n")
     assert capfd.readouterr().err == "after\n"  # libjpeg's warning became the error above, not stderr noise
 
-    def noisy(buf):
+    def noisy(buf, flags):
         os.write(2, b"unrelated\n")
         return _cv2(buf.tobytes())
-    monkeypatch.setattr(images, "_decode", noisy)
+    monkeypatch.setattr(images.decode, "simplejpeg", None)
+    monkeypatch.setattr(images.decode, "_cv2_decode", noisy)
     assert images.decode_image(_jpeg(), "x").shape == (180, 320, 3)
     assert capfd.readouterr().err == "unrelated\n"
 
@@ -113,6 +117,6 @@ def test_stderr_is_restored_when_the_decoder_raises(capfd):
         os.write(2, b"said before failing\n")
         raise RuntimeError("decoder blew up")
     with pytest.raises(RuntimeError, match="decoder blew up"):
-        images._TAP.call(failing, None)
+        images.decode._TAP.call(failing, None)
     os.write(2, b"after\n")
     assert capfd.readouterr().err == "said before failing\nafter\n"

@@ -19,7 +19,7 @@ RANK = {
 }
 # Imports inside functions are allowed only where they save work: torch-backed layers in
 # the CLI (``monobev-data --help`` and ``convert`` start without torch) and optional extras.
-LAZY_OK = ("monobev_data.train", "monobev_data.pipeline.format.stream", "ray", "datasets", "tqdm")
+LAZY_OK = ("monobev_data.train", "monobev_data.pipeline.format.stream", "ray", "datasets", "tqdm", "importlib.metadata")
 
 
 def _modules():

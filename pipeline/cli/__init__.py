@@ -6,6 +6,8 @@ command body: ``monobev-data --help`` and ``convert`` then start without loading
 
 from __future__ import annotations
 
+from importlib.util import find_spec
+
 import typer
 
 from monobev_data import __version__
@@ -46,9 +48,30 @@ SHORT_HELP = {
 }
 
 
+def decoders() -> str:
+    """The image decoders in use, as :mod:`..sources.decode` picks them (a fast decoder where
+    it is installed, OpenCV for the rest), read without importing any of them."""
+    from importlib.metadata import PackageNotFoundError, version  # only -V pays its import
+
+    def ver(module: str, *dists: str) -> str | None:
+        if find_spec(module) is None:
+            return None
+        for dist in dists:
+            try:
+                return version(dist)
+            except PackageNotFoundError:
+                pass
+        return "?"
+
+    cv = ver("cv2", "opencv-python-headless", "opencv-python", "opencv-contrib-python-headless", "opencv-contrib-python")
+    fast = [f"{fmt} {dist} {v}" for fmt, dist in (("JPEG", "simplejpeg"), ("PNG", "pyspng")) if (v := ver(dist, dist))]
+    return f"decoders: {', '.join(fast + [f'the rest OpenCV {cv}'])}"
+
+
 def _version(value: bool):
     if value:
         typer.echo(__version__)
+        typer.echo(decoders())
         raise typer.Exit()
 
 

@@ -10,26 +10,25 @@ not a whole PNG or JPEG:
   fails on a short or corrupt ``IDAT`` stream;
 - JPEG: libjpeg only *warns* when the entropy-coded data end early ("premature end of
   data segment") and fills the rest with grey, so a JPEG cut to 20% with an ``FFD9``
-  marker appended decodes "fine". libjpeg writes its warnings to the C ``stderr``, which
-  OpenCV does not intercept: the decode runs with file descriptor 2 pointed at a
-  temporary file, and a corrupt-data warning refuses the image. Other text that lands
-  there meanwhile is passed on to the real ``stderr`` unchanged.
+  marker appended decodes "fine" with OpenCV; :mod:`.decode` turns such a warning into
+  a refusal, whichever decoder reads the file.
+
+The pixels themselves come from :func:`.decode.pixels` (per format the fastest decoder
+that gives OpenCV's pixels; EXIF orientation ignored).
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
-import os
 import struct
 import sys
-import tempfile
-import threading
 
 import cv2
 import numpy as np
 
 from ..errors import InputError
+from . import decode
 
 from ..defaults import DEFAULT_MAX_PIXELS  # noqa: F401 (re-exported)
 
@@ -38,9 +37,6 @@ _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
 # Start-of-frame markers (baseline, extended, progressive, lossless; Huffman or arithmetic).
 _SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
-# libjpeg's warnings that mean the pixels are not all there (jerror.h JWRN_*).
-_JPEG_CORRUPT = (b"Corrupt JPEG data", b"Premature end of JPEG file", b"Inconsistent progression sequence",
-                 b"Invalid SOS parameters")
 
 
 def png_size(data: bytes, path: str) -> tuple[int, int]:
@@ -115,91 +111,33 @@ def check_complete(data: bytes, path: str, max_pixels: int = DEFAULT_MAX_PIXELS)
     return fmt, w, h
 
 
-class _StderrTap:
-    """Collects what C code writes to file descriptor 2 during a call (libjpeg's warnings).
-
-    Process-wide (a file descriptor), so one call at a time; converter workers decode
-    one frame at a time anyway."""
-
-    def __init__(self):
-        self.lock = threading.Lock()
-        self.file = None
-
-    def call(self, fn, *args):
-        with self.lock:
-            try:
-                if self.file is None:
-                    self.file = tempfile.TemporaryFile()
-                saved = os.dup(2)
-            except OSError:  # no stderr to redirect (a detached daemon): decode untapped
-                return fn(*args), b""
-            self.file.seek(0)
-            self.file.truncate()
-            os.dup2(self.file.fileno(), 2)
-            try:
-                out = fn(*args)
-            except BaseException:
-                self._restore(saved)
-                os.write(2, self._said())  # nothing said meanwhile is lost
-                raise
-            self._restore(saved)
-            return out, self._said()
-
-    def _restore(self, saved: int) -> None:
-        os.dup2(saved, 2)
-        os.close(saved)
-
-    def _said(self) -> bytes:
-        self.file.seek(0)
-        return self.file.read()
-
-
-_TAP = _StderrTap()
-
-
-def _decode(buf: np.ndarray):
-    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
-
-
 def decode_image(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """Bytes -> (H, W, 3) uint8 BGR of a whole PNG or JPEG.
+    """Bytes -> (H, W, 3) uint8 BGR of a whole PNG or JPEG, its stored pixels (EXIF
+    orientation ignored), decoded by :func:`.decode.pixels`.
 
     Raises :class:`InputError` naming ``path`` for an empty, unknown, truncated or corrupt
     file and for an image above ``max_pixels`` (checked from the header, before decoding).
     """
     fmt, w, h = check_complete(data, path, max_pixels)
-    buf = np.frombuffer(data, np.uint8)
-    try:
-        if fmt == "jpg":
-            img, said = _TAP.call(_decode, buf)
-        else:
-            img, said = _decode(buf), b""
-    except cv2.error as e:  # e.g. OpenCV's own size limit, above a raised max_pixels
-        raise InputError(path, None, f"unreadable image ({str(e).strip().splitlines()[-1]})") from None
-    bad = [ln for ln in said.splitlines() if ln.startswith(_JPEG_CORRUPT)]
-    if said and not bad:
-        os.write(2, said)  # not libjpeg's complaint: pass it on
-    if bad:
-        raise InputError(path, None, f"incomplete or corrupt JPEG (libjpeg: {bad[0].decode('ascii', 'replace').strip()})")
-    if img is None or img.size == 0:
-        raise InputError(path, None, "unreadable image (decoder failed)")
-    return img
+    return decode.pixels(data, fmt, path)
 
 
 def decode_rgb(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
-    """Bytes -> (H, W, 3) uint8 RGB (:func:`decode_image`, then BGR -> RGB)."""
-    return cv2.cvtColor(decode_image(data, path, max_pixels=max_pixels), cv2.COLOR_BGR2RGB)
+    """Bytes -> (H, W, 3) uint8 RGB: :func:`decode_image`'s checks and pixels, in RGB order."""
+    fmt, w, h = check_complete(data, path, max_pixels)
+    return decode.pixels(data, fmt, path, rgb=True)
 
 
-def decode_crop(data: bytes, path: str) -> np.ndarray:
-    """A shard's crop member -> (H, W, 3) uint8 RGB, straight from the decoder.
+def decode_crop(data: bytes, path: str, out: np.ndarray | None = None) -> np.ndarray:
+    """A shard's crop member -> (H, W, 3) uint8 RGB, straight from the decoder (into ``out``
+    where the decoder can write into a caller's array of the crop's shape).
 
     For bytes the reader has checked against their table row (size and sha256), so none of
     :func:`decode_image`'s checks of strangers' files is needed on this hot path."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)
-    if img is None or img.size == 0:
+    fmt = decode.sniff(data)
+    if not fmt:
         raise InputError(path, None, "unreadable image (decoder failed)")
-    return img
+    return decode.pixels(data, fmt, path, rgb=True, out=out)
 
 
 def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_params: list[int] | None = None) -> bytes:
