@@ -174,3 +174,45 @@ def test_damaged_files_are_refused_in_one_line(name, damage, reason):
     with pytest.raises(InputError, match=reason) as e:
         decode.pixels(data, _fmt(name), "bad.img")
     assert e.value.file == "bad.img" and "\n" not in str(e.value)
+
+
+def _crops(out) -> dict[str, bytes]:
+    import tarfile
+
+    got = {}
+    for shard in sorted((out / "shards").glob("*.tar")):
+        with tarfile.open(shard) as t:
+            got.update({m.name: t.extractfile(m).read() for m in t.getmembers() if m.name.endswith(".jpg")})
+    return got
+
+
+def test_a_converted_frame_with_exif_orientation_keeps_its_stored_pixels(tmp_path):
+    # issue 27, item 8: boxes are pixel coordinates of the stored image, not of a rotated one
+    from builders import rows, sav_folder, sav_line
+    from monobev_data.pipeline import convert as C
+
+    lines = [sav_line("f.jpg", "f_b.jpg", front=(0.1, 0.2, 0.3, 0.8))]
+    for name, exif in (("plain", False), ("rotated", True)):
+        src = sav_folder(tmp_path / name, lines, size=(192, 108))
+        if exif:
+            (src / "f.jpg").write_bytes(_exif_orientation_6((src / "f.jpg").read_bytes()))
+        C.convert_sav(src, tmp_path / f"out_{name}", C.Options("sav"), workers=1, progress=False)
+    (plain,), (rotated,) = rows(tmp_path / "out_plain"), rows(tmp_path / "out_rotated")
+    assert rotated["image_size"] == plain["image_size"] == [192, 108]
+    assert rotated["crop_window"] == plain["crop_window"]
+    assert _crops(tmp_path / "out_rotated") == _crops(tmp_path / "out_plain")
+
+
+def test_a_crop_decodes_into_a_callers_buffer_as_into_its_own():
+    # the reader's path (images.decode_crop): a batch's slot, or a fresh array, the same pixels
+    jpg = cv2.imencode(".jpg", image(224, 224, seed=4), [cv2.IMWRITE_JPEG_QUALITY, 95])[1].tobytes()
+    png = cv2.imencode(".png", image(224, 224, seed=5))[1].tobytes()
+    batch = np.zeros((2, 224, 224, 3), np.uint8)
+    got = images.decode_crop(jpg, "a.front.jpg", out=batch[1])
+    assert np.shares_memory(got, batch) and not batch[0].any()
+    np.testing.assert_array_equal(got, images.decode_crop(jpg, "a.front.jpg"))
+    np.testing.assert_array_equal(got, _cv2(jpg, rgb=True))
+    got = images.decode_crop(png, "b.front.png", out=batch[0])  # PNG: no decoder writes into a buffer
+    np.testing.assert_array_equal(got, _cv2(png, rgb=True))
+    with pytest.raises(InputError, match=r"^c\.front\.jpg: unreadable image"):
+        images.decode_crop(b"GIF89a" + bytes(40), "c.front.jpg")

@@ -12,6 +12,12 @@ contender in the same number of processes (``--workers``), timed end to end:
            and nothing else, in a pool started the way ours is (fork where safe) whose
            workers are set up as ours (``sources.images.worker_setup``: one OpenCV thread,
            freed memory kept, which makes the floor itself 10-25% faster);
+* fast floor: the same, each frame decoded by the fastest decoder that gives OpenCV's
+           pixels (``sources.decode.pixels``: simplejpeg, pyspng; docs/decoding.md), which
+           is what ours decodes with: the limit of a conversion that decodes each frame once;
+* fixed:   a run's fixed cost, apart: ours on a 2-frame source of the same kind (pool
+           start, plan, commit; the command's own start-up is ``startup_s``, ``monobev-data
+           -V`` in a fresh interpreter), and the fast floor's pool on those 2 frames;
 * litdata: the same crops and JSON (our parsers, windows, encoder and sample dicts, one
            call per source frame) written by LitData's ``optimize()`` with ``--workers``
            workers, as its documentation runs it;
@@ -21,7 +27,9 @@ contender in the same number of processes (``--workers``), timed end to end:
            224x224 and JPEG-encode (discarded); at most ``--naive-objects`` objects (obj/s).
 
 Ratios: ``ours_vs_floor`` = ours time / floor time (goal <= 1.25; ``ours_vs_floor_rounds``:
-the same ratio in each round, ours and the floor run back to back); ``litdata_vs_ours`` and
+the same ratio in each round, ours and the floor run back to back); ``ours_vs_fast_floor``
+= ours / fast floor, and ``less_fixed`` the same with each side's fixed cost taken out
+(goals: KITTI <= 1.2, SAV <= 1.1); ``litdata_vs_ours`` and
 ``mds_vs_ours`` = their time / ours (goal >= 1.0: ours at least as fast); ``naive_vs_ours``
 = ours obj/s / naive obj/s. Every contender runs ``--repeats`` times, round-robin, and the
 best time of each is kept (these machines are shared). ``--profile`` adds the top functions
@@ -45,6 +53,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import print_table, profile_rows  # noqa: E402
 
 GOAL_VS_FLOOR = 1.25
+GOAL_VS_FAST_FLOOR = {"kitti": 1.2, "sav": 1.1}  # fixed costs taken out
 
 
 # --- pool workers (module level: spawn pickles them by name) ---------------------------
@@ -63,6 +72,18 @@ def _decode_files(paths: list[str]) -> int:
     for p in paths:
         with open(p, "rb") as f:
             img = cv2.imdecode(np.frombuffer(f.read(), np.uint8), cv2.IMREAD_COLOR)
+        n += img is not None
+    return n
+
+
+def _decode_files_fast(paths: list[str]) -> int:
+    from monobev_data.pipeline.sources import decode
+
+    n = 0
+    for p in paths:
+        with open(p, "rb") as f:
+            data = f.read()
+        img = decode.pixels(data, decode.sniff(data), p)
         n += img is not None
     return n
 
@@ -251,6 +272,26 @@ def _profile(dataset: str, src: Path, out: Path, shard_size: int, top: int) -> l
     return profile_rows(prof, top)
 
 
+def _fixed_costs(dataset: str, tmp: Path, writer, conv, opts, workers: int, repeats: int) -> dict:
+    """What a run costs whatever its size: ours and the fast floor on a 2-frame source (best
+    of ``repeats``), and the command's start-up (``monobev-data -V``, a fresh interpreter)."""
+    import subprocess
+
+    src = tmp / f"{dataset}-src-2"
+    writer(src, 2, 1, workers=1)
+    files = [str(p) for p in sorted(src.rglob("*")) if p.suffix in (".png", ".jpg")]
+    best = {"ours_fixed_s": 1e9, "floor_fixed_s": 1e9, "startup_s": 1e9}
+    for r in range(max(1, repeats)):
+        t = time.perf_counter()
+        conv(str(src), str(tmp / f"{dataset}-out-2-{r}"), opts, workers=workers, progress=False)
+        best["ours_fixed_s"] = min(best["ours_fixed_s"], time.perf_counter() - t)
+        best["floor_fixed_s"] = min(best["floor_fixed_s"], _pool_map(_decode_files_fast, files, workers)[0])
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "monobev_data", "-V"], check=True, capture_output=True)
+        best["startup_s"] = min(best["startup_s"], time.perf_counter() - t)
+    return best
+
+
 def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: int, naive_objects: int,
                profile: bool, repeats: int = 2, seed: int = 0) -> tuple[dict, float]:
     """Ours, the floor and the naive loop on a new synthetic source (kept in ``tmp`` for
@@ -268,7 +309,7 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
     if workers <= 1:
         _init()  # every contender runs in this process: set up before all, as `convert --workers 1` is
     best: dict[str, float] = {}
-    rounds = []  # ours / floor of each round: the two run back to back
+    rounds, fast_rounds = [], []  # ours / floor of each round: the two run back to back
     for r in range(max(1, repeats)):  # round-robin; the best of each (shared machines)
         out = tmp / f"{dataset}-out-{r}"
         t = time.perf_counter()
@@ -276,8 +317,12 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
         o_s = time.perf_counter() - t
         files, naive_jobs = _kitti_work(src, out) if dataset == "kitti" else _sav_work(src)
         f_s, decoded = _pool_map(_decode_files, files, workers)
-        best["ours"], best["floor"] = min(best.get("ours", 1e9), o_s), min(best.get("floor", 1e9), f_s)
+        ff_s, _ = _pool_map(_decode_files_fast, files, workers)
+        for k, v in (("ours", o_s), ("floor", f_s), ("fast_floor", ff_s)):
+            best[k] = min(best.get(k, 1e9), v)
         rounds.append(round(o_s / f_s, 3))
+        fast_rounds.append(round(o_s / ff_s, 3))
+    fixed = _fixed_costs(dataset, tmp, writer, conv, opts, workers, repeats)
     objects = manifest["samples"]
     naive_jobs = naive_jobs[:naive_objects] if naive_objects > 0 else naive_jobs
     naive_s, naive_n = _pool_map(_naive_objects, naive_jobs, workers)
@@ -290,8 +335,14 @@ def bench_ours(dataset: str, tmp: Path, frames: int, workers: int, shard_size: i
         "ours_obj_per_s": round(ours_ops, 1), "naive_obj_per_s": round(naive_ops, 1), "naive_objects": naive_n,
         "ours_vs_floor": round(ours_s / floor_s, 3), "goal_vs_floor": GOAL_VS_FLOOR, "ours_vs_floor_rounds": rounds,
         "naive_vs_ours": round(ours_ops / naive_ops, 2),
+        "fast_floor_s": round(best["fast_floor"], 2), "ours_vs_fast_floor": round(ours_s / best["fast_floor"], 3),
+        "ours_vs_fast_floor_rounds": fast_rounds, "floor_vs_fast_floor": round(floor_s / best["fast_floor"], 3),
+        **{k: round(v, 3) for k, v in fixed.items()},
+        "less_fixed": round((ours_s - fixed["ours_fixed_s"]) / max(1e-9, best["fast_floor"] - fixed["floor_fixed_s"]), 3),
+        "goal_less_fixed": GOAL_VS_FAST_FLOOR.get(dataset),
     }
     row["met"] = row["ours_vs_floor"] <= GOAL_VS_FLOOR
+    row["met_less_fixed"] = row["less_fixed"] <= GOAL_VS_FAST_FLOOR.get(dataset, 1e9)
     if profile:
         row["profile"] = _profile(dataset, src, tmp / f"{dataset}-prof", shard_size, 15)
     return row, ours_s
@@ -344,7 +395,8 @@ def main(argv=None) -> dict:
             bench_peers(row, ours_s, Path(tmp), a.workers, a.repeats, tuple(filter(None, a.peers.split(","))))
     rows = [row for row, _ in ours]
     print_table(rows, ["dataset", "frames", "objects", "shards", "workers", "pool", "ours_s", "floor_s", "ours_vs_floor",
-                       "goal_vs_floor", "met", "litdata_s", "litdata_vs_ours", "mds_s", "mds_vs_ours",
+                       "goal_vs_floor", "met", "fast_floor_s", "ours_vs_fast_floor", "ours_fixed_s", "floor_fixed_s",
+                       "startup_s", "less_fixed", "goal_less_fixed", "met_less_fixed", "litdata_s", "litdata_vs_ours", "mds_s", "mds_vs_ours",
                        "ours_obj_per_s", "naive_obj_per_s", "naive_vs_ours"])
     for r in rows:
         for p in r.get("profile", []):

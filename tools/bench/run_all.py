@@ -75,6 +75,14 @@ def summarize(results: dict) -> list[dict]:
             if v is not None:
                 rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": f"{peer} time / ours", "measured": v,
                              "goal": ">= 1.0", "met": v >= 1.0 if isinstance(v, (int, float)) else ""})
+        if "ours_vs_fast_floor" in r:
+            rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours time / fastest same-pixel decode floor",
+                         "measured": r["ours_vs_fast_floor"], "goal": "(info)", "met": "",
+                         "per_round": spread(r.get("ours_vs_fast_floor_rounds", []))})
+            rows.append({"benchmark": f"convert {r['dataset']}",
+                         "ratio_is": f"the same, fixed costs apart (ours {r['ours_fixed_s']} s, floor {r['floor_fixed_s']} s, "
+                                     f"start-up {r['startup_s']} s)",
+                         "measured": r["less_fixed"], "goal": f"<= {r['goal_less_fixed']}", "met": r["met_less_fixed"]})
         rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours obj/s / naive obj/s",
                      "measured": r["naive_vs_ours"], "goal": "(info)", "met": ""})
     for r in results.get("stream", {}).get("raw_rows", []):

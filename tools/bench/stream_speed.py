@@ -5,7 +5,9 @@
 Raw (one process, no augmentation): ``open_dataset(shards, images=("front",))`` iterated
 (each front crop decoded, each JSON parsed, every member checked against its table row),
 the same with ``verify=False``, and decoding the same front JPEG bytes from memory with the
-same decoder. Ratios: ours / decode (goal <= 1.3); verified / unverified - 1 (goal <= 5%).
+same decoder as OpenCV, and with the fastest decoder of the same pixels (the reader's,
+``sources.decode``). Ratios: ours / decode (goal <= 1.3), ours / fastest decode (goal
+<= 1.2); verified / unverified - 1 (goal <= 5%).
 
 Training loop:
 
@@ -60,6 +62,7 @@ from common import print_table, profile_rows  # noqa: E402
 BATCH = 64
 GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0}  # ours / baseline >= goal
 FLOOR_GOAL = 1.3  # floor / ours <= goal
+FAST_RAW_GOAL = 1.2  # raw reads / the fastest same-pixel decode of the crops
 RAW_GOAL = 1.3  # raw reads: ours time / decoding the same bytes <= goal
 VERIFY_GOAL = 0.05  # the member checks cost at most 5% of read time
 
@@ -230,12 +233,18 @@ def raw_reads(url: str, fronts: list[bytes], repeats: int) -> dict:
     from monobev_data.pipeline.format.stream import open_dataset
 
     cv2.setNumThreads(1)  # one decode thread, as in the conversion workers
-    best = {"floor": 1e9, "ours": 1e9, "ours_unverified": 1e9}
+    from monobev_data.pipeline.sources import decode
+
+    best = {"floor": 1e9, "fast_floor": 1e9, "ours": 1e9, "ours_unverified": 1e9}
     for _ in range(max(1, repeats)):
         t = time.perf_counter()
         for data in fronts:
             _rgb(data)
         best["floor"] = min(best["floor"], time.perf_counter() - t)
+        t = time.perf_counter()
+        for data in fronts:  # the fastest decoder of OpenCV's pixels (the one our reader uses)
+            decode.pixels(data, "jpg", "crop", rgb=True)
+        best["fast_floor"] = min(best["fast_floor"], time.perf_counter() - t)
         for name, verify in (("ours", True), ("ours_unverified", False)):
             t = time.perf_counter()
             n = sum(1 for _ in open_dataset(url, images=("front",), verify=verify))
@@ -243,6 +252,7 @@ def raw_reads(url: str, fronts: list[bytes], repeats: int) -> dict:
     assert n == len(fronts)
     return {"samples": n, **{f"{k}_s": round(v, 3) for k, v in best.items()},
             "ours_vs_floor": round(best["ours"] / best["floor"], 3),
+            "ours_vs_fast_floor": round(best["ours"] / best["fast_floor"], 3),
             "verify_cost": round(best["ours"] / best["ours_unverified"] - 1, 3)}
 
 
@@ -352,6 +362,8 @@ def main(argv=None) -> dict:
         rows.append(row)
     raw_rows = [{"mode": "raw (1 process)", "ratio_is": "ours time / decode the same bytes", "ratio": raw["ours_vs_floor"],
                  "goal": f"<= {RAW_GOAL}", "met": raw["ours_vs_floor"] <= RAW_GOAL},
+                {"mode": "raw (1 process)", "ratio_is": "ours time / fastest same-pixel decode of the same bytes",
+                 "ratio": raw["ours_vs_fast_floor"], "goal": f"<= {FAST_RAW_GOAL}", "met": raw["ours_vs_fast_floor"] <= FAST_RAW_GOAL},
                 {"mode": "raw (1 process)", "ratio_is": "member checks: verified / unverified - 1", "ratio": raw["verify_cost"],
                  "goal": f"<= {VERIFY_GOAL}", "met": raw["verify_cost"] <= VERIFY_GOAL}]
     print(f"{manifest['samples']} samples in {len(manifest['shards'])} shards")
