@@ -163,6 +163,24 @@ def test_loader_len_is_exact_and_epochs_advance(shards):
     assert len(ds.loader(batch_size=16, num_workers=2, drop_last=True)) == sum(ds.stream_length(i, 2) // 16 for i in range(2))
 
 
+def test_loader_is_a_dataloader(shards):
+    from monobev_data.pipeline.format.stream import StreamLoader
+
+    ds = open_dataset(shards, shuffle=True, seed=2, buffer_size=5, transform=keep)
+    loader = ds.loader(batch_size=16, num_workers=2, collate_fn=_keys_collate)
+    assert isinstance(loader, DataLoader) and loader.dataset is ds and loader.num_workers == 2 and loader.batch_size == 16
+    first = [k for b in loader for k in b]
+    loader.set_epoch(0)  # back to the first epoch's order
+    assert ds.epoch == 0 and [k for b in loader for k in b] == first
+    # built again from its attributes, as Lightning or Accelerate do: the same loader
+    again = StreamLoader(loader.dataset, batch_size=loader.batch_size, num_workers=loader.num_workers,
+                         collate_fn=loader.collate_fn, drop_last=loader.drop_last)
+    again.set_epoch(0)
+    assert [k for b in again for k in b] == first and len(again) == len(loader)
+    with pytest.raises(ValueError, match="shuffle= does not apply to a stream"):
+        ds.loader(batch_size=4, shuffle=True)
+
+
 def test_loader_state_is_exact_with_any_collate(shards):
     def make():
         return open_dataset(shards, shuffle=True, seed=9, buffer_size=6, transform=keep)

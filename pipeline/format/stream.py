@@ -29,9 +29,10 @@ whole shards and blocks without decoding them. Resumed with another number of ra
 workers, the samples consumed so far are worked out from the old layout's positions and
 left out of the rest of the epoch: none is seen twice or skipped, in a new order.
 
-Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a DataLoader that counts
-what it delivers (any collate), knows its exact length and moves to the next epoch after
-a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
+Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a
+``torch.utils.data.DataLoader`` subclass (:class:`StreamLoader`: ``.dataset``,
+``.num_workers``, ``set_epoch``, ``state_dict``) that counts what it delivers (any
+collate), knows its exact length and moves to the next epoch after a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
 must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoch(e)``.
 """
 
@@ -320,8 +321,9 @@ class ShardStream(IterableDataset):
 
     def loader(self, batch_size: int, num_workers: int = 0, collate_fn: Callable | None = None,
                drop_last: bool = False, **kwargs) -> StreamLoader:
-        """A DataLoader over this stream that tracks positions itself: see :class:`StreamLoader`."""
-        return StreamLoader(self, batch_size, num_workers, collate_fn or default_collate, drop_last, **kwargs)
+        """A ``torch.utils.data.DataLoader`` (a :class:`StreamLoader`) over this stream that
+        tracks positions itself; ``kwargs`` go to the DataLoader (pin_memory, prefetch_factor, ...)."""
+        return StreamLoader(self, batch_size, num_workers, collate_fn, drop_last, **kwargs)
 
 
 class _TaggedCollate:
@@ -336,46 +338,61 @@ class _TaggedCollate:
         return tag, len(pairs), self.collate_fn([item for _, item in pairs])
 
 
-class StreamLoader:
-    """A DataLoader over a :class:`ShardStream` that counts what it delivers, whatever the
-    collate, so ``state_dict()`` is exact; ``len()`` is the exact number of batches of this
-    rank's epoch; a full pass moves the stream to the next epoch. As with torchdata's
-    StatefulDataLoader, a batch counts as consumed once the loader has yielded it.
+class StreamLoader(DataLoader):
+    """A ``torch.utils.data.DataLoader`` over a :class:`ShardStream` (``.dataset``) that
+    counts what it delivers, whatever the collate, so ``state_dict()`` is exact; ``len()``
+    is the exact number of batches of this rank's epoch; a full pass moves the stream to
+    the next epoch (``set_epoch(e)`` chooses one). As with torchdata's StatefulDataLoader,
+    a batch counts as consumed once the loader has yielded it.
 
-    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`).
-    Every batch comes from one worker's stream, as with any IterableDataset DataLoader.
+    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`);
+    ``.collate_fn`` wraps it (it also returns the batch's stream and count); a StreamLoader
+    built again from its attributes, as some libraries do, unwraps it. Every batch comes
+    from one worker's stream, as with any IterableDataset DataLoader.
     """
 
-    def __init__(self, ds: ShardStream, batch_size: int, num_workers: int, collate_fn: Callable, drop_last: bool, **kwargs):
-        if batch_size < 1:
+    def __init__(self, dataset: ShardStream, batch_size: int = 1, num_workers: int = 0, collate_fn: Callable | None = None,
+                 drop_last: bool = False, **kwargs):
+        if not isinstance(dataset, ShardStream):
+            raise ValueError(f"StreamLoader reads a ShardStream (open_dataset(...)), got {type(dataset).__name__}")
+        if batch_size is None or batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.ds, self.batch_size, self.drop_last = ds, batch_size, drop_last
-        ds.num_workers = num_workers
-        ds._tagged = True
-        self._loader = DataLoader(ds, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(collate_fn),
-                                  drop_last=drop_last, **kwargs)
+        for k in ("sampler", "batch_sampler", "shuffle"):
+            if kwargs.get(k) not in (None, False):
+                raise ValueError(f"{k}= does not apply to a stream: open_dataset(..., shuffle=True, seed=...) orders it")
+            kwargs.pop(k, None)
+        user = collate_fn.collate_fn if isinstance(collate_fn, _TaggedCollate) else collate_fn or default_collate
+        dataset.num_workers = num_workers
+        dataset._tagged = True
+        super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(user),
+                         drop_last=drop_last, **kwargs)
 
     def __len__(self) -> int:
         rank, world = _dist()
-        w = max(1, self.ds.num_workers)
-        lengths = [self.ds.stream_length(rank * w + i, world * w) for i in range(w)]
+        w = max(1, self.num_workers)
+        lengths = [self.dataset.stream_length(rank * w + i, world * w) for i in range(w)]
         if self.drop_last:
             return sum(n // self.batch_size for n in lengths)
         return sum(-(-n // self.batch_size) for n in lengths)
 
     def __iter__(self):
+        ds = self.dataset
         rank, world = _dist()
-        self.ds._adopt((world, max(1, self.ds.num_workers)))
-        for (stream, n_streams, workers), count, batch in self._loader:
-            self.ds._record(stream, count, n_streams, workers)
+        ds._adopt((world, max(1, self.num_workers)))
+        for (stream, n_streams, workers), count, batch in super().__iter__():
+            ds._record(stream, count, n_streams, workers)
             yield batch
-        self.ds.set_epoch(self.ds.epoch + 1)
+        ds.set_epoch(ds.epoch + 1)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Start ``epoch`` from its beginning (as :meth:`ShardStream.set_epoch`)."""
+        self.dataset.set_epoch(epoch)
 
     def state_dict(self) -> dict:
-        return self.ds.state_dict()
+        return self.dataset.state_dict()
 
     def load_state_dict(self, state: dict) -> None:
-        self.ds.load_state_dict(state)
+        self.dataset.load_state_dict(state)
 
 
 def merge_states(states: list[dict]) -> dict:
