@@ -81,3 +81,15 @@ def test_stream_and_stock_webdataset_from_s3(kitti_src, s3_bucket):
     assert [s["__key__"] for s in stock] == keys[:len(stock)] and json.loads(stock[0]["json"])["key"] == keys[0]
     r = run("head", remote, "-n", 3)
     assert r.exit_code == 0 and [json.loads(ln)["key"] for ln in r.output.splitlines()] == keys[:3]
+
+
+def test_random_access_from_s3(kitti_src, s3_bucket, tmp_path):
+    import numpy as np
+
+    remote, local = f"{s3_bucket}/kitti-at", tmp_path / "local"
+    for out in (remote, local):
+        assert run("convert", "kitti", kitti_src, out, "--shard-size", 5, "--workers", 1).exit_code == 0
+    there, here = open_dataset(remote), list(open_dataset(local))
+    for i in (0, 5, 11):
+        x = there[i]
+        assert x["__key__"] == here[i]["__key__"] and np.array_equal(x["front"], here[i]["front"])

@@ -39,9 +39,9 @@ def _count_fallbacks(monkeypatch) -> list:
     calls = []
     inner = R._read_members
 
-    def spy(shard, keep, images, exp):
+    def spy(shard, keep, images, exp, fetched=None):
         calls.append(int(np.flatnonzero(keep)[0]) if keep.any() else None)
-        return inner(shard, keep, images, exp)
+        return inner(shard, keep, images, exp, fetched)
 
     monkeypatch.setattr(R, "_read_members", spy)
     return calls

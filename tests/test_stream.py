@@ -274,3 +274,44 @@ def test_resume_with_another_world_size_never_repeats_or_skips(shards, monkeypat
             ds.load_state_dict(state)
             rest += [k for b in ds.loader(batch_size=5, collate_fn=_keys_collate) for k in b]
         assert len(seen) == 5 * (4 + 5) and sorted(seen + rest) == sorted(set(seen + rest)) and len(seen + rest) == 90, world
+
+
+# --- random access: ds[i] reads one sample by its table row's offsets, verified ----------
+
+def test_random_access_matches_the_stream(shards):
+    import numpy as np
+
+    ds = open_dataset(shards)
+    stream = list(open_dataset(shards))
+    assert ds.samples() == len(stream) == 90
+    for i in (0, 7, 8, 45, 89, -1):
+        x, y = ds[i], stream[i]
+        assert x["__key__"] == y["__key__"] and x["json"] == y["json"] and x["__index__"] == i % 90
+        assert np.array_equal(x["front"], y["front"]) and np.array_equal(x["top"], y["top"])
+    assert sorted(open_dataset(shards, images=("front",)).at(3)) == ["__index__", "__key__", "front", "json"]
+    raw = open_dataset(shards, decode=False, verify=False)[10]  # no table: read up to the sample
+    assert raw["__key__"] == stream[10]["__key__"] and sorted(raw) == ["__index__", "__key__", *sorted(
+        f"{raw['__key__']}.{e}" for e in ("front.jpg", "json", "top.jpg"))]
+    with pytest.raises(IndexError, match="sample 90 of a dataset of 90 samples"):
+        ds[90]
+
+
+def test_random_access_refuses_a_changed_member(shards, tmp_path):
+    import shutil
+
+    from monobev_data.pipeline.errors import InputError
+
+    out = tmp_path / "copy"
+    shutil.copytree(shards, out)
+    m = json.loads((out / "manifest.json").read_text())
+    tar = out / m["shards"][1]["name"]
+    data = bytearray(tar.read_bytes())
+    data[512 + 100] ^= 0xFF  # inside the first member of the shard's first sample
+    tar.write_bytes(bytes(data))
+    ds = open_dataset(str(out))
+    assert ds[0]["__key__"] and ds[m["shards"][0]["samples"] + 1]["__key__"]  # other samples read fine
+    with pytest.raises(InputError, match=r"does not match its table row"):
+        ds[m["shards"][0]["samples"]]
+    tar.write_bytes(bytes(data[:-512]))
+    with pytest.raises(InputError, match=r"bytes, the manifest lists"):
+        open_dataset(str(out))[m["shards"][0]["samples"]]

@@ -7,6 +7,8 @@ table's order, every member it returns against the row, and the sample count. An
 else raises :class:`InputError` naming the shard. Version 1 shards (no member digests), and
 reads with ``verify=False``, get the count and size checks.
 
+Random reads (:func:`read_sample`) fetch one sample's members by the offsets of its table row.
+
 Two readers, the same results. A verified shard whose table describes it exactly (what the
 writer makes of every table) is read in windows at the offsets its table gives, each
 window's headers compared with the writer's bytes at once: 15 instead of 21 us a SAV
@@ -17,6 +19,7 @@ what is wrong.
 
 from __future__ import annotations
 
+import io
 import itertools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -26,7 +29,7 @@ import numpy as np
 from ..errors import InputError
 from ..storage.store import Store
 from .shards import header_checksum, member_digest, tar_end, tar_headers
-from .tables import checked_table, open_listed
+from .tables import checked_table, open_listed, read_listed_range, size_listed
 
 
 @dataclass(frozen=True)
@@ -38,6 +41,7 @@ class Shard:
     samples: int
     bytes: int
     table: dict | None  # version 2: the table record (name, bytes, sha256), for member checks
+    sha256: str | None = None  # of the whole file (names it in a cache)
 
     @property
     def id(self) -> str:
@@ -46,16 +50,26 @@ class Shard:
 
 def shards_of(url: str, manifest: dict, split: str | None = None) -> list[Shard]:
     """The shards a manifest lists (of one split), in manifest order."""
-    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None)
+    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None, s.get("sha256"))
             for s in manifest["shards"] if split is None or s["split"] == split]
 
 
-def expected_members(shard: Shard) -> dict[str, list] | None:
+@dataclass(frozen=True)
+class Fetched:
+    """A shard's bytes, and its table's, already in memory (a prefetch, a cache):
+    :func:`read_shard` checks them exactly as it checks what it reads from the store."""
+
+    data: bytes
+    table: bytes | None
+
+
+def expected_members(shard: Shard, table: bytes | None = None) -> dict[str, list] | None:
     """The shard's table columns key, members, member_bytes, member_crc32 (lists in shard
-    order), from its table once that matches the manifest; None for a version 1 shard."""
+    order), from its table once that matches the manifest; None for a version 1 shard.
+    ``table``: the table's bytes, fetched already."""
     if shard.table is None:
         return None
-    return checked_table(Store(shard.url), shard.table, ["key", "members", "member_bytes", "member_crc32"]).to_pydict()
+    return checked_table(Store(shard.url), shard.table, ["key", "members", "member_bytes", "member_crc32"], table).to_pydict()
 
 
 class MalformedTar(ValueError):
@@ -180,7 +194,7 @@ def _plan(exp: dict, total: int) -> _Plan | None:
 
 
 def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, ...] | None = None, *,
-               verify: bool = True) -> Iterator[tuple[str, dict[str, bytes]]]:
+               verify: bool = True, fetched: Fetched | None = None) -> Iterator[tuple[str, dict[str, bytes]]]:
     """(key, {member name: bytes}) of the shard's samples where ``keep`` (a bool mask over
     its samples; default all), with only the image members named in ``images`` (e.g.
     ``("front",)``; default all) read, besides the JSON; the rest is passed over unread.
@@ -193,9 +207,9 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
                          f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
     plan = _plan(exp, shard.bytes) if exp is not None else None
     if plan is None:
-        yield from _read_members(shard, keep, images, exp)
+        yield from _read_members(shard, keep, images, exp, fetched)
     else:
-        yield from _read_planned(shard, keep, images, exp, plan)
+        yield from _read_planned(shard, keep, images, exp, plan, fetched)
 
 
 def _wanted(ext: str, images: tuple[str, ...] | None) -> bool:
@@ -204,9 +218,13 @@ def _wanted(ext: str, images: tuple[str, ...] | None) -> bool:
     return ext == "json" or images is None or ext.split(".", 1)[0] in images
 
 
-def _open_checked(store: Store, shard: Shard):
-    """The shard's file, open, once its size is the manifest's."""
-    f = open_listed(store, shard.name, block_size=1 << 22)
+def _open_checked(store: Store, shard: Shard, fetched: Fetched | None = None):
+    """The shard's file (or its fetched bytes), open, once its size is the manifest's."""
+    if fetched is not None:
+        f = io.BytesIO(fetched.data)
+        f.size = len(fetched.data)
+    else:
+        f = open_listed(store, shard.name, block_size=1 << 22)
     size = getattr(f, "size", None)
     size = store.size(shard.name) if size is None else size
     if size != shard.bytes:
@@ -215,7 +233,7 @@ def _open_checked(store: Store, shard: Shard):
     return f
 
 
-def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan):
+def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan, fetched: Fetched | None):
     """:func:`read_shard` by the plan, window by window; from a window that differs from
     it, :func:`_read_members` (which re-reads the shard and yields only what is left)."""
     store = Store(shard.url)
@@ -227,7 +245,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
     bounds = [0, *(j for j in range(1, shard.samples) if span[j] != span[j - 1]), shard.samples]
     fault = None  # the first sample of a window that is not as planned
     h0, headers = 0, b""  # the writer's headers of members h0.., built HEADERS at a time
-    with _open_checked(store, shard) as f:
+    with _open_checked(store, shard, fetched) as f:
         for j0, j1 in zip(bounds, bounds[1:]):
             m0, m1 = first[j0], first[j1]
             if m1 > h0 + len(headers) // _BLOCK:
@@ -256,10 +274,10 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
     if fault is not None:  # the member-by-member reader names what differs, or reads the rest
         rest = keep.copy()
         rest[:fault] = False  # yielded already
-        yield from _read_members(shard, rest, images, exp)
+        yield from _read_members(shard, rest, images, exp, fetched)
 
 
-def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
+def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None, fetched: Fetched | None = None):
     """The member-by-member reader: any tar :class:`TarStream` reads, every header parsed."""
     store = Store(shard.url)
     where = store.display(shard.name)
@@ -271,7 +289,7 @@ def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
 
     index, key, members, take = -1, None, {}, False
     try:
-        with _open_checked(store, shard) as f:
+        with _open_checked(store, shard, fetched) as f:
             tar = TarStream(f)
             while (member := tar.next()) is not None:
                 name, n = member
@@ -311,3 +329,53 @@ def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
         raise bad(f"truncated or malformed tar ({e})") from None
     if index + 1 != shard.samples:
         raise bad(f"{index + 1} samples, the manifest lists {shard.samples}")
+
+
+@dataclass(frozen=True)
+class Layout:
+    """What one shard's random reads need, read and checked once: its table columns
+    (:func:`expected_members`) and where its members lie (None: not as the writer lays them out)."""
+
+    exp: dict | None
+    plan: _Plan | None
+
+
+def shard_layout(shard: Shard, verify: bool = True) -> Layout:
+    """The :class:`Layout` of ``shard``, its size checked against the manifest's."""
+    store = Store(shard.url)
+    size = size_listed(store, shard.name)
+    if size != shard.bytes:
+        raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
+    exp = expected_members(shard) if verify else None
+    if exp is not None and len(exp["key"]) != shard.samples:
+        raise InputError(store.display(shard.name), None,
+                         f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    return Layout(exp, _plan(exp, shard.bytes) if exp is not None else None)
+
+
+def read_sample(shard: Shard, layout: Layout, j: int, images: tuple[str, ...] | None = None) -> tuple[str, dict[str, bytes]]:
+    """(key, members) of sample ``j`` of ``shard``: one ranged read of its members at the
+    offsets its table gives, each header compared with the writer's and each member
+    returned checked against its row, as :func:`read_shard` checks them. A shard whose
+    table does not give its layout (or ``verify=False``: no table) is read up to ``j``."""
+    plan, exp = layout.plan, layout.exp
+    if plan is None:
+        keep = np.zeros(shard.samples, bool)
+        keep[j] = True
+        return next(iter(read_shard(shard, keep, images, verify=exp is not None)))
+    store = Store(shard.url)
+    m0, m1 = plan.first[j], plan.first[j + 1]
+    a, b = plan.at[m0], plan.at[m1] if m1 < len(plan.at) else plan.end
+    data = read_listed_range(store, shard.name, a, b)
+    got = b"".join([data[o - a:o - a + _BLOCK] for o in plan.at[m0:m1]])
+    if len(data) != b - a or got != plan.headers(m0, m1):
+        raise InputError(store.display(shard.name), None, f"sample {j}'s tar headers differ from its table row (changed or corrupt)")
+    members = {}
+    for m in range(m0, m1):
+        if _wanted(plan.names[m].split(".", 1)[1], images):
+            o = plan.at[m] + _BLOCK - a
+            piece = data[o:o + int(plan.sizes[m])]
+            if member_digest(piece) != exp["member_crc32"][j][m - m0]:
+                raise InputError(store.display(shard.name), None, f"member {plan.names[m]!r} does not match its table row (changed or corrupt)")
+            members[plan.names[m]] = piece
+    return exp["key"][j], members

@@ -39,8 +39,10 @@ must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoc
 from __future__ import annotations
 
 import base64
+import bisect
 import importlib
 import json
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 
 import fsspec
@@ -52,7 +54,7 @@ from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
 from ..storage.store import Store
 from .versions import read_version, shards_digest, version_of
-from .reader import Shard, read_shard, shards_of
+from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
 from .tensors import collate as default_collate
 
 STATE_VERSION = 3
@@ -125,6 +127,8 @@ class ShardStream(IterableDataset):
         self._rotation: dict[int, int] = {}  # rank -> local stream served by worker 0
         self._next: dict[int, int] = {}
         self._tagged = False  # set by loader(): items travel as (position, item) pairs
+        self._starts = np.cumsum([0] + [s.samples for s in self.shards]).tolist()  # for ds[i]
+        self._layouts: OrderedDict[int, Layout] = OrderedDict()  # of the shards ds[i] read last
 
     def identity(self) -> list[dict]:
         """What this stream reads, per dataset: URL, version and content digest (of every
@@ -268,6 +272,37 @@ class ShardStream(IterableDataset):
         """Samples rank ``rank`` delivers per epoch (for equal step counts across ranks)."""
         w = max(1, num_workers)
         return sum(self.stream_length(rank * w + i, world_size * w) for i in range(w))
+
+    # --- random access ---------------------------------------------------------------
+    LAYOUTS = 8  # shards whose checked tables ds[i] keeps (a few: memory must not grow with the dataset)
+
+    def __getitem__(self, i: int) -> dict:
+        """Sample ``i`` of the datasets' shards in manifest order (0 .. the number of
+        samples - 1; negative counts from the end), read alone by its table row's offsets
+        and verified as the stream verifies it. The item is the stream's (``json``, images,
+        ``__key__``) with ``__index__`` for the stream's position fields; ``transform`` runs on it."""
+        n = self._starts[-1]
+        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+            raise TypeError(f"a sample index is an int, got {type(i).__name__}")
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} of a dataset of {n} samples")
+        i = int(i) % n
+        k = bisect.bisect_right(self._starts, i) - 1
+        if k not in self._layouts:
+            self._layouts[k] = shard_layout(self.shards[k], self.verify)
+            while len(self._layouts) > self.LAYOUTS:
+                self._layouts.popitem(last=False)
+        self._layouts.move_to_end(k)
+        key, members = read_sample(self.shards[k], self._layouts[k], i - self._starts[k], self.images)
+        item = decode_sample(members) if self.decode else dict(members)
+        item.update({"__key__": key, "__index__": i})
+        return self.transform(item) if self.transform else item
+
+    at = __getitem__
+
+    def samples(self) -> int:
+        """Samples the datasets list (of the split), across ranks: the range of ``ds[i]``."""
+        return self._starts[-1]
 
     # --- reading --------------------------------------------------------------------
     def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:

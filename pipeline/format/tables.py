@@ -28,6 +28,26 @@ def open_listed(store: Store, name: str, **kw):
     raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
 
 
+def read_listed_range(store: Store, name: str, start: int, end: int) -> bytes:
+    """Bytes ``start:end`` of a listed file, wherever it is (see :func:`open_listed`)."""
+    for where in locations(name):
+        try:
+            return store.read_range(where, start, end)
+        except FileNotFoundError:
+            continue
+    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+
+
+def size_listed(store: Store, name: str) -> int:
+    """The size of a listed file, wherever it is (see :func:`open_listed`)."""
+    for where in locations(name):
+        try:
+            return store.size(where)
+        except FileNotFoundError:
+            continue
+    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+
+
 def read_listed(store: Store, name: str) -> bytes:
     """The bytes of a listed file, wherever it is (see :func:`open_listed`)."""
     for where in locations(name):
@@ -42,10 +62,11 @@ def is_dataset(url: str) -> bool:
     return Store(url).exists("manifest.json")
 
 
-def checked_table(store: Store, record: dict, columns: list[str] | None = None) -> pa.Table:
+def checked_table(store: Store, record: dict, columns: list[str] | None = None, data: bytes | None = None) -> pa.Table:
     """A shard's table as its manifest ``record`` (name, bytes, sha256) lists it; a changed
-    or torn one raises InputError naming it."""
-    data = read_listed(store, record["name"])
+    or torn one raises InputError naming it. ``data``: its bytes, fetched already (a
+    prefetch, a cache), checked the same way."""
+    data = read_listed(store, record["name"]) if data is None else data
     if len(data) != record["bytes"] or hashlib.sha256(data).hexdigest() != record["sha256"]:
         raise InputError(store.display(record["name"]), None, "table does not match the manifest (changed or torn)")
     # ParquetFile.read, not pq.read_table: the latter's dataset layer costs several times
