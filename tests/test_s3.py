@@ -93,3 +93,35 @@ def test_random_access_from_s3(kitti_src, s3_bucket, tmp_path):
     for i in (0, 5, 11):
         x = there[i]
         assert x["__key__"] == here[i]["__key__"] and np.array_equal(x["front"], here[i]["front"])
+
+
+@pytest.fixture
+def proxy(s3_bucket, monkeypatch):
+    """The bench's network model (tools/bench/netproxy.py) between the code and the moto server."""
+    import os
+    import sys
+    from pathlib import Path
+
+    import s3fs
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools" / "bench"))
+    from netproxy import NetProxy
+
+    p = NetProxy(os.environ["AWS_ENDPOINT_URL"], latency=0.002, bandwidth=0).start()
+    s3fs.S3FileSystem.clear_instance_cache()  # a filesystem keeps the endpoint it was made with
+    monkeypatch.setenv("AWS_ENDPOINT_URL", p.url)
+    yield p
+    p.stop()
+    s3fs.S3FileSystem.clear_instance_cache()
+
+
+def test_netproxy_forwards_and_counts(kitti_src, s3_bucket, proxy):
+    remote = f"{s3_bucket}/kitti-proxy"
+    assert run("convert", "kitti", kitti_src, remote, "--shard-size", 5, "--workers", 1).exit_code == 0
+    proxy.reset()
+    keys = [x["__key__"] for x in open_dataset(remote)]
+    s = proxy.stats()
+    assert len(keys) == 12 and s["requests"] >= 3 and s["methods"].get("GET", 0) >= 3
+    m = json.loads(fsspec.filesystem("s3").cat_file(f"{remote[5:]}/manifest.json"))
+    assert s["bytes_down"] >= sum(x["bytes"] for x in m["shards"]) and s["max_concurrency"] >= 1
+    assert s["connections"] < s["requests"]  # kept alive across requests, as S3 does and moto does not
