@@ -123,5 +123,6 @@ def test_netproxy_forwards_and_counts(kitti_src, s3_bucket, proxy):
     s = proxy.stats()
     assert len(keys) == 12 and s["requests"] >= 3 and s["methods"].get("GET", 0) >= 3
     m = json.loads(fsspec.filesystem("s3").cat_file(f"{remote[5:]}/manifest.json"))
-    assert s["bytes_down"] >= sum(x["bytes"] for x in m["shards"]) and s["max_concurrency"] >= 1
+    got = {path.rsplit("/", 1)[-1] for path, n in s["paths"].items() if n}
+    assert {x["name"].rsplit("/", 1)[-1] for x in m["shards"]} <= got and s["max_concurrency"] >= 1
     assert s["connections"] < s["requests"]  # kept alive across requests, as S3 does and moto does not
