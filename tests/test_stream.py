@@ -163,6 +163,24 @@ def test_loader_len_is_exact_and_epochs_advance(shards):
     assert len(ds.loader(batch_size=16, num_workers=2, drop_last=True)) == sum(ds.stream_length(i, 2) // 16 for i in range(2))
 
 
+def test_loader_is_a_dataloader(shards):
+    from monobev_data.pipeline.format.stream import StreamLoader
+
+    ds = open_dataset(shards, shuffle=True, seed=2, buffer_size=5, transform=keep)
+    loader = ds.loader(batch_size=16, num_workers=2, collate_fn=_keys_collate)
+    assert isinstance(loader, DataLoader) and loader.dataset is ds and loader.num_workers == 2 and loader.batch_size == 16
+    first = [k for b in loader for k in b]
+    loader.set_epoch(0)  # back to the first epoch's order
+    assert ds.epoch == 0 and [k for b in loader for k in b] == first
+    # built again from its attributes, as Lightning or Accelerate do: the same loader
+    again = StreamLoader(loader.dataset, batch_size=loader.batch_size, num_workers=loader.num_workers,
+                         collate_fn=loader.collate_fn, drop_last=loader.drop_last)
+    again.set_epoch(0)
+    assert [k for b in again for k in b] == first and len(again) == len(loader)
+    with pytest.raises(ValueError, match="shuffle= does not apply to a stream"):
+        ds.loader(batch_size=4, shuffle=True)
+
+
 def test_loader_state_is_exact_with_any_collate(shards):
     def make():
         return open_dataset(shards, shuffle=True, seed=9, buffer_size=6, transform=keep)
@@ -256,3 +274,44 @@ def test_resume_with_another_world_size_never_repeats_or_skips(shards, monkeypat
             ds.load_state_dict(state)
             rest += [k for b in ds.loader(batch_size=5, collate_fn=_keys_collate) for k in b]
         assert len(seen) == 5 * (4 + 5) and sorted(seen + rest) == sorted(set(seen + rest)) and len(seen + rest) == 90, world
+
+
+# --- random access: ds[i] reads one sample by its table row's offsets, verified ----------
+
+def test_random_access_matches_the_stream(shards):
+    import numpy as np
+
+    ds = open_dataset(shards)
+    stream = list(open_dataset(shards))
+    assert ds.samples() == len(stream) == 90
+    for i in (0, 7, 8, 45, 89, -1):
+        x, y = ds[i], stream[i]
+        assert x["__key__"] == y["__key__"] and x["json"] == y["json"] and x["__index__"] == i % 90
+        assert np.array_equal(x["front"], y["front"]) and np.array_equal(x["top"], y["top"])
+    assert sorted(open_dataset(shards, images=("front",)).at(3)) == ["__index__", "__key__", "front", "json"]
+    raw = open_dataset(shards, decode=False, verify=False)[10]  # no table: read up to the sample
+    assert raw["__key__"] == stream[10]["__key__"] and sorted(raw) == ["__index__", "__key__", *sorted(
+        f"{raw['__key__']}.{e}" for e in ("front.jpg", "json", "top.jpg"))]
+    with pytest.raises(IndexError, match="sample 90 of a dataset of 90 samples"):
+        ds[90]
+
+
+def test_random_access_refuses_a_changed_member(shards, tmp_path):
+    import shutil
+
+    from monobev_data.pipeline.errors import InputError
+
+    out = tmp_path / "copy"
+    shutil.copytree(shards, out)
+    m = json.loads((out / "manifest.json").read_text())
+    tar = out / m["shards"][1]["name"]
+    data = bytearray(tar.read_bytes())
+    data[512 + 100] ^= 0xFF  # inside the first member of the shard's first sample
+    tar.write_bytes(bytes(data))
+    ds = open_dataset(str(out))
+    assert ds[0]["__key__"] and ds[m["shards"][0]["samples"] + 1]["__key__"]  # other samples read fine
+    with pytest.raises(InputError, match=r"does not match its table row"):
+        ds[m["shards"][0]["samples"]]
+    tar.write_bytes(bytes(data[:-512]))
+    with pytest.raises(InputError, match=r"bytes, the manifest lists"):
+        open_dataset(str(out))[m["shards"][0]["samples"]]
