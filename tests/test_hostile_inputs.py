@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import os
 import re
+import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -19,6 +21,7 @@ from typer.testing import CliRunner
 
 from builders import CALIB, car, cut_jpeg, cut_png, image, jpeg_with_size, kitti_tree, n_rejected, png_header_only, png_without_last_idat, rejects, sav_folder, sav_line
 from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.storage.files import MAX_FILE_BYTES, MAX_LINE_BYTES
 
 BOM = b"\xef\xbb\xbf"
 LABEL = car(10, 10, 60, 50)  # one Car, 40 px tall
@@ -161,6 +164,53 @@ def _eval_out_folder(tmp):
     return args[:-1] + [tmp / "res"]
 
 
+def _fifo_unblocked_after(path: Path, seconds: float = 5.0) -> None:
+    """``path`` made a FIFO; a writer opens and closes it once a reader waits (or gives up after
+    ``seconds``), so code that still opens FIFOs reads them empty instead of hanging the test."""
+    os.mkfifo(path)
+
+    def unblock():
+        deadline = time.monotonic() + seconds
+        while time.monotonic() < deadline:
+            try:
+                os.close(os.open(path, os.O_WRONLY | os.O_NONBLOCK))
+                return
+            except OSError:  # no reader yet
+                time.sleep(0.05)
+    threading.Thread(target=unblock, daemon=True).start()
+
+
+def _kitti_special(tmp, rel: str, make):
+    """One file of a KITTI tree replaced: ``make(path)`` makes the new one."""
+    src = _kitti(tmp)
+    p = src / "training" / rel
+    p.unlink()
+    make(p)
+    return ["convert", "kitti", src, tmp / "out", "--workers", 1]
+
+
+def _sparse(size: int):
+    def make(p: Path):
+        with open(p, "wb") as f:
+            f.truncate(size)
+    return make
+
+
+def _sav_special(tmp, name: str, make):
+    src = _sav(tmp)
+    if (src / name).exists():
+        (src / name).unlink()
+    make(src / name)
+    return _sav_cmd(tmp)
+
+
+def _two_p2(tmp):
+    args = _calib(tmp, CALIB.encode())
+    p = Path(args[2]) / "training/calib/000000.txt"
+    p.write_text(CALIB + CALIB.splitlines()[2] + "\n")
+    return args
+
+
 LABEL_B = LABEL.encode()
 EXP = "Car 0.00 0 -1.50 1.0e+01 1.0E1 6.0e+01 5.0e+01 1.5e+00 1.60 3.90 1.00 1.60 2.0e+01 -1.55e+00"
 
@@ -248,6 +298,33 @@ CASES = {
     "eval-label-minus-one": (lambda t: _eval(t, _result(), label=_result(score="")),
                              ("error", r".*/label_2/000000\.txt:1: occluded must be 0, 1, 2 or 3, got '-1'")),
     "eval-out-is-a-folder": (_eval_out_folder, ("error", r"--out .*/res is a folder: give the results file, e\.g\. --out .*/res/results\.json")),
+    # issue 27 item 6: only regular files, read within a cap (docs/reliability.md)
+    "label-fifo": (lambda t: _kitti_special(t, "label_2/000000.txt", _fifo_unblocked_after),
+                   ("error", r".*/label_2/000000\.txt: not a regular file \(a FIFO\); only regular files are read")),
+    "label-fifo-skip": (lambda t: _kitti_special(t, "label_2/000000.txt", _fifo_unblocked_after) + ["--on-error", "skip"],
+                        ("ok", {"samples": 1, "rejected": 1})),
+    "image-dev-zero": (lambda t: _kitti_special(t, "image_2/000000.png", lambda p: p.symlink_to("/dev/zero")),
+                       ("error", r".*/image_2/000000\.png: not a regular file \(a character device\); only regular files are read")),
+    "calib-dev-zero": (lambda t: _kitti_special(t, "calib/000000.txt", lambda p: p.symlink_to("/dev/zero")),
+                       ("error", r".*/calib/000000\.txt: not a regular file \(a character device\); .*")),
+    "label-dev-zero": (lambda t: _kitti_special(t, "label_2/000001.txt", lambda p: p.symlink_to("/dev/zero")),
+                       ("error", r".*/label_2/000001\.txt: not a regular file \(a character device\); .*")),
+    "label-above-cap": (lambda t: _kitti_special(t, "label_2/000000.txt", _sparse(MAX_FILE_BYTES + 1)),
+                        ("error", rf".*/label_2/000000\.txt: {MAX_FILE_BYTES + 1} bytes, above the cap of {MAX_FILE_BYTES} bytes for this kind of file")),
+    "sav-annotations-fifo": (lambda t: _sav_special(t, "more.txt", _fifo_unblocked_after),
+                             ("error", r".*/sav/more\.txt: not a regular file \(a FIFO\); only regular files are read")),
+    "sav-frame-fifo": (lambda t: _sav_special(t, "b.jpg", _fifo_unblocked_after),
+                       ("error", r".*/annotations\.txt:2: frontal frame b\.jpg: not a regular file \(a FIFO\); .*")),
+    "sav-line-above-cap": (lambda t: _sav_special(t, "more.txt", _sparse(MAX_LINE_BYTES + 10)),
+                           ("error", rf".*/sav/more\.txt:1: line longer than {MAX_LINE_BYTES} bytes \(the cap for one line\)")),
+    # issue 27 item 9: a value a float32 cannot hold, a singular P2, a key given twice
+    "label-beyond-float32": (lambda t: _label(t, LABEL.replace("1.00 1.60 20.00", "1e308 1.60 20.00").encode() + b"\n"),
+                             ("error", r".*/label_2/000000\.txt:1: field 'x' is beyond what a float32 holds \(\|value\| <= 3\.4e38\): '1e308'")),
+    "sav-beyond-float32": (lambda t: _sav_line2(t, sav_line("b.jpg", "b_b.jpg").replace("12.500", "1e39").encode()),
+                           ("error", r".*/annotations\.txt:2: field 'distance' is beyond what a float32 holds .*: '1e39'")),
+    "calib-singular-p2": (lambda t: _calib(t, CALIB.replace(CALIB.splitlines()[2], "P2: " + " ".join(["0"] * 12)).encode()),
+                          ("error", r".*/calib/000000\.txt:3: P2 is singular \(its left 3x3 block has no inverse\): not a camera projection")),
+    "calib-two-p2": (_two_p2, ("error", r".*/calib/000000\.txt:6: P2 given twice \(first at line 3\); a calib file has one line per key")),
 }
 
 

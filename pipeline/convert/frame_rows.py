@@ -7,6 +7,7 @@ from typing import NamedTuple
 
 from ..sources import crops, images, kitti, sav
 from ..sources.discover import read_source, sav_source
+from ..storage.files import bounded_lines
 from ..storage.store import Store
 from .samples import kitti_sample, sav_sample
 
@@ -46,7 +47,7 @@ def frame_rows_from_source(src: str, frame: str, annotation: str | None = None) 
     for rel in files:
         ann_dir = rel.rsplit("/", 1)[0] + "/" if "/" in rel else ""
         with root.open(rel, "rb") as f:  # streamed: annotation files can hold a million lines
-            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(f, path=root.display(rel))
+            objs = [sav.parse_sav_line(t, root.display(rel), i) for i, t in sav.iter_lines(bounded_lines(f, root.display(rel)), path=root.display(rel))
                     if (ann_dir + t.split(",", 1)[0].strip()) == frame]
         if objs:
             data = read_source(root, ann_dir + objs[0].frame, confined=True)

@@ -23,6 +23,7 @@ from typing import NamedTuple
 
 from ... import __version__
 from ..sources import fields, images, kitti
+from ..storage.files import bounded_lines
 from ..storage.store import Store
 
 DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
@@ -282,7 +283,7 @@ def sav_frame_groups(src: Store, rel: str, stats: InputStats | None = None):
     with src.open(rel, "rb", block_size=1 << 22) as f:
         start = pos = line_no = first = n = 0
         cur, h, frames, raws = None, hashlib.sha256(), set(), []
-        for raw in f:
+        for raw in bounded_lines(f, src.display(rel)):
             if raw.strip():
                 parts = (raw.removeprefix(fields.UTF8_BOM) if line_no == 0 else raw).split(b",", 2)
                 frame = parts[0].strip()

@@ -34,7 +34,7 @@ from ..format import versions as V
 from ..format.tables import CommittedKeys, read_listed
 from ..geometry import targets as T
 from ..sources.discover import DEFAULT_SPLIT, check_split_name, kitti_splits, sav_source
-from ..storage.files import canonical_json, read_document, sha256_stream
+from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, read_document, sha256_stream
 from ..storage.store import Store
 from .executors import EXECUTORS, run_local, run_ray
 from ..format.lock import writer_lock
@@ -227,7 +227,7 @@ def staged_result(out: Store, task: Task, opts: Options) -> TaskResult | None:
     """The result of a task a previous run finished, if its fingerprint matches and its files verify."""
     side = L.sidecar_name(L.shard_stem(task.split, task.index))
     try:
-        doc = read_document(out.read_bytes(side), out.display(side), versions=(M.SIDECAR_VERSION,))
+        doc = read_document(out.read_bytes(side, MAX_DOCUMENT_BYTES), out.display(side), versions=(M.SIDECAR_VERSION,))
     except (FileNotFoundError, ValueError):
         return None  # none, torn or foreign: the task is redone
     if doc.get("fingerprint") != task.fingerprint(opts):

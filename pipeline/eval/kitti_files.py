@@ -7,6 +7,7 @@ from pathlib import Path
 
 from . import kitti_eval
 from ..sources.kitti import LABEL_DIR, parse_label_file
+from ..storage.files import read_regular
 
 
 def label_dir(gt_dir: Path) -> Path:
@@ -26,7 +27,7 @@ def read_annos(path: Path, *, result: bool = False) -> kitti_eval.Annos:
     path = Path(path)
     if result and not path.is_file():
         return kitti_eval.Annos.from_objects([])
-    return kitti_eval.Annos.from_objects(parse_label_file(path.read_bytes(), str(path), result=result))
+    return kitti_eval.Annos.from_objects(parse_label_file(read_regular(path), str(path), result=result))
 
 
 def load_frames(gt_dir: Path, pred_dir: Path, frames: list[str] | None = None):

@@ -31,7 +31,7 @@ import json
 import os
 import signal
 
-from ..storage.files import canonical_json, read_document
+from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, read_document
 from ..storage.store import Store
 from . import layout as L
 from . import manifest as M
@@ -162,7 +162,7 @@ def uploads(out: Store) -> list[str]:
     for note in out.listdir(f"{L.STAGING}/tasks"):
         if note.endswith(".upload.json"):
             try:
-                names.append(read_document(out.read_bytes(note), out.display(note), versions=(1,))["name"])
+                names.append(read_document(out.read_bytes(note, MAX_DOCUMENT_BYTES), out.display(note), versions=(1,))["name"])
             except (ValueError, KeyError, FileNotFoundError):
                 continue  # torn: its task never uploaded (the note is written first)
     return names

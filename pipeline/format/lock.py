@@ -25,6 +25,7 @@ import sys
 import time
 
 from .layout import LOCK
+from ..storage.files import MAX_DOCUMENT_BYTES
 from ..storage.store import Store
 
 POLL_S = 1.0  # how often a waiting writer looks again (object stores)
@@ -93,7 +94,7 @@ def writer_lock(out: Store, *, break_lock: bool = False, wait: bool = False):
             out.write_bytes(LOCK, _holder())
             break
         if not wait:
-            raise _busy(where, _describe(out.read_bytes(LOCK)),
+            raise _busy(where, _describe(out.read_bytes(LOCK, MAX_DOCUMENT_BYTES)),
                         "if that run is no longer alive, rerun with --break-lock; --retry-on-conflict waits for it")
         time.sleep(POLL_S)
     try:

@@ -20,7 +20,7 @@ from collections import Counter
 
 from monobev_data import schemas
 
-from ..storage.files import canonical_json, pretty_json, read_document
+from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, pretty_json, read_document
 from ..storage.store import Store
 from .layout import MANIFEST
 
@@ -132,7 +132,7 @@ def read_manifest(out: Store) -> dict:
     """
     where = out.display(MANIFEST)
     try:
-        data = out.read_bytes(MANIFEST)
+        data = out.read_bytes(MANIFEST, MAX_DOCUMENT_BYTES)
     except FileNotFoundError:
         raise FileNotFoundError(f"{where}: no manifest (not a monobev-shards dataset, or its conversion did not finish)") from None
     return parse_manifest(data, where)

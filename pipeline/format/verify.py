@@ -13,7 +13,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import InputError
-from ..storage.files import sha256_stream
+from ..storage.files import RefusedFile, sha256_stream
 from ..storage.store import Store
 from . import commit as K
 from .lock import writer_lock
@@ -47,8 +47,12 @@ def _check_file(out: Store, rep: Report, name: str, size: int, sha: str, where: 
     if at is None:
         rep.missing.append(name)
         return None
-    with out.open(at, "rb") as f:
-        got, n = sha256_stream(f, limit=size + 1)
+    try:
+        with out.open(at, "rb") as f:
+            got, n = sha256_stream(f, limit=size + 1)
+    except RefusedFile as e:  # a FIFO or a device in place of a shard
+        rep.corrupt.append(f"{name}: {e.reason}")
+        return None
     if n != size:
         rep.corrupt.append(f"{name}: {'more than ' if n > size else ''}{n} bytes, manifest says {size}")
     elif got != sha:

@@ -19,7 +19,7 @@ import re
 
 from monobev_data import schemas
 
-from ..storage.files import canonical_json, check_document, parse_json
+from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, check_document, parse_json
 from ..storage.store import Store
 from . import manifest as M
 from .layout import VACUUMED, VERSIONS_DIR, version_name, version_number
@@ -102,7 +102,7 @@ def read_record(out: Store, number: int) -> dict:
     """Version ``number``'s record; FileNotFoundError (one line, with the versions there are) if none."""
     name = version_name(number)
     try:
-        data = out.read_bytes(name)
+        data = out.read_bytes(name, MAX_DOCUMENT_BYTES)
     except FileNotFoundError:
         have = numbers(out)
         span = f"versions {have[0]}-{have[-1]}" if have else "no version records"
@@ -119,7 +119,7 @@ def vacuumed(out: Store) -> set[int]:
     """Versions whose files a vacuum deleted."""
     if not out.exists(VACUUMED):
         return set()
-    doc = check_document(parse_json(out.read_bytes(VACUUMED), out.display(VACUUMED)), out.display(VACUUMED),
+    doc = check_document(parse_json(out.read_bytes(VACUUMED, MAX_DOCUMENT_BYTES), out.display(VACUUMED)), out.display(VACUUMED),
                          format="monobev-vacuumed", versions=(1,))
     return set(doc["versions"])
 

@@ -17,6 +17,7 @@ import os
 import re
 
 from ..errors import InputError
+from ..storage.files import RefusedFile
 from ..storage.store import Store, is_url
 from . import kitti
 
@@ -70,6 +71,8 @@ def read_source(src: Store, name: str, *, confined: bool = False) -> bytes:
         check_inside(src, name)
     try:
         return src.read_bytes(name)
+    except RefusedFile as e:
+        raise InputError(src.display(name), None, e.reason) from None
     except FileNotFoundError:
         raise InputError(src.display(name), None, "file not found") from None
     except OSError as e:
@@ -97,7 +100,7 @@ def kitti_splits(src: Store, split_names: list[str] | None, split_files: list | 
         s = Store(p)
         stem = check_split_name(s.root.rsplit("/", 1)[-1].rsplit(".", 1)[0], f"--split-file {p}: split name")
         try:
-            data = s.fs.cat_file(s.root)
+            data = s.read_bytes("")
         except FileNotFoundError:
             raise FileNotFoundError(f"{p}: no such split file") from None
         if stem in out:

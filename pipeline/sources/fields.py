@@ -17,6 +17,8 @@ UTF8_BOM = b"\xef\xbb\xbf"
 _BREAKS = re.compile(r"\r\n|\r|\n")  # the breaks bytes.splitlines knows, so str and bytes agree
 # Decimal or exponent notation, ASCII digits only. Python's float() also takes '3_4.38'
 # (read as 34.38), 'infinity', 'nan' and non-ASCII digits: none of them is a number here.
+# Every value is stored as float32 (the tables, the tensors): a larger one would become inf.
+FLOAT32_MAX = 3.4028234663852886e38
 _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
@@ -60,13 +62,14 @@ def parse_number(text: str) -> float | None:
 
 
 def finite_floats(fields, names, path: str, lineno: int) -> list[float]:
-    """Parse text fields as finite floats; the error names the field, its text and the line.
+    """Parse text fields as finite floats a float32 holds; the error names the field, its
+    text and the line.
 
     ``names``: one per field, or a string ``p`` naming field ``j`` ``p[j]`` (calib rows)."""
     # the per-line fast path (a label file is ~15 fields a line): every field valid
     if all(map(_NUMBER.fullmatch, fields)):
         out = list(map(float, fields))
-        if all(map(math.isfinite, out)):
+        if all(map(math.isfinite, out)) and max(map(abs, out), default=0.0) <= FLOAT32_MAX:
             return out
     if isinstance(names, str):
         names = [f"{names}[{j}]" for j in range(len(fields))]
@@ -79,5 +82,7 @@ def finite_floats(fields, names, path: str, lineno: int) -> list[float]:
             raise InputError(path, lineno, f"field '{name}' is not a number: {text!r}")
         if not math.isfinite(v):
             raise InputError(path, lineno, f"field '{name}' is not finite: {text!r}")
+        if abs(v) > FLOAT32_MAX:
+            raise InputError(path, lineno, f"field '{name}' is beyond what a float32 holds (|value| <= 3.4e38): {text!r}")
         out.append(v)
     return out

@@ -103,19 +103,34 @@ def parse_label_file(data: bytes | str, path: str = "<label>", *, result: bool =
 def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[float]]:
     """Calib file (bytes or text) -> {key: floats}; requires ``P2`` with 12 values (row-major 3x4)."""
     out: dict[str, list[float]] = {}
+    seen: dict[str, int] = {}
     for i, ln in enumerate(text_lines(data, path)):
         if not ln.strip():
             continue
         key, sep, rest = ln.partition(":")
         if not sep:
             raise InputError(path, i + 1, f"expected 'KEY: values', got {ln[:40]!r}")
-        out[key.strip()] = finite_floats(rest.split(), key.strip(), path, i + 1)
+        key = key.strip()
+        if key in seen:  # which one would a reader take? none silently
+            raise InputError(path, i + 1, f"{key} given twice (first at line {seen[key]}); a calib file has one line per key")
+        seen[key] = i + 1
+        out[key] = finite_floats(rest.split(), key, path, i + 1)
     p2 = out.get("P2")
     if p2 is None:
         raise InputError(path, None, "no P2 line")
     if len(p2) != 12:
         raise InputError(path, None, f"P2 has {len(p2)} values, expected 12")
+    if _singular(p2):
+        raise InputError(path, seen["P2"], "P2 is singular (its left 3x3 block has no inverse): not a camera projection")
     return out
+
+
+def _singular(p: list[float]) -> bool:
+    """Whether the left 3x3 block of a row-major 3x4 matrix is singular, relative to its scale."""
+    a, b, c, d, e, f, g, h, k = p[0:3] + p[4:7] + p[8:11]
+    det = a * (e * k - f * h) - b * (d * k - f * g) + c * (d * h - e * g)
+    scale = max(map(abs, (a, b, c, d, e, f, g, h, k)))
+    return scale == 0 or abs(det) <= 1e-12 * scale**3
 
 
 def difficulty(height_px: float, occluded: int, truncated: float) -> int:

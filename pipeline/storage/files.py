@@ -6,6 +6,11 @@
   single upload of a finished file (:meth:`.store.Store.put_file`).
 * :func:`sha256_stream`, :func:`sha256_file` and :class:`HashingWriter`: sha256 in
   1 MiB chunks, or while writing so a file is never read back to hash it.
+* :func:`open_regular` / :func:`read_regular` / :func:`bounded_lines`: every local read
+  of a file the user or a stranger supplies (inputs, manifests, records) opens regular
+  files only (a FIFO would block, ``/dev/zero`` never ends) and reads at most a cap
+  (:data:`MAX_FILE_BYTES`, :data:`MAX_DOCUMENT_BYTES`, :data:`MAX_LINE_BYTES`), refusing
+  with :class:`RefusedFile`; see docs/reliability.md.
 * :func:`canonical_json`: the one JSON encoding of the format (sorted keys, no NaN, UTF-8).
 * :func:`check_document` / :func:`read_document`: every versioned document (manifest,
   sidecar, checkpoint, feature index, stream state) is checked the same way, with one
@@ -16,14 +21,89 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import io
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
 CHUNK = 1 << 20
+# Caps of what one read takes into memory (docs/reliability.md): a whole input file (label,
+# calib, image, split list, result file), a JSON document of ours (manifest, version
+# record, sidecar, lock), one line of a streamed text file (SAV annotations). Far above
+# any real file of the kind, far below what would exhaust a machine.
+MAX_FILE_BYTES = 256 << 20
+MAX_DOCUMENT_BYTES = 64 << 20
+MAX_LINE_BYTES = 1 << 20
+
+
+class RefusedFile(OSError):
+    """A file that is not read: not a regular file, or above the cap for its kind. Its
+    message names the file; ``reason`` is the rest (for errors that name it themselves)."""
+
+    def __init__(self, where: str, reason: str):
+        self.where, self.reason = str(where), reason
+        super().__init__(f"{where}: {reason}")
+
+    def __reduce__(self):  # crosses process boundaries (pool workers) intact
+        return (type(self), (self.where, self.reason))
+
+
+_KINDS = {stat.S_ISFIFO: "a FIFO", stat.S_ISCHR: "a character device", stat.S_ISBLK: "a block device",
+          stat.S_ISSOCK: "a socket"}
+
+
+def open_regular(path: str | os.PathLike, where: str | None = None) -> BinaryIO:
+    """``open(path, "rb")`` of a regular file (symlinks followed); :class:`RefusedFile` for a
+    FIFO, device or socket, decided before any read (the open does not block on a FIFO)."""
+    where = str(path) if where is None else where
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        mode = os.fstat(fd).st_mode
+        if stat.S_ISDIR(mode):
+            raise IsADirectoryError(f"{where}: is a folder, not a file")
+        if not stat.S_ISREG(mode):
+            kind = next((k for test, k in _KINDS.items() if test(mode)), "not a plain file")
+            raise RefusedFile(where, f"not a regular file ({kind}); only regular files are read")
+        os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _too_big(where: str, size: int | str, limit: int) -> RefusedFile:
+    return RefusedFile(where, f"{size} bytes, above the cap of {limit} bytes for this kind of file")
+
+
+def read_regular(path: str | os.PathLike, where: str | None = None, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of a regular file (:func:`open_regular`), at most ``limit`` of them: a
+    larger one is refused before it is read (or, growing meanwhile, after ``limit`` + 1)."""
+    where = str(path) if where is None else where
+    with open_regular(path, where) as f:
+        size = os.fstat(f.fileno()).st_size
+        if size > limit:
+            raise _too_big(where, size, limit)
+        data = f.read(limit + 1)
+    if len(data) > limit:
+        raise _too_big(where, f"more than {limit}", limit)
+    return data
+
+
+def bounded_lines(f: BinaryIO, where: str, limit: int = MAX_LINE_BYTES) -> Iterator[bytes]:
+    """The lines of a binary stream (keeping their ends), each at most ``limit`` bytes: a
+    longer one (a binary file, or no newline in gigabytes) is refused, naming its line."""
+    if not isinstance(f, io.BufferedIOBase):  # fsspec's files: readline() without a size
+        f = io.BufferedReader(f, CHUNK)
+    n = 0
+    while raw := f.readline(limit + 1):
+        n += 1
+        if len(raw) > limit and not raw.endswith(b"\n"):
+            raise RefusedFile(f"{where}:{n}", f"line longer than {limit} bytes (the cap for one line)")
+        yield raw
 
 
 @contextlib.contextmanager
@@ -152,6 +232,8 @@ def parse_json(data: bytes, where: str):
         return json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"{where}:{e.lineno}: not valid JSON ({e.msg})") from None
+    except RecursionError:
+        raise ValueError(f"{where}: JSON nested too deeply to be a document of ours") from None
 
 
 def read_document(data: bytes, where: str, *, versions: Collection[int], format: str | None = None) -> dict:

@@ -15,7 +15,7 @@ from pathlib import Path
 import fsspec
 from fsspec.implementations.local import LocalFileSystem
 
-from .files import atomic_write, exclusive_write
+from .files import MAX_FILE_BYTES, RefusedFile, atomic_write, exclusive_write, open_regular, read_regular
 
 # How long one operation may keep retrying transient errors (connection refused, timeouts,
 # 5xx), in seconds: an unreachable store fails within this budget, not after minutes.
@@ -30,7 +30,7 @@ S3_OPTIONS = {"config_kwargs": {"connect_timeout": 3, "read_timeout": 60, "retri
               # no cached listings: a file's size and ETag are always the store's, never a stale copy
               "use_listings_cache": False}
 _AWS_DEFAULTS = {"AWS_METADATA_SERVICE_TIMEOUT": "1", "AWS_METADATA_SERVICE_NUM_ATTEMPTS": "1"}
-_PERMANENT = (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+_PERMANENT = (RefusedFile, FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
 def io_timeout() -> float:
@@ -93,14 +93,9 @@ def retry(fn, *args, where: str = "", timeout: float | None = None, backoff: flo
             attempt += 1
 
 
-def _read_local(path: str) -> bytes:
-    with open(path, "rb") as f:
-        return f.read()
-
-
-def _read_local_or_error(path: str) -> bytes | Exception:
+def _read_local_or_error(path: str, limit: int) -> bytes | Exception:
     try:
-        return _read_local(path)
+        return read_regular(path, limit=limit)
     except (OSError, ValueError) as e:  # missing, a folder, not a path (NUL): the caller decides
         return e
 
@@ -155,24 +150,29 @@ class Store:
     def isfile(self, name: str = "") -> bool:
         return self._retry(self.fs.isfile, name, self.path(name))
 
-    def read_bytes(self, name: str) -> bytes:
+    def read_bytes(self, name: str, limit: int = MAX_FILE_BYTES) -> bytes:
+        """The whole file, at most ``limit`` bytes (locally: regular files only; see
+        :func:`.files.read_regular`)."""
         if self.local:  # the converter's hot path: fsspec's file object costs ~40% of a small read
-            return self._retry(_read_local, name, self.path(name))
+            return self._retry(read_regular, name, self.path(name), self.display(name), limit)
         return self._retry(self.fs.cat_file, name, self.path(name))
 
     def read_range(self, name: str, start: int, end: int) -> bytes:
         return self._retry(self.fs.cat_file, name, self.path(name), start=start, end=end)
 
-    def read_many(self, names: list[str]) -> dict[str, bytes | Exception]:
-        """Concurrent reads where the filesystem supports it; missing files map to the error."""
+    def read_many(self, names: list[str], limit: int = MAX_FILE_BYTES) -> dict[str, bytes | Exception]:
+        """Concurrent reads where the filesystem supports it; missing (or refused) files map to the error."""
         if not names:
             return {}
-        if self.local:  # fsspec's cat costs ~3x a plain read of a small file (200 KITTI labels: 3 ms against 1)
-            return {n: _read_local_or_error(self.path(n)) for n in names}
+        if self.local:  # fsspec's cat costs ~3x a plain read of a small file
+            return {n: _read_local_or_error(self.path(n), limit) for n in names}
         got = self._retry(self.fs.cat, names[0], [self.path(n) for n in names], on_error="return")
         return {n: got.get(self.path(n), FileNotFoundError(self.path(n))) for n in names}
 
     def open(self, name: str, mode: str = "rb", **kw):
+        """A file object; a local one for reading is a regular file (:func:`.files.open_regular`)."""
+        if self.local and mode == "rb":
+            return self._retry(open_regular, name, self.path(name), self.display(name))
         return self._retry(self.fs.open, name, self.path(name), mode, **kw)
 
     def info(self, name: str) -> dict:
