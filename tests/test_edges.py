@@ -76,3 +76,73 @@ def test_a_deeply_nested_manifest_is_one_line(dataset):
     code, output = _run("verify", dataset)
     assert code == 1 and "Traceback" not in output and "RecursionError" not in output
     assert _last(output) == f"error: {dataset}/manifest.json: JSON nested too deeply to be a document of ours"
+
+
+# --- item 13: secrets stay where they are -------------------------------------------------
+SENTINEL = "sentinel-secret-4f7c2a"
+SECRETS = {"AWS_SECRET_ACCESS_KEY": SENTINEL, "AWS_SESSION_TOKEN": SENTINEL + "-token", "AWS_ACCESS_KEY_ID": "AKIA" + SENTINEL}
+
+
+class _StopAfterInit(Exception):
+    pass
+
+
+def _ray_init_kwargs(monkeypatch, forward: bool) -> dict:
+    """What run_ray hands ray.init, with a stand-in ``ray`` module (no cluster is started)."""
+    import sys
+    import types
+
+    from monobev_data.pipeline.convert import executors as E
+    from monobev_data.pipeline.storage.store import Store
+
+    seen = {}
+
+    def init(**kw):
+        seen.update(kw)
+        raise _StopAfterInit
+
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: False, init=init))
+    for k, v in {**SECRETS, "AWS_ENDPOINT_URL": "http://127.0.0.1:9", "AWS_DEFAULT_REGION": "eu-west-3",
+                 "AWS_METADATA_SERVICE_TIMEOUT": "1"}.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(_StopAfterInit):
+        E.run_ray(Store("/tmp/a"), Store("/tmp/b"), [], None, 1, None, None, None, forward)
+    return seen
+
+
+def test_ray_runtime_env_carries_no_credentials_by_default(monkeypatch):
+    env = _ray_init_kwargs(monkeypatch, forward=False)["runtime_env"]["env_vars"]
+    assert SENTINEL not in json.dumps(env)
+    assert {"AWS_ENDPOINT_URL": "http://127.0.0.1:9", "AWS_DEFAULT_REGION": "eu-west-3",
+            "AWS_METADATA_SERVICE_TIMEOUT": "1"}.items() <= env.items()
+
+
+def test_ray_runtime_env_carries_credentials_only_when_asked(monkeypatch):
+    env = _ray_init_kwargs(monkeypatch, forward=True)["runtime_env"]["env_vars"]
+    assert SECRETS.items() <= env.items()
+
+
+def test_ray_forward_credentials_says_where_they_become_visible():
+    code, output = _run("convert", "kitti", "-h")
+    assert code == 0 and "--ray-forward-credentials" in output
+    assert "runtime_env" in output and "whoever can list its jobs" in " ".join(output.split())
+    code, output = _run("convert", "kitti", "src", "out", "--ray-forward-credentials")
+    assert code == 2 and "only with --executor ray" in output
+
+
+def test_a_sentinel_secret_appears_in_nothing_written_or_printed(tmp_path, monkeypatch):
+    for k, v in SECRETS.items():
+        monkeypatch.setenv(k, v)
+    src = kitti_tree(tmp_path / "kitti", {"000000": [car(10, 10, 60, 50)], "000001": ["Car 0 0 oops"]})
+    out = tmp_path / "out"
+    printed = []
+    for args in (["convert", "kitti", src, out, "--workers", 1, "--on-error", "skip"],
+                 ["verify", out], ["log", out], ["head", out, "-n", 1],
+                 ["convert", "kitti", src, "s3://no-such-bucket/x", "--workers", 1, "--io-timeout", 0.5]):
+        monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # refused: the last one's error message
+        printed.append(_run(*args)[1])
+    assert "error: " in printed[-1]
+    written = [p.read_bytes() for p in out.rglob("*") if p.is_file()]
+    assert len(written) > 4  # manifest, version record, shard, table, rejects
+    for blob in written + [s.encode() for s in printed]:
+        assert SENTINEL.encode() not in blob

@@ -31,6 +31,12 @@ Out = Annotated[str, typer.Argument(help="Output folder or URL (s3://bucket/pref
 Resume = Annotated[bool, typer.Option(help="Keep the shards a failed or killed run finished (fingerprint of frames, inputs and options; hashes); redo the rest.")]
 Executor = Annotated[ExecutorChoice, typer.Option(help="local: a process pool on this machine. ray: one Ray task per shard.")]
 RayAddress = Annotated[Optional[str], typer.Option(help="Ray cluster address (default: RAY_ADDRESS, else a local instance).")]
+RayForwardCredentials = Annotated[bool, typer.Option(
+    "--ray-forward-credentials",
+    help="With --executor ray: also copy this process's AWS credentials (AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, "
+         "AWS_SESSION_TOKEN) into the Ray job's runtime_env, where the cluster keeps them with the job's metadata and "
+         "shows them to whoever can list its jobs (dashboard, job API). Default: only endpoint, region and timeouts "
+         "travel; each node uses its own credentials (instance role, profile, its environment).")]
 BreakLock = Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if another run's lock file is there (that run was killed).")]
 IoTimeout = Annotated[float, typer.Option(min=0.1, help="Seconds one storage operation may keep retrying connection errors before failing.")]
 MaxPixels = Annotated[int, typer.Option(min=1, help="Refuse source frames larger than this (width x height, read from the header before decoding).")]
@@ -66,11 +72,15 @@ def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> Non
     report(out, rep, resume=run["resume"])
 
 
-def _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry) -> dict:
+def _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry,
+         forward_credentials=False) -> dict:
+    if forward_credentials and executor.value != "ray":
+        raise typer.BadParameter("only with --executor ray", param_hint="'--ray-forward-credentials'")
     workers = workers or default_workers()
     if workers == 1 and executor.value == "local":
         worker_setup()  # this process converts every frame itself: set it up as a pool worker is
-    return {"workers": workers, "executor": executor.value, "ray_address": ray_address, "resume": resume,
+    return {"workers": workers, "executor": executor.value, "ray_address": ray_address,
+            "ray_forward_credentials": forward_credentials, "resume": resume,
             "break_lock": break_lock, "progress": not quiet_flag, "append": append, "on_duplicate": on_duplicate.value,
             "retry_on_conflict": retry}
 
@@ -90,6 +100,7 @@ def kitti_cmd(
     resume: Resume = False,
     executor: Executor = ExecutorChoice.local,
     ray_address: RayAddress = None,
+    ray_forward_credentials: RayForwardCredentials = False,
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
@@ -104,7 +115,8 @@ def kitti_cmd(
     _convert(lambda s, o, opts, **kw: C.convert_kitti(s, o, opts, splits=names, split_files=split_file, **kw), src, out,
              dict(dataset="kitti", classes=keep, shard_size=shard_size, on_error=on_error.value,
                   image_format=image_format.value, quality=quality, max_pixels=max_pixels),
-             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict,
+                  ray_forward_credentials),
              io_timeout, quiet_flag)
 
 
@@ -121,6 +133,7 @@ def sav_cmd(
     resume: Resume = False,
     executor: Executor = ExecutorChoice.local,
     ray_address: RayAddress = None,
+    ray_forward_credentials: RayForwardCredentials = False,
     break_lock: BreakLock = False,
     io_timeout: IoTimeout = 10.0,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
@@ -133,5 +146,6 @@ def sav_cmd(
     _convert(lambda s, o, opts, **kw: C.convert_sav(s, o, opts, split=split, **kw), src, out,
              dict(dataset="sav", shard_size=shard_size, on_error=on_error.value, image_format=image_format.value,
                   quality=quality, max_pixels=max_pixels),
-             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict),
+             _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict,
+                  ray_forward_credentials),
              io_timeout, quiet_flag)

@@ -30,6 +30,24 @@ from .plan import Options, Task
 from .tasks import PartResult, TaskResult, assemble, run_part, run_task
 
 EXECUTORS = ("local", "ray")
+# Settings a Ray job's runtime_env carries to its workers. A runtime_env is kept with the
+# job's metadata and shown to whoever can list the cluster's jobs (dashboard, job API), so
+# by default it carries no secret: names that look like one stay behind, and each node
+# finds its credentials in its own chain (instance role, profile, its environment).
+RAY_ENV_PREFIXES = ("MONOBEV_", "AWS_")
+_SECRET_WORDS = ("SECRET", "TOKEN", "KEY", "PASSWORD", "CREDENTIAL", "AUTH")
+
+
+def is_secret_name(name: str) -> bool:
+    """Whether an environment variable's name says it holds a credential."""
+    return any(w in name.upper() for w in _SECRET_WORDS)
+
+
+def ray_env(environ: dict[str, str], forward_credentials: bool = False) -> dict[str, str]:
+    """The environment a Ray job's workers get: this process's storage settings (endpoint,
+    region, timeouts), credentials only with ``forward_credentials``."""
+    return {k: v for k, v in sorted(environ.items())
+            if k.startswith(RAY_ENV_PREFIXES) and (forward_credentials or not is_secret_name(k))}
 _SENTINEL = None
 _progress_queue = None  # set in pool workers by _worker_init
 
@@ -230,15 +248,15 @@ def _counter_class(ray):
 
 
 def run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress,
-            address: str | None):
+            address: str | None, forward_credentials: bool = False):
     try:
         import ray  # optional: the [ray] extra
     except ImportError:
         raise ValueError("--executor ray needs Ray: pip install 'monobev-data[ray]'") from None
     if not ray.is_initialized():
         # Local paths must be absolute so every node resolves them alike (shared FS or a URL);
-        # the workers get this process's I/O settings (MONOBEV_*, AWS_*).
-        env = {k: v for k, v in os.environ.items() if k.startswith(("MONOBEV_", "AWS_"))}
+        # the workers get this process's storage settings, secrets only if asked (ray_env).
+        env = ray_env(dict(os.environ), forward_credentials)
         kwargs = {"address": address} if address else {"num_cpus": workers}
         ray.init(ignore_reinit_error=True, log_to_driver=False, include_dashboard=False,
                  runtime_env={"env_vars": env}, **kwargs)

@@ -61,6 +61,7 @@ class Run:
     workers: int = 1
     executor: str = "local"
     ray_address: str | None = None
+    ray_forward_credentials: bool = False  # AWS credentials into the Ray job's runtime_env (visible there)
     resume: bool = False
     progress: bool = True
     break_lock: bool = False
@@ -289,7 +290,8 @@ def execute(src: Store, out: Store, tasks: list[Task], opts: Options, run: Run, 
 
         try:
             if run.executor == "ray":
-                run_ray(src, out, todo, opts, run.workers, done, bar.update, run.ray_address)
+                run_ray(src, out, todo, opts, run.workers, done, bar.update, run.ray_address,
+                        run.ray_forward_credentials)
             else:
                 run_local(src, out, todo, opts, run.workers, done, bar.update)
         except KeyboardInterrupt:
