@@ -34,7 +34,7 @@ from ..format import versions as V
 from ..format.tables import CommittedKeys, read_listed
 from ..geometry import targets as T
 from ..sources.discover import DEFAULT_SPLIT, check_split_name, kitti_splits, sav_source
-from ..storage.files import canonical_json, read_document, sha256_stream
+from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, read_document, sha256_stream
 from ..storage.store import Store
 from .executors import EXECUTORS, run_local, run_ray
 from ..format.lock import writer_lock
@@ -61,6 +61,7 @@ class Run:
     workers: int = 1
     executor: str = "local"
     ray_address: str | None = None
+    ray_forward_credentials: bool = False  # AWS credentials into the Ray job's runtime_env (visible there)
     resume: bool = False
     progress: bool = True
     break_lock: bool = False
@@ -227,7 +228,7 @@ def staged_result(out: Store, task: Task, opts: Options) -> TaskResult | None:
     """The result of a task a previous run finished, if its fingerprint matches and its files verify."""
     side = L.sidecar_name(L.shard_stem(task.split, task.index))
     try:
-        doc = read_document(out.read_bytes(side), out.display(side), versions=(M.SIDECAR_VERSION,))
+        doc = read_document(out.read_bytes(side, MAX_DOCUMENT_BYTES), out.display(side), versions=(M.SIDECAR_VERSION,))
     except (FileNotFoundError, ValueError):
         return None  # none, torn or foreign: the task is redone
     if doc.get("fingerprint") != task.fingerprint(opts):
@@ -289,7 +290,8 @@ def execute(src: Store, out: Store, tasks: list[Task], opts: Options, run: Run, 
 
         try:
             if run.executor == "ray":
-                run_ray(src, out, todo, opts, run.workers, done, bar.update, run.ray_address)
+                run_ray(src, out, todo, opts, run.workers, done, bar.update, run.ray_address,
+                        run.ray_forward_credentials)
             else:
                 run_local(src, out, todo, opts, run.workers, done, bar.update)
         except KeyboardInterrupt:
