@@ -63,9 +63,13 @@ def test_run_dir_files_and_weights_only_checkpoints(stage1_run):
     for name in ("last.pt", "best.pt"):
         ck = torch.load(stage1_run / name, weights_only=True)
         assert ck["config"] == conf
-        assert set(ck) >= {"model", "optimizer", "scheduler", "epoch", "step", "config", "resume", "feature_norm"}
-        assert ck["resume"]["version"] == 1 and ck["resume"]["step"] == ck["step"]
+        assert set(ck) >= {"model", "epoch", "step", "config", "feature_norm"}
         assert ck["feature_norm"]["mean"].shape == (512,)
+        if name == "last.pt":  # the resume state; best.pt is weights only
+            assert set(ck) >= {"optimizer", "scheduler", "resume"}
+            assert ck["resume"]["version"] == 1 and ck["resume"]["step"] == ck["step"]
+        else:
+            assert not {"optimizer", "scheduler", "resume"} & set(ck)
     last = torch.load(stage1_run / "last.pt", weights_only=True)
     assert last["epoch"] == 15 and last["step"] == metrics(stage1_run)[-1]["steps"]
 
@@ -110,10 +114,12 @@ def test_resume_streaming_with_augmentation(shards, tmp_path):
 
 
 def test_stage2_trains_only_br4_then_predict(stage1_run, shards, tmp_path):
-    out = tmp_path / "s2"
-    train(cfg(stage=2, init=str(stage1_run / "best.pt"), data=[shards["kitti"]], out=str(out),
+    out, ft = tmp_path / "s2", tmp_path / "ft"
+    # the SAV stage 1 fine-tuned into KITTI's top-view frame first (the paper's path)
+    train(cfg(init=str(stage1_run / "best.pt"), data=[shards["kitti"]], out=str(ft), cache_features=True, epochs=1))
+    train(cfg(stage=2, init=str(ft / "best.pt"), data=[shards["kitti"]], out=str(out),
               cache_features=True, epochs=2, model=ModelConfig()))
-    s1 = torch.load(stage1_run / "best.pt", weights_only=True)["model"]
+    s1 = torch.load(ft / "best.pt", weights_only=True)["model"]
     s2 = torch.load(out / "last.pt", weights_only=True)
     assert s2["config"]["stage"] == 2 and s2["config"]["model"]["top_hidden"] == 128  # architecture from --init
     changed = {k.split(".")[0] for k, v in s2["model"].items() if not torch.equal(v, s1[k])}
@@ -185,7 +191,7 @@ def test_progress_lines_in_predict_and_training_epochs(stage1_run, shards, tmp_p
     err = capsys.readouterr().err
     assert "\r" not in err
     assert any(ln.startswith("predict: ") and " obj" in ln for ln in err.splitlines()), err
-    assert any(ln.startswith("stage 1 epoch 1/1: ") and " step" in ln for ln in err.splitlines()), err
+    assert any(ln.startswith("stage 1 (SAV) epoch 1/1: ") and " step" in ln for ln in err.splitlines()), err
     monkeypatch.setattr(progress, "QUIET", True)
     predict(stage1_run / "best.pt", shards["sav"], tmp_path / "q", batch_size=4)
     assert "predict:" not in capsys.readouterr().err

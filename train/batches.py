@@ -82,12 +82,12 @@ class StreamBatches:
     workers, batch_size are read).
     """
 
-    def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool):
+    def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool, versions=None):
         self.cfg, self.world, self.train = cfg, world, train
         self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p, image_size=cfg.image_size,
                                          appearance=cfg.stage == 0)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
-                               transform=self.transform, images=("front",))
+                               transform=self.transform, images=("front",), version=versions)
 
     def steps(self, epoch: int) -> int:
         self.ds.set_epoch(epoch)

@@ -1,9 +1,10 @@
 """Trainer checkpoints: torch files of tensors and plain data, opened with ``weights_only=True``.
 
 A checkpoint is a dict ``{"format": "monobev-checkpoint", "version", "model" (state dict),
-"optimizer", "scheduler", "epoch", "step", "config" (the run's TrainConfig as a dict),
-"best_loss", "feature_norm" (mean/std tensors or None), "resume" (the versioned resume
-state of ``trainer.Progress``)}``. Nothing in it is pickled code, so a stranger's
+"epoch", "step", "config" (the run's TrainConfig as a dict, with the URL, version and
+digest of every dataset read and the top-view frame BR-3 learned in), "best_loss",
+"feature_norm" (mean/std tensors or None)}``; ``last.pt`` adds "optimizer", "scheduler" and
+"resume" (the versioned resume state of ``trainer.Progress``), ``best.pt`` is weights only. Nothing in it is pickled code, so a stranger's
 checkpoint is safe to open.
 """
 
@@ -19,6 +20,7 @@ from .model import ModelConfig, MonoBEVNet
 
 CHECKPOINT_FORMAT = "monobev-checkpoint"
 CHECKPOINT_VERSION = 1
+BODY = ("model", "config", "epoch", "step")  # what every checkpoint holds beside its format tag
 
 
 def save_checkpoint(payload: dict, path: str | os.PathLike) -> None:
@@ -39,7 +41,14 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         ck = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated file, foreign pickle, ...
         raise ValueError(f"{path}: not a weights-only torch checkpoint ({type(e).__name__}: {str(e).splitlines()[0]})") from None
-    return check_document(ck, path, format=CHECKPOINT_FORMAT, versions=(CHECKPOINT_VERSION,))
+    ck = check_document(ck, path, format=CHECKPOINT_FORMAT, versions=(CHECKPOINT_VERSION,))
+    missing = [k for k in BODY if k not in ck]
+    if missing or not isinstance(ck["config"], dict) or not isinstance(ck["model"], dict) \
+            or not {"stage", "model"} <= set(ck["config"]):
+        what = f"no {', '.join(missing)}" if missing else "a config or weights of the wrong shape"
+        raise ValueError(f"{path}: a {CHECKPOINT_FORMAT} file with {what}: not a complete checkpoint "
+                         "(a torn or hand-made file? use the run's best.pt or last.pt)")
+    return ck
 
 
 def model_from_checkpoint(ck: dict) -> MonoBEVNet:

@@ -19,18 +19,20 @@ from .predict import predict
 
 
 def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, ious=top_view.TOP_IOUS, batch_size: int = 64,
-                 workers: int = 0, split: str | None = None) -> dict:
+                 workers: int = 0, split: str | None = None, version=None) -> dict:
     """Predict with ``checkpoint`` over ``data_urls`` into ``out_dir``, then measure.
 
-    Returns ``{"rows", "errors", "stage", "objects"}``; rows share eval-kitti's format,
+    Returns ``{"rows", "errors", "stage", "objects", "datasets"}`` (datasets: the URL, version
+    and digest of each dataset read, ``version`` as for predict); rows share eval-kitti's format,
     with ``metric: "top"`` rows also carrying ``hit_rate``.
     """
     out = Path(out_dir)
-    info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split)
+    info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split, version=version)
     preds = {r["key"]: r for r in pq.read_table(out / "predictions.parquet").to_pylist()}
-    samples = [r for u in data_urls for r in tables.read_table(str(u), split).to_pylist() if r["key"] in preds]
+    samples = [r for u, d in zip(data_urls, info["datasets"])
+               for r in tables.read_table(str(u), split, version=d["version"]).to_pylist() if r["key"] in preds]
     rows = [{**s, **{k: v for k, v in preds[s["key"]].items() if k.startswith(("pred_", "top_iou"))}} for s in samples]
-    result = {"stage": info["stage"], "objects": len(rows), "rows": top_view.top_rows(rows, ious), "errors": top_view.error_summary(rows)}
+    result = {"stage": info["stage"], "objects": len(rows), "datasets": info["datasets"], "rows": top_view.top_rows(rows, ious), "errors": top_view.error_summary(rows)}
     kitti_rows = [r for r in rows if r["dataset"] == "kitti"]
     if kitti_rows and info["stage"] >= 2 and info.get("kitti_dir"):
         frames = sorted({r["frame"] for r in kitti_rows})

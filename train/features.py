@@ -44,10 +44,11 @@ from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_
 from .batches import SampleTransform
 from .distributed import all_sum, barrier
 from .model import MonoBEVNet
+from .provenance import data_records
 
 FORMAT = "monobev-features"
 VERSION = 1
-CACHE_VERSION = 1  # of the cache's fingerprint: a cache made by another version is rebuilt
+CACHE_VERSION = 2  # of the cache's fingerprint: a cache made by another version is rebuilt
 _META_KEY = b"monobev.features"
 
 
@@ -184,17 +185,20 @@ def backbone_fingerprint(model: MonoBEVNet) -> str:
 
 def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list[str],
                         split: str | None, name: str, views: int, rank: int, world: int,
-                        rows_per_shard: int = 4096) -> list[str]:
+                        rows_per_shard: int = 4096, records: list[dict] | None = None) -> list[str]:
     """Extract BR-1 features of every crop (``views`` views each) into RUN_DIR/features/NAME-*.
 
     Each rank extracts the share of shards its stream owns; rank 0 then writes
     ``NAME.json`` (the commit point: fingerprint and shard list). An existing cache with the
-    same fingerprint is reused. Returns the feature shard prefixes (of all ranks).
+    same fingerprint is reused: it holds the content digest of each dataset version read
+    (``records``: ``provenance.data_records`` of ``urls``), not its URL, so a dataset
+    re-converted in place is extracted anew. Returns the feature shard prefixes (of all ranks).
     """
     folder = Path(cfg.out) / "features"
+    records = data_records(urls) if records is None else records
     marker = folder / f"{name}.json"
     fingerprint = {"version": CACHE_VERSION, "backbone": cfg.model.backbone, "weights": backbone_fingerprint(model),
-                   "data": list(urls), "split": split, "views": views, "seed": cfg.seed,
+                   "data": [r["digest"] for r in records], "split": split, "views": views, "seed": cfg.seed,
                    "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p, "image_size": cfg.image_size}
     if marker.exists():
         try:
@@ -215,7 +219,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     barrier()
     t0 = time.time()
     tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True, image_size=cfg.image_size)
-    ds = open_dataset(urls, split=split, transform=tf, images=("front",))
+    ds = open_dataset(urls, split=split, transform=tf, images=("front",), version=[r["version"] for r in records])
     n_rows = 0
     for view in range(views):
         # view 0 is the crop as stored; later views are augmented (seeded by view and key)

@@ -43,6 +43,7 @@ from .distributed import resolve_device
 from .batches import resize_crop
 from .features import normalize_features
 from .model import alpha_to_yaw
+from .provenance import check_frame, data_records
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
         "truncated", "occluded")
@@ -73,9 +74,12 @@ def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hw
 
 
 def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
-            device: str = "auto", kitti_frames=None) -> dict:
-    """Run ``checkpoint`` over every sample of ``data_urls``; write the files the module
-    docstring lists. Returns {objects, frames, stage, parquet, kitti_dir or None}."""
+            device: str = "auto", kitti_frames=None, version=None) -> dict:
+    """Run ``checkpoint`` over every sample of ``data_urls`` (``version``: None for the current
+    version, an int, or one per URL); write the files the module docstring lists. Returns
+    {objects, frames, stage, parquet, kitti_dir or None, datasets (URL, version, digest read)}.
+    A checkpoint whose BR-3 learned its top boxes in another top-view frame than the data's
+    is refused (``provenance.check_frame``)."""
     ck = load_checkpoint(checkpoint)
     stage = int(ck["config"]["stage"])
     if stage == 0:
@@ -87,7 +91,10 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
-    ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",))
+    records = data_records(urls, version)
+    check_frame(checkpoint, ck["config"].get("top_frame"), records, "predict")
+    ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",),
+                      version=[r["version"] for r in records])
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad(), progress.bar("predict", len(ds), "object") as bar:
@@ -149,5 +156,5 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
             text = "".join(ln + "\n" for _, ln in sorted(lines.get(f, [])))
             atomic_write(kitti_dir / f"{f}.txt", text.encode())
     return {"objects": n, "frames": len(frames), "stage": stage, "parquet": str(out / "predictions.parquet"),
-            "kitti_dir": str(kitti_dir) if kitti_dir else None,
+            "kitti_dir": str(kitti_dir) if kitti_dir else None, "datasets": records,
             "top_iou_over_0.5": float((iou[has_gt] > 0.5).mean()) if has_gt.any() else None}

@@ -51,6 +51,7 @@ import torch
 
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import merge_states
+from monobev_data.pipeline.format.versions import public_url
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json
 from monobev_data.pipeline.viz.plots import loss_curves
 
@@ -59,6 +60,7 @@ from .batches import StreamBatches
 from .checkpoint import load_checkpoint, save_checkpoint
 from .backbone import BackboneNet, backbone_loss, resnet_state
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
+from .provenance import check_frame, data_records, frame_of, label_of, versions_for
 from .model import (RANDOM_INIT_WARNING, ModelConfig, MonoBEVNet, backbone_of_file, load_backbone_weights, stage1_loss,
                     stage2_loss)
 
@@ -132,6 +134,15 @@ class TrainConfig:
     save_every: int = 0  # also save last.pt every N steps (mid-epoch resume); 0: epoch ends only
     save_epochs: int = 0  # epochs between epoch-end saves of last.pt/best.pt (and the last epoch); 0: ~20 per run
     device: str = "auto"  # auto: cuda if available, else cpu
+    version: int | None = None  # the version of every --data dataset to read (None: the current one)
+    val_version: int | None = None  # likewise for --val-data
+    keep_checkpoints: int = 2  # 2: last.pt (full resume state) and best.pt (weights only); 1: best.pt only
+    # (last.pt is removed once the run finishes)
+    log_epochs: int = 1  # print an epoch line every N epochs (and the last); metrics.jsonl has every epoch
+    # Filled by the trainer, not options: what the run read ({"train": [...], "val": [...]} of
+    # provenance.data_records) and the top-view frame BR-3 learned in (stage 2: its --init's)
+    datasets: dict = field(default_factory=dict)
+    top_frame: str | None = None
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):
@@ -162,7 +173,11 @@ class TrainConfig:
             raise ValueError("no training data: give at least one --data URL")
         if self.stage == 2 and not self.init:
             raise ValueError("stage 2 needs --init CHECKPOINT (a stage-1 checkpoint)")
-        for name in ("epochs", "batch_size", "lr_step", "views"):
+        if self.stage == 0 and self.init:
+            raise ValueError("stage 0 takes no --init (continue BR-1 from a file with --backbone-weights)")
+        if self.keep_checkpoints not in (1, 2):
+            raise ValueError(f"keep_checkpoints must be 1 (best.pt) or 2 (best.pt and last.pt), got {self.keep_checkpoints}")
+        for name in ("epochs", "batch_size", "lr_step", "views", "log_epochs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0 or not 0 <= self.momentum < 1:
@@ -245,27 +260,61 @@ def setup(cfg: TrainConfig) -> tuple[int, int, torch.device, Path]:
     return rank, world, device, out
 
 
+def resolve_data(cfg: TrainConfig, out: Path) -> TrainConfig:
+    """``cfg`` with ``datasets`` (URL, version, digest of what this run reads) and, for stage 1,
+    ``top_frame`` filled in. A ``--resume`` reads the versions it started on (unless
+    ``--version`` names others) and is refused if their content is not what it trained on."""
+    train_v, val_v = versions_for(cfg.data, cfg.version), versions_for(cfg.val_data, cfg.val_version)
+    saved = None
+    if cfg.resume and (out / "last.pt").exists():
+        saved = load_checkpoint(out / "last.pt")["config"].get("datasets") or None
+    if saved:  # the versions it started on, where this run names none and the URLs are the same
+        same = lambda part, urls: [d["url"] for d in saved.get(part, [])] == [public_url(u) for u in urls]  # noqa: E731
+        if cfg.version is None and same("train", cfg.data):
+            train_v = [d["version"] for d in saved["train"]]
+        if cfg.val_version is None and same("val", cfg.val_data):
+            val_v = [d["version"] for d in saved["val"]]
+    datasets = {"train": data_records(cfg.data, train_v), "val": data_records(cfg.val_data, val_v)}
+    if saved:
+        changed = [f"{d['url']} (version {s['version']} digest {s['digest'][:12]}, now version {d['version']} "
+                   f"digest {d['digest'][:12]})" for part in ("train", "val")
+                   for s, d in zip(saved.get(part, []), datasets[part]) if s["digest"] != d["digest"]]
+        if changed:
+            raise ValueError(f"--resume with other data than {out / 'last.pt'}: {'; '.join(changed)}; resume on the "
+                             "version it started on (no --version) or start a new RUN_DIR")
+    frame = frame_of(datasets["train"]) if cfg.stage == 1 else cfg.top_frame
+    return dataclasses.replace(cfg, datasets=datasets, top_frame=frame)
+
+
 def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
     """(the config this run trains with, the --init checkpoint or None); ``cfg`` is not changed.
 
     Stage 2 takes BR-1..BR-3 from stage 1, so the checkpoint's architecture, backbone
     weights and feature standardisation win; BR-4's choices (br4_input, depth_loss_weight)
-    are trained now and may be set anew.
+    are trained now and may be set anew. Its stage 1 must have learned its top boxes in the
+    data's top-view frame (``provenance.check_frame``). Stage 1 with ``--init`` fine-tunes
+    a stage 1 (the paper's SAV -> KITTI path): all of it from the checkpoint, dropout and the
+    top-view frame (the data's) anew.
     """
-    if cfg.stage != 2:
+    if cfg.init is None or cfg.stage == 0:
         return cfg, None
     ck = load_checkpoint(cfg.init)
     if ck["config"]["stage"] != 1:
-        raise ValueError(f"{cfg.init}: a stage-{ck['config']['stage']} checkpoint; stage 2 starts from stage 1")
+        raise ValueError(f"{cfg.init}: a stage-{ck['config']['stage']} checkpoint; stage {cfg.stage} starts from stage 1")
     saved = ModelConfig.from_saved(ck["config"]["model"])
-    m = {**asdict(saved), "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight,
-         "yaw": cfg.model.yaw}
-    if cfg.model.br4_input != saved.br4_input:
-        m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
+    if cfg.stage == 1:
+        m = {**asdict(saved), "dropout": cfg.model.dropout}
+    else:
+        check_frame(cfg.init, ck["config"].get("top_frame"), cfg.datasets.get("train", []), "stage 2")
+        m = {**asdict(saved), "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight,
+             "yaw": cfg.model.yaw}
+        if cfg.model.br4_input != saved.br4_input:
+            m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
     resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"],
                                    backbone_weights=ck["config"]["backbone_weights"],
                                    image_size=ck["config"].get("image_size", 224),
-                                   standardize_features=ck.get("feature_norm") is not None)
+                                   standardize_features=ck.get("feature_norm") is not None,
+                                   top_frame=cfg.top_frame if cfg.stage == 1 else ck["config"].get("top_frame"))
     return resolved, ck
 
 
@@ -348,16 +397,20 @@ def make_data(run: Run):
     """(train batches, validation batches or None): the feature cache, or crops streamed from
     the shards. With --standardize-features and no saved statistics, they come from the cache."""
     cfg = run.cfg
+    # the versions resolve_data identified: a commit after it does not change what this run reads
+    tv, vv = ([d["version"] for d in cfg.datasets[k]] for k in ("train", "val"))
     if not cfg.cache_features:
-        return (StreamBatches(cfg, cfg.data, cfg.split, run.world, True),
-                StreamBatches(cfg, cfg.val_data, cfg.val_split, run.world, False) if cfg.val_data else None)
-    prefixes = build_feature_cache(cfg, run.model, run.device, cfg.data, cfg.split, "train", cfg.views, run.rank, run.world)
+        return (StreamBatches(cfg, cfg.data, cfg.split, run.world, True, tv),
+                StreamBatches(cfg, cfg.val_data, cfg.val_split, run.world, False, vv) if cfg.val_data else None)
+    prefixes = build_feature_cache(cfg, run.model, run.device, cfg.data, cfg.split, "train", cfg.views, run.rank, run.world,
+                                   records=cfg.datasets["train"])
     train_data = CachedBatches(prefixes, cfg, run.rank, run.world, True, None)
     if cfg.standardize_features and run.feature_norm is None:
         run.feature_norm = feature_stats(train_data.features.float())
     val_data = None
     if cfg.val_data:
-        vp = build_feature_cache(cfg, run.model, run.device, cfg.val_data, cfg.val_split, "val", 1, run.rank, run.world)
+        vp = build_feature_cache(cfg, run.model, run.device, cfg.val_data, cfg.val_split, "val", 1, run.rank, run.world,
+                                 records=cfg.datasets["val"])
         val_data = CachedBatches(vp, cfg, run.rank, run.world, False, None)
     return train_data, val_data
 
@@ -377,13 +430,22 @@ def forward(run: Run, module: torch.nn.Module, batch: dict) -> tuple[dict, dict]
 # --- one epoch, validation, saving ------------------------------------------------------------
 
 def save(run: Run, prog: Progress, path: Path, best: dict | None = None) -> None:
-    """A checkpoint of the run at ``prog`` (rank 0 calls this); with ``best`` (a snapshot of
-    model, epoch, step) the weights and position are the snapshot's."""
-    snap = best or {"model": run.model.state_dict(), "epoch": prog.epoch, "step": prog.step}
-    save_checkpoint({"model": snap["model"], "optimizer": run.opt.state_dict(),
-                     "scheduler": run.sched.state_dict(), "epoch": snap["epoch"], "step": snap["step"],
-                     "config": asdict(run.cfg), "best_loss": prog.best_loss, "feature_norm": run.feature_norm,
+    """A checkpoint of the run at ``prog`` (rank 0 calls this): the full resume state
+    (``last.pt``), or with ``best`` (a snapshot of model, epoch, step) the snapshot's weights
+    and position only (``best.pt``: what predict, eval and --init read, without the optimiser's
+    moments)."""
+    common = {"config": asdict(run.cfg), "best_loss": prog.best_loss, "feature_norm": run.feature_norm}
+    if best is not None:
+        save_checkpoint({"model": best["model"], "epoch": best["epoch"], "step": best["step"], **common}, path)
+        return
+    save_checkpoint({"model": run.model.state_dict(), "optimizer": run.opt.state_dict(),
+                     "scheduler": run.sched.state_dict(), "epoch": prog.epoch, "step": prog.step, **common,
                      "resume": prog.resume_state()}, path)
+
+
+def stage_label(cfg: TrainConfig) -> str:
+    """``stage 1 (SAV)``, ``stage 2 (KITTI)``: the stage and the datasets it trains on."""
+    return f"stage {cfg.stage} ({label_of(cfg.datasets['train'])})" if cfg.datasets.get("train") else f"stage {cfg.stage}"
 
 
 def stream_state(data) -> dict | None:
@@ -399,7 +461,7 @@ def train_epoch(run: Run, data, prog: Progress, n_steps: int) -> bool:
     cfg = run.cfg
     run.net.train()
     # steps inside an epoch: a bar on a terminal, a line every 10 s in a log (stage 0 epochs take minutes on CPU)
-    with progress.bar(f"stage {cfg.stage} epoch {prog.epoch + 1}/{cfg.epochs}", n_steps, "step", enabled=run.master,
+    with progress.bar(f"{stage_label(cfg)} epoch {prog.epoch + 1}/{cfg.epochs}", n_steps, "step", enabled=run.master,
                       initial=prog.epoch_step) as bar:
         return _train_steps(run, data, prog, n_steps, bar)
 
@@ -475,8 +537,10 @@ def end_epoch(run: Run, prog: Progress, train_loss: float, val_loss: float | Non
                 atomic_write(run.out / "backbone.pt", write=lambda f: torch.save(state, f))
             run.best = None
         loss_curves(metrics, cfg.data, cfg.split, cfg.val_data, cfg.val_split).savefig(run.out / "loss.png")
+    if not (last or prog.epoch % cfg.log_epochs == 0 or prog.epoch == 1):
+        return
     vl = f"{val_loss:.5f}" if val_loss is not None else "-"
-    print(f"stage {cfg.stage} epoch {prog.epoch}/{cfg.epochs} step {prog.step} train {train_loss:.5f} val {vl} "
+    print(f"{stage_label(cfg)} epoch {prog.epoch}/{cfg.epochs} step {prog.step} train {train_loss:.5f} val {vl} "
           f"lr {record['lr']:.2g} {record['samples_per_s']} samples/s", flush=True)
 
 
@@ -498,7 +562,7 @@ def open_metrics(run: Run, prog: Progress) -> list[dict]:
 def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one stage. Returns a summary: epochs, steps, best_loss, last, best (paths)."""
     rank, world, device, out = setup(cfg)
-    run = build(cfg, rank, world, device, out)
+    run = build(resolve_data(cfg, out), rank, world, device, out)
     prog = restore(run, cfg.resume)
     if run.master:
         atomic_write(out / "config.json", pretty_json(asdict(run.cfg)))
@@ -528,4 +592,7 @@ def train(cfg: TrainConfig) -> dict:
         if run.cfg.max_steps and prog.step >= run.cfg.max_steps:
             break
     D.barrier()
+    if run.cfg.keep_checkpoints == 1 and run.master and prog.epoch >= run.cfg.epochs:
+        (out / "last.pt").unlink(missing_ok=True)  # finished: its resume state has no more use
+        summary["last"] = None
     return {**summary, "epochs": run.cfg.epochs, "steps": prog.step, "best_loss": prog.best_loss}

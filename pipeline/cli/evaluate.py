@@ -80,17 +80,19 @@ def eval_cmd(
     iou: Annotated[str, typer.Option("--iou", help="IoU thresholds, comma-separated.")] = "0.5,0.75,0.9",
     batch_size: Annotated[int, typer.Option(min=1)] = 64,
     workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
+    version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
     quiet_: Quiet = False,
 ) -> None:
     """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
     from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when this command runs
+    from monobev_data.train.provenance import describe
 
     ious = _list(iou, "--iou", float)
     _checked(["Car"], ious, "--iou")
     with fail(), quiet(quiet_):
         result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
-                              workers=default_loader_workers() if workers is None else workers)
+                              workers=default_loader_workers() if workers is None else workers, version=version)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())
-    sys.stdout.write(text)
+    sys.stdout.write("".join(line + "\n" for line in describe(result["datasets"])) + text)

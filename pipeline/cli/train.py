@@ -55,6 +55,9 @@ Split = Annotated[Optional[str], typer.Option(help="Manifest split to use (defau
 ValSplit = Annotated[Optional[str], typer.Option(help="Manifest split of --val-data (default: all).")]
 MaxSteps = Annotated[int, typer.Option(min=0, help="Stop after this many steps (0: no limit).")]
 Device = Annotated[str, typer.Option(help="auto|cpu|cuda.")]
+Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version of every --data to read (default: the current one; --resume: the one it started on).")]
+ValVersion = Annotated[Optional[int], typer.Option("--val-version", min=0, help="Dataset version of every --val-data to read (default: as --version).")]
+Keep = Annotated[int, typer.Option("--keep-checkpoints", min=1, max=2, help="2: best.pt (weights) and last.pt (resume state); 1: best.pt only (last.pt removed when the run ends).")]
 
 
 def _run(q: bool, model: dict | None = None, **kw) -> None:
@@ -75,8 +78,9 @@ def _run(q: bool, model: dict | None = None, **kw) -> None:
 
 
 def _common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay, val_data,
-            augment, workers, resume, seed, split, val_split, max_steps, device) -> dict:
-    return dict(data=data, out=str(out), recipe=recipe, epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr,
+            augment, workers, resume, seed, split, val_split, max_steps, device, version=None, val_version=None,
+            keep_checkpoints=2) -> dict:
+    return dict(version=version, val_version=val_version, keep_checkpoints=keep_checkpoints,data=data, out=str(out), recipe=recipe, epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr,
                 schedule=schedule, lr_step=lr_step, momentum=momentum, weight_decay=weight_decay,
                 val_data=val_data or [], augment=augment, workers=workers, resume=resume, seed=seed, split=split,
                 val_split=val_split, max_steps=max_steps, device=device)
@@ -90,12 +94,14 @@ def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
              lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
              grad_clip: GradClip = None, val_data: ValData = None, augment: Augment = None, workers: Workers = None,
              resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
-             max_steps: MaxSteps = 0, device: Device = "auto", quiet_: Quiet = False):
+             max_steps: MaxSteps = 0, device: Device = "auto", version: Version = None, val_version: ValVersion = None,
+             keep_checkpoints: Keep = 2, quiet_: Quiet = False):
     """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
     _run(quiet_, stage=0, backbone=backbone, image_size=image_size, grad_clip=grad_clip,
          backbone_weights=str(backbone_weights) if backbone_weights else None,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
+                   keep_checkpoints))
 
 
 @app.command("stage1")
@@ -108,13 +114,17 @@ def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbon
            resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
            max_steps: MaxSteps = 0, device: Device = "auto",
            br3_input: Annotated[Br3Choice, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).")] = Br3Choice["feat+enc"],
+           init: Annotated[Optional[Path], typer.Option("--init", help="A stage-1 checkpoint to fine-tune (e.g. SAV's, into KITTI's top-view frame); its BR-1, architecture and image size win.")] = None,
+           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2,
            quiet_: Quiet = False):
     """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
     _run(quiet_, model={"br3_input": br3_input}, stage=1, backbone=backbone, image_size=image_size,
+         init=str(init) if init else None,
          backbone_weights=str(backbone_weights) if backbone_weights else None, grad_clip=grad_clip, dropout=dropout,
          cache_features=cache_features, views=views, standardize_features=standardize_features,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
+                   keep_checkpoints))
 
 
 @app.command("stage2")
@@ -129,22 +139,29 @@ def stage2(data: Data, out: Out,
            br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
            yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
            depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
+           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2,
            quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
     _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight}, stage=2,
          init=str(init), grad_clip=grad_clip, dropout=dropout, cache_features=cache_features, views=views,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
+                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
+                   keep_checkpoints))
 
 
 def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
                 data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to predict on (repeatable).")],
                 out: Annotated[Path, typer.Option("--out", file_okay=False, help="Writes predictions.parquet (and kitti/<frame>.txt).")],
-                batch_size: BatchSize = 64, workers: Workers = None, split: Split = None, quiet_: Quiet = False):
+                batch_size: BatchSize = 64, workers: Workers = None, split: Split = None,
+                version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
+                quiet_: Quiet = False):
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
+    from monobev_data.train.provenance import describe
 
     with fail(), quiet(quiet_):
-        summary = predict(checkpoint, data, out, batch_size=batch_size, split=split,
+        summary = predict(checkpoint, data, out, batch_size=batch_size, split=split, version=version,
                           workers=default_loader_workers() if workers is None else workers)
+    for line in describe(summary["datasets"]):
+        typer.echo(line)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")

@@ -1,0 +1,147 @@
+"""What a run trained on: datasets by content (cache, resume, records), the top-view frame
+(stage 2 / predict refuse a stage 1 of another frame, stage 1 --init fine-tunes into it),
+checkpoints that are not complete. Tiny runs: resnet18 random init at 32 px, small heads."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from builders import synth_shards
+from monobev_data.pipeline.cli import app
+from monobev_data.pipeline.convert import Options, convert_kitti
+from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, SAV_TOP_FRAME
+from monobev_data.train.checkpoint import load_checkpoint
+from monobev_data.train.model import ModelConfig
+from monobev_data.train.predict import predict
+from monobev_data.train.trainer import TrainConfig, train
+
+SMALL = ModelConfig(backbone="resnet18", top_hidden=64, top_layers=3, target_hidden=64, target_layers=3, dropout=0.0)
+
+
+def cfg(**kw) -> TrainConfig:
+    base = dict(backbone="resnet18", model=SMALL, batch_size=4, lr=0.003, augment=False, seed=0, image_size=32,
+                cache_features=True, epochs=1)
+    return TrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> dict[str, str]:
+    return synth_shards(tmp_path_factory.mktemp("prov"), 6, 3, sav_seed=1, kitti_seed=3)
+
+
+@pytest.fixture(scope="module")
+def sav_stage1(shards, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("sav_s1") / "run"
+    train(cfg(data=[shards["sav"]], out=str(out), epochs=2))
+    return out
+
+
+def _relabel(src: Path) -> None:
+    """Move every labelled object of the first frame 1 m further away (other labels, same frames)."""
+    label = sorted((src / "training" / "label_2").glob("*.txt"))[0]
+    lines = []
+    for ln in label.read_text().splitlines():
+        f = ln.split()
+        if f[0] != "DontCare":
+            f[13] = f"{float(f[13]) + 1.0:.2f}"
+        lines.append(" ".join(f))
+    label.write_text("\n".join(lines) + "\n")
+
+
+def test_reconverted_data_rebuilds_the_cache_and_resume_keeps_its_version(shards, tmp_path, capsys):
+    src, data = tmp_path / "kitti", tmp_path / "kitti_sh"
+    shutil.copytree(Path(shards["root"]) / "kitti", src)
+    convert_kitti(src, data, Options("kitti", shard_size=8), progress=False)
+    run_a, run_b = tmp_path / "a", tmp_path / "b"
+    train(cfg(data=[str(data)], out=str(run_a)))
+    train(cfg(data=[str(data)], out=str(run_b)))
+    first = json.loads((run_a / "config.json").read_text())["datasets"]["train"][0]
+    assert first["version"] == 1 and first["dataset"] == "kitti" and len(first["digest"]) == 64
+    capsys.readouterr()
+
+    _relabel(src)
+    convert_kitti(src, data, Options("kitti", shard_size=8), progress=False)  # version 2, other labels
+    train(cfg(data=[str(data)], out=str(run_a)))
+    out = capsys.readouterr().out
+    assert "reusing" not in out and "feature cache train:" in out, out
+    conf = json.loads((run_a / "config.json").read_text())
+    now = conf["datasets"]["train"][0]
+    assert now["version"] == 2 and now["digest"] != first["digest"]
+    for name in ("best.pt", "last.pt"):
+        assert torch.load(run_a / name, weights_only=True)["config"]["datasets"] == conf["datasets"]
+
+    # --resume reads the version it started on; naming another one with other content is refused
+    train(cfg(data=[str(data)], out=str(run_b), epochs=2, resume=True))
+    assert json.loads((run_b / "config.json").read_text())["datasets"]["train"][0] == first
+    with pytest.raises(ValueError, match=r"--resume with other data than .*version 1 digest .*now version 2"):
+        train(cfg(data=[str(data)], out=str(run_b), epochs=3, resume=True, version=2))
+
+
+def test_best_is_weights_only_and_keep_one_drops_last(shards, tmp_path):
+    train(cfg(data=[shards["kitti"]], out=str(tmp_path / "r"), keep_checkpoints=1))
+    best = torch.load(tmp_path / "r" / "best.pt", weights_only=True)
+    assert not {"optimizer", "scheduler", "resume"} & set(best) and best["config"]["top_frame"] == KITTI_TOP_FRAME
+    assert not (tmp_path / "r" / "last.pt").exists()
+
+
+def test_stage2_and_predict_refuse_a_stage1_of_another_frame(sav_stage1, shards, tmp_path):
+    ck = sav_stage1 / "best.pt"
+    assert load_checkpoint(ck)["config"]["top_frame"] == SAV_TOP_FRAME
+    with pytest.raises(ValueError, match=r"sav_birdseye frame, the data is in the kitti_bev_80x100m frame.*"
+                                         r"train stage1 --init .*best.pt --data"):
+        train(cfg(stage=2, init=str(ck), data=[shards["kitti"]], out=str(tmp_path / "s2")))
+    assert not (tmp_path / "s2" / "last.pt").exists()
+    with pytest.raises(ValueError, match="fine-tune stage 1 into it first"):
+        predict(ck, [shards["kitti"]], tmp_path / "p")
+    r = CliRunner().invoke(app, ["eval", "--checkpoint", str(ck), "--data", shards["kitti"], "--out", str(tmp_path / "e")])
+    assert r.exit_code == 1 and r.output.startswith("error:") and len(r.output.strip().splitlines()) == 1, r.output
+    assert "train stage1 --init" in r.output
+
+
+def test_stage1_init_fine_tunes_into_the_data_frame_then_stage2_runs(sav_stage1, shards, tmp_path):
+    init = sav_stage1 / "best.pt"
+    ft = tmp_path / "ft"
+    train(cfg(stage=1, init=str(init), data=[shards["kitti"]], out=str(ft), lr=1e-12))
+    tuned, start = (torch.load(p, weights_only=True) for p in (ft / "best.pt", init))
+    assert tuned["config"]["top_frame"] == KITTI_TOP_FRAME and tuned["config"]["init"] == str(init)
+    heads = [k for k in start["model"] if k.startswith("top_head.")]
+    assert heads and all(torch.allclose(tuned["model"][k], start["model"][k], atol=1e-6) for k in heads)
+    fresh = tmp_path / "fresh"
+    train(cfg(stage=1, data=[shards["kitti"]], out=str(fresh), lr=1e-12))
+    other = torch.load(fresh / "best.pt", weights_only=True)["model"]
+    assert not all(torch.allclose(other[k], start["model"][k], atol=1e-6) for k in heads)
+    train(cfg(stage=2, init=str(ft / "best.pt"), data=[shards["kitti"]], out=str(tmp_path / "s2")))
+    assert torch.load(tmp_path / "s2" / "best.pt", weights_only=True)["config"]["top_frame"] == KITTI_TOP_FRAME
+
+
+def test_predict_and_eval_print_the_digest_and_read_a_pinned_version(sav_stage1, shards, tmp_path):
+    digest = json.loads((Path(shards["sav"]) / "manifest.json").read_text())
+    runner = CliRunner()
+    r = runner.invoke(app, ["predict", "--checkpoint", str(sav_stage1 / "best.pt"), "--data", shards["sav"],
+                            "--out", str(tmp_path / "p"), "--version", "1", "--workers", "0"])
+    assert r.exit_code == 0, r.output
+    line = next(ln for ln in r.output.splitlines() if ln.startswith("data: "))
+    from monobev_data.pipeline.format.versions import shards_digest
+    assert f"version 1 digest {shards_digest(digest)[:16]}" in line
+    r = runner.invoke(app, ["predict", "--checkpoint", str(sav_stage1 / "best.pt"), "--data", shards["sav"],
+                            "--out", str(tmp_path / "q"), "--version", "7", "--workers", "0"])
+    assert r.exit_code == 1 and "no version 7" in r.output
+    r = runner.invoke(app, ["eval", "--checkpoint", str(sav_stage1 / "best.pt"), "--data", shards["sav"],
+                            "--out", str(tmp_path / "e"), "--workers", "0"])
+    assert r.exit_code == 0 and r.output.startswith(f"data: {shards['sav']} version 1 digest"), r.output
+
+
+def test_a_checkpoint_with_its_tag_and_no_body_is_one_line(shards, tmp_path):
+    bad = tmp_path / "empty.pt"
+    torch.save({"format": "monobev-checkpoint", "version": 1}, bad)
+    with pytest.raises(ValueError, match="with no model, config, epoch, step: not a complete checkpoint"):
+        load_checkpoint(bad)
+    r = CliRunner().invoke(app, ["predict", "--checkpoint", str(bad), "--data", shards["sav"], "--out", str(tmp_path / "p")])
+    assert r.exit_code == 1 and "KeyError" not in r.output and "not a complete checkpoint" in r.output
+    assert len(r.output.strip().splitlines()) == 1
