@@ -138,13 +138,17 @@ def test_synth_speed_smoke(capsys):
 def test_learn_smoke(tmp_path):
     """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
     learn = _load("learn")
-    assert learn.main(["--smoke", "--ablations", "random", "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
+    assert learn.main(["--smoke", "--ablations", "random,transfer", "--out", str(tmp_path / "l"),
+                       "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
-    assert [r["run"] for r in data["rows"]] == ["main", "random_BR1"]
+    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1"]
     for r in data["rows"]:
-        assert set(learn.METRICS) <= set(r)
+        assert set(learn.METRICS + learn.EXTRA) <= set(r)
         assert r["yaw_median_deg"] is not None and 0 <= r["yaw_median_deg"] <= 180
-        assert 0 <= r["sav_top_hit_0.5"] <= 1
+        assert 0 <= r["kitti_top_hit_0.5"] <= 1
+        assert r["run"] == "sav_pretrain" or 0 <= r["sav_top_hit_0.5"] <= 1
+    tuned = json.loads((tmp_path / "l" / "runs" / "sav_pretrain-kitti-s1" / "config.json").read_text())
+    assert tuned["init"].endswith("main-sav-s1/best.pt") and tuned["top_frame"] == "kitti_bev_80x100m"
     assert [g["metric"] for g in data["goals"]][:5] == learn.METRICS
     assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()

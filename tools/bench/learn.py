@@ -9,7 +9,9 @@ same run: random BR-1, BR-3 input ``enc`` (SAV stage 1), BR-4 regressing the oth
 reading (alpha: the default is the paper's rotation_y), the depth term off,
 the paper's recipe (on cached features: the paper streams images through BR-1 every step,
 which a CPU cannot afford; a frozen BR-1 makes them the same computation without
-augmentation). Writes ``OUT/learn.json``.
+augmentation), and the paper's transfer (``sav_pretrain``: the SAV stage 1 fine-tuned on
+KITTI with ``train stage1 --init`` for as many KITTI epochs as the main row's KITTI stage 1,
+then stage 2; the main row is KITTI alone). Writes ``OUT/learn.json``.
 
 Default size: about 40 minutes on a 2-core CPU (the sum of the stage times of the README's
 run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s). A GPU run would use ``--kitti-frames 3000
@@ -32,6 +34,8 @@ from common import print_table  # noqa: E402
 GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r40_moderate": (">=", 95.0),
          "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
 METRICS = list(GOALS)
+# no goal: what SAV pretraining changes in KITTI's top boxes (moderate, every class)
+EXTRA = ["kitti_top_hit_0.5", "kitti_top_hit_0.75"]
 
 
 def met(name: str, value) -> str:
@@ -81,10 +85,15 @@ def kitti_metrics(res: dict, pred_dir: Path, val_shards: list[str]) -> dict:
             "cars": len(cars)}
 
 
+def top_hit(res: dict, iou: float, difficulty: str = "all"):
+    """The top-view hit rate at ``iou`` over every class (KITTI: of a difficulty, cumulative)."""
+    hit = [r["hit_rate"] for r in res["rows"] if r["metric"] == "top" and r["class"] == "all"
+           and r["difficulty"] == difficulty and r["iou"] == iou]
+    return hit[0] if hit else None
+
+
 def sav_metrics(res: dict) -> dict:
-    hit = [r["hit_rate"] for r in res["rows"] if r["metric"] == "top" and r["class"] == "all" and r["difficulty"] == "all"
-           and r["iou"] == 0.5]
-    return {"sav_top_hit_0.5": hit[0] if hit else None}
+    return {"sav_top_hit_0.5": top_hit(res, 0.5)}
 
 
 def main(argv=None) -> int:
@@ -101,8 +110,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper",
-                    help="comma list of random, enc, yaw, no_depth, paper ('' for none)")
+    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer",
+                    help="comma list of random, enc, yaw, no_depth, paper, transfer ('' for none)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
     if a.smoke:
@@ -156,7 +165,7 @@ def main(argv=None) -> int:
     common = dict(image_size=a.image_size)
 
     def variant(label: str, weights: str | None, stage1: dict, stage2: dict, reuse_kitti_s1: Path | None = None,
-                sav: bool = True, kitti: bool = True) -> dict:
+                sav: bool = True, kitti: bool = True, kitti_init: Path | None = None) -> dict:
         base = dict(common, backbone=a.backbone, backbone_weights=weights)
         stage1, stage2 = {"epochs": a.stage1_epochs, **stage1}, {"epochs": a.stage2_epochs, **stage2}
         row = {"run": label}
@@ -165,18 +174,25 @@ def main(argv=None) -> int:
             row.update(sav_metrics(evaluate_run(s1 / "best.pt", shards["sav_val"], out / "eval" / f"{label}-sav")))
         if not kitti:
             return row
-        k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1)
+        init = {"init": str(kitti_init / "best.pt")} if kitti_init else {}  # fine-tune: BR-1 and the heads from it
+        k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1, **init)
         k2 = run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
         ev = out / "eval" / f"{label}-kitti"
-        row.update(kitti_metrics(evaluate_run(k2 / "best.pt", shards["kitti_val"], ev), ev, shards["kitti_val"]))
+        res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev)
+        row.update(kitti_metrics(res, ev, shards["kitti_val"]))
+        row.update({f"kitti_top_hit_{iou:g}": top_hit(res, iou, "moderate") for iou in (0.5, 0.75)})
         row["_kitti_s1"] = str(k1)
         return row
 
     from monobev_data.train.model import ModelConfig
 
+    abl = [x for x in a.ablations.split(",") if x]
     rows = [variant("main", weights, {}, {})]
     main_k1 = Path(rows[0]["_kitti_s1"])
-    abl = [x for x in a.ablations.split(",") if x]
+    if "transfer" in abl:
+        # the paper's path: the main row's SAV stage 1 fine-tuned on KITTI for as many KITTI epochs as
+        # the main row's KITTI stage 1 (which starts from BR-1 alone), then the same stage 2
+        rows.append(variant("sav_pretrain", weights, {}, {}, sav=False, kitti_init=out / "runs" / "main-sav-s1"))
     if "random" in abl:
         rows.append(variant("random_BR1", None, {}, {}))
     if "enc" in abl:
@@ -195,7 +211,7 @@ def main(argv=None) -> int:
                             {**paper, "epochs": a.stage2_epochs or LEARN_EPOCHS[2]}))
     for r in rows:
         r.pop("_kitti_s1", None)
-        for m in METRICS:
+        for m in METRICS + EXTRA:
             r.setdefault(m, None)
 
     main_row = rows[0]
@@ -213,7 +229,7 @@ def main(argv=None) -> int:
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
-    print_table([{k: fmt(v) for k, v in r.items()} for r in rows], ["run"] + METRICS)
+    print_table([{k: fmt(v) for k, v in r.items()} for r in rows], ["run"] + METRICS + EXTRA)
     print()
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
