@@ -136,8 +136,8 @@ class TrainConfig:
     device: str = "auto"  # auto: cuda if available, else cpu
     version: int | None = None  # the version of every --data dataset to read (None: the current one)
     val_version: int | None = None  # likewise for --val-data
-    keep_checkpoints: int = 2  # 2: last.pt (full resume state) and best.pt (weights only); 1: best.pt only
-    # (last.pt is removed once the run finishes)
+    keep_checkpoints: int = 2  # 2: last.pt (full resume state) and best.pt (weights only); 1: the run's
+    # product only, once it finishes: best.pt (stage 0: backbone.pt), last.pt removed
     log_epochs: int = 1  # print an epoch line every N epochs (and the last); metrics.jsonl has every epoch
     # Filled by the trainer, not options: what the run read ({"train": [...], "val": [...]} of
     # provenance.data_records) and the top-view frame BR-3 learned in (stage 2: its --init's)
@@ -595,4 +595,7 @@ def train(cfg: TrainConfig) -> dict:
     if run.cfg.keep_checkpoints == 1 and run.master and prog.epoch >= run.cfg.epochs:
         (out / "last.pt").unlink(missing_ok=True)  # finished: its resume state has no more use
         summary["last"] = None
+        if run.cfg.stage == 0:  # its product is backbone.pt; best.pt adds only the appearance head
+            (out / "best.pt").unlink(missing_ok=True)
+            summary["best"] = None
     return {**summary, "epochs": run.cfg.epochs, "steps": prog.step, "best_loss": prog.best_loss}

@@ -7,6 +7,7 @@ shards, prints a summary and writes pictures into ``OUT/pictures``.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -24,7 +25,7 @@ from ..sources import kitti
 from ..sources.images import decode_rgb
 from ..storage.files import atomic_write, pretty_json
 from ..viz import frames, plots
-from .common import fail
+from .common import fail, quiet
 from ..convert.frame_rows import frame_rows_from_source  # pictures(): the SAV bird's-eye frame, as `show` finds it
 from .viz import kitti_dontcare, read_predictions
 
@@ -86,19 +87,29 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
 
 
 DEMO_IMAGE_SIZE = 64  # BR-1's input side in the demo: small enough to pretrain on 2 CPU cores in a minute
+DEMO_HEAD_WIDTH = 256  # BR-3/BR-4 hidden width: the defaults' 1024 make every checkpoint twice the size
+DEMO_SAV_SIZE = (960, 540)  # SAV-format frames at half SAV's size (bench-learn's): a quarter of the bytes
+KEEP = ("final", "all")  # checkpoints the demo leaves: kitti_stage2/best.pt only, or every run's best.pt
 
 
-def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int = 4) -> dict:
+def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int = 4, keep: str = "final") -> dict:
     """The bench-learn path at a tiny size: pretrain BR-1 on the demo's training crops (both
     formats), then the paper's stages on top of it with the trainer's defaults (BR-3 sees
-    ``feat+enc``), then `eval` on the held-out frames.
+    ``feat+enc``) but narrower heads, then `eval` on the held-out frames.
 
     Stage 1 on SAV (held-out SAV frames give the top-view hit rate), stage 1 and stage 2
-    on KITTI train (its val split gives the KITTI metrics and the stage-2 errors).
+    on KITTI train (its val split gives the KITTI metrics and the stage-2 errors). Every run
+    keeps only its product (``keep_checkpoints=1``: no resume state) and prints its first and
+    last epoch; ``keep="final"`` then removes what the later runs embed (BR-1 is in every
+    stage checkpoint, KITTI stage 1's BR-1..BR-3 in stage 2's) and the SAV stage 1, leaving
+    ``runs/kitti_stage2/best.pt``.
     """
     from monobev_data.train.evaluate import evaluate_run  # torch: loaded only when the demo trains
+    from monobev_data.train.model import ModelConfig
     from monobev_data.train.trainer import TrainConfig, train
 
+    if keep not in KEEP:
+        raise ValueError(f"keep must be one of {', '.join(KEEP)}, got {keep!r}")
     runs, pic = out / "runs", out / "pictures"
     results = {}
 
@@ -106,33 +117,45 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
         m = read_version(Store(data))
         return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
 
-    echo(f"pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
-    train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
-                      out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16))
+    quiet_runs = dict(keep_checkpoints=1)
+    echo(f"stage 0 (KITTI+SAV): pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
+    with quiet(True):  # the steps' progress lines; the trainer still prints first and last epoch
+        train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
+                          out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16,
+                          log_epochs=backbone_epochs, **quiet_runs))
     weights = str(runs / "backbone" / "backbone.pt")
+    heads = ModelConfig(top_hidden=DEMO_HEAD_WIDTH, target_hidden=DEMO_HEAD_WIDTH)
     jobs = [
-        ("sav_stage1", dict(stage=1, data=[str(out / "shards_sav")], backbone_weights=weights, image_size=DEMO_IMAGE_SIZE,
-                            val_data=[str(out / "shards_sav_val")])),
-        ("kitti_stage1", dict(stage=1, data=[str(out / "shards_kitti")], split="train", backbone_weights=weights,
-                              image_size=DEMO_IMAGE_SIZE, val_data=[str(out / "shards_kitti")], val_split="val")),
-        ("kitti_stage2", dict(stage=2, init=str(runs / "kitti_stage1" / "best.pt"), data=[str(out / "shards_kitti")], split="train",
-                              val_data=[str(out / "shards_kitti")], val_split="val")),
+        ("sav_stage1", "stage 1 (SAV)", dict(stage=1, data=[str(out / "shards_sav")], backbone_weights=weights,
+                                             image_size=DEMO_IMAGE_SIZE, val_data=[str(out / "shards_sav_val")], model=heads)),
+        ("kitti_stage1", "stage 1 (KITTI)", dict(stage=1, data=[str(out / "shards_kitti")], split="train", backbone_weights=weights,
+                                                 image_size=DEMO_IMAGE_SIZE, val_data=[str(out / "shards_kitti")], val_split="val",
+                                                 model=heads)),
+        ("kitti_stage2", "stage 2 (KITTI)", dict(stage=2, init=str(runs / "kitti_stage1" / "best.pt"), data=[str(out / "shards_kitti")],
+                                                 split="train", val_data=[str(out / "shards_kitti")], val_split="val", model=heads)),
     ]
-    for name, kw in jobs:
-        echo(f"training {name} ({epochs} epochs) ...")
-        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")), **kw))
+    for name, label, kw in jobs:
+        echo(f"{label}: training {name} ({epochs} epochs) ...")
+        with quiet(True):
+            train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")),
+                              log_epochs=epochs, **quiet_runs, **kw))
         atomic_write(pic / f"loss_{name}.png", (runs / name / "loss.png").read_bytes())
     atomic_write(pic / "loss_backbone.png", (runs / "backbone" / "loss.png").read_bytes())
     for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
-        res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
+        with quiet(True):
+            res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
         atomic_write(out / "eval" / name / "results.json", pretty_json(res))
         atomic_write(out / "eval" / name / "results.md", top_view.markdown(res).encode())
         results[name] = res
         echo(f"\nevaluation, {name} held-out ({ck}):")
-        short = [r for r in res["rows"] if (r["metric"] == "top" and r["class"] == "all" and r["difficulty"] in ("all", "moderate"))
-                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] in (0.5, 0.7))
-                 or (r["metric"] == "aos" and r["class"] == "Car")]
+        short = [r for r in res["rows"] if (r["metric"] == "top" and r["class"] == "all" and r["difficulty"] in ("all", "moderate")
+                                            and r["iou"] == 0.5)
+                 or (r["metric"] in ("bev", "3d") and r["class"] == "Car" and r["iou"] == 0.5)
+                 or (r["metric"] == "aos" and r["class"] == "Car" and r["iou"] == 0.7)]
         echo(top_view.markdown({**res, "rows": short}) + f"(all rows: {out / 'eval' / name / 'results.md'})")
+    if keep == "final":
+        for p in (runs / "backbone" / "backbone.pt", runs / "kitti_stage1" / "best.pt", runs / "sav_stage1" / "best.pt"):
+            p.unlink(missing_ok=True)
     return results
 
 
@@ -152,13 +175,14 @@ def show_predictions(out: Path, kitti_src: Path) -> Path:
 
 
 def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 2, seed: int = 0, epochs: int = 60,
-        train: bool = True, echo=print) -> dict:
+        train: bool = True, echo=print, backbone_epochs: int = 4, keep: str = "final") -> dict:
+    t0 = time.time()
     out = Path(out)
     ks, ss, sv = out / "synth_kitti", out / "synth_sav", out / "synth_sav_val"
     echo(f"synthesizing {kitti_frames} KITTI-format frames and {sav_frames} (+{max(1, sav_frames // 4)} held-out) SAV-format pairs ...")
     write_kitti(ks, kitti_frames, seed, workers=workers)
-    write_sav(ss, sav_frames, seed + 1, workers=workers)
-    write_sav(sv, max(1, sav_frames // 4), seed + 2, workers=workers)
+    write_sav(ss, sav_frames, seed + 1, size=DEMO_SAV_SIZE, workers=workers)
+    write_sav(sv, max(1, sav_frames // 4), seed + 2, size=DEMO_SAV_SIZE, workers=workers)
     summary = {}
     for name, fn, src, kw in (("kitti", convert_kitti, ks, {"splits": ["train", "val"]}), ("sav", convert_sav, ss, {}),
                               ("sav_val", convert_sav, sv, {"split": "val"})):
@@ -171,15 +195,15 @@ def run(out: Path, kitti_frames: int = 80, sav_frames: int = 60, workers: int = 
              f"out of range {m['out_of_range']['samples']}")
     pics = pictures(out, ks, out / "shards_kitti", ss, out / "shards_sav")
     if train:
-        ev = train_and_evaluate(out, epochs, echo)
+        ev = train_and_evaluate(out, epochs, echo, backbone_epochs=backbone_epochs, keep=keep)
         summary["eval"] = {k: [r for r in v["rows"] if r["metric"] == "top" and r["class"] == "all"] for k, v in ev.items()}
         summary["stage2_errors"] = ev["kitti"].get("errors")
         pics += sorted((out / "pictures").glob("loss_*.png"))
         pics.append(show_predictions(out, ks))
-    echo("pictures:")
-    for p in pics:
-        echo(f"  {p}")
+    echo(f"pictures: {', '.join(p.name for p in pics)}")
+    summary["seconds"] = round(time.time() - t0, 1)
     atomic_write(out / "summary.json", pretty_json(summary))
+    echo(f"done in {summary['seconds']:.0f} s, pictures in {out / 'pictures'}")
     return summary
 
 
@@ -190,7 +214,10 @@ def demo_cmd(
     workers: Annotated[int, typer.Option(min=1, help="Worker processes.")] = 2,
     epochs: Annotated[int, typer.Option(min=1, help="Epochs of each training stage.")] = 60,
     train: Annotated[bool, typer.Option(help="Also train both stages briefly and evaluate.")] = True,
+    keep_checkpoints: Annotated[str, typer.Option("--keep-checkpoints", help="final: only runs/kitti_stage2/best.pt (the demo's model, weights only); all: every run's best.pt and backbone.pt.")] = "final",
 ):
     """The main job on the embedded synthetic default: synthesize, convert, summarise, draw."""
     with fail():
-        run(out, kitti_frames, sav_frames, workers, epochs=epochs, train=train, echo=typer.echo)
+        if keep_checkpoints not in KEEP:
+            raise ValueError(f"--keep-checkpoints {keep_checkpoints!r}: one of {', '.join(KEEP)}")
+        run(out, kitti_frames, sav_frames, workers, epochs=epochs, train=train, echo=typer.echo, keep=keep_checkpoints)
