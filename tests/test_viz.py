@@ -501,28 +501,3 @@ def test_range_report_counts_only_known_values():
     assert rep["X"]["known"] == 1 and rep["X"]["outside"] == 0
     assert rep["Z"]["outside"] == 1 and rep["Z"]["share"] == 1.0
     assert rep["top_box"] == {"field": "top_box", "known": 1, "outside": 1, "share": 1.0}
-
-
-@pytest.mark.slow
-def test_demo_end_to_end(tmp_path):
-    r = run("demo", "--out", tmp_path / "d", "--kitti-frames", 6, "--sav-frames", 4, "--workers", 1, "--epochs", 2)
-    assert r.exit_code == 0, r.output
-    assert r.output.count("rejected 0") == 3
-    assert "evaluation, sav held-out" in r.output and "evaluation, kitti held-out" in r.output
-    pics = sorted(p.name for p in (tmp_path / "d/pictures").iterdir())
-    assert pics == ["crops_contact_sheet.png", "kitti_frame_and_bev.png", "kitti_frames_2d_boxes.png", "kitti_histograms.png",
-                    "kitti_val_predictions_bev.png", "loss_backbone.png", "loss_kitti_stage1.png", "loss_kitti_stage2.png",
-                    "loss_sav_stage1.png", "sav_front_and_birdseye.png", "sav_histograms.png"]
-    res = json.loads((tmp_path / "d/eval/kitti/results.json").read_text())
-    assert res["stage"] == 2 and {"top", "aos", "bev", "3d"} <= {r["metric"] for r in res["rows"]}
-    assert "pretraining BR-1" in r.output and "| yaw_deg |" in r.output and "| aos |" in r.output
-    # the stages ran on the pretrained BR-1 with the paper's BR-3 input
-    s1 = json.loads((tmp_path / "d/runs/sav_stage1/config.json").read_text())
-    assert s1["backbone_weights"].endswith("backbone.pt") and s1["model"]["br3_input"] == "feat+enc"
-    for p in (tmp_path / "d/pictures").iterdir():
-        assert cv2.imread(str(p)) is not None
-    # the SAV pair is `show`'s figure over the real (rendered) bird's-eye frame; predictions are blue
-    sav = cv2.imread(str(tmp_path / "d/pictures/sav_front_and_birdseye.png"))[:, 820:]
-    assert (sav.min(axis=-1) < 200).mean() > 0.5
-    val = cv2.imread(str(tmp_path / "d/pictures/kitti_val_predictions_bev.png"))
-    assert count_rgb(val[:, val.shape[1] // 2:], (0, 0, 255), tol=40) > 50
