@@ -61,9 +61,14 @@ def main(argv=None) -> list[dict]:
         data = [p.read_bytes() for p in sorted(Path(tmp).rglob("*.jpg")) if not p.stem.endswith("_b")][: a.frames]
     full = [simplejpeg.decode_jpeg(d, "BGR") for d in data]
     h, w = full[0].shape[:2]
+
+    def scaled(d: bytes, k: int) -> np.ndarray:  # libjpeg's scale 1/k (the smallest that is at least this size)
+        return simplejpeg.decode_jpeg(d, "BGR", min_height=-(-h // k), min_width=-(-w // k)) if k > 1 else \
+            simplejpeg.decode_jpeg(d, "BGR")
+
+    assert scaled(data[0], 2).shape[:2] == (-(-h // 2), -(-w // 2))
     rows = []
-    times = {k: _best(lambda k=k: [simplejpeg.decode_jpeg(d, "BGR", min_factor=k) for d in data], a.rounds) / len(data)
-             for k in (1, 2, 4, 8)}
+    times = {k: _best(lambda k=k: [scaled(d, k) for d in data], a.rounds) / len(data) for k in (1, 2, 4, 8)}
     for side in SIDES:
         f = side / crops.CROP_SIZE
         for k in (2, 4, 8):
@@ -71,7 +76,7 @@ def main(argv=None) -> list[dict]:
                 continue
             scores = []
             for d, img in zip(data, full):
-                small = simplejpeg.decode_jpeg(d, "BGR", min_factor=k)
+                small = scaled(d, k)
                 sh, sw = small.shape[:2]
                 for x1 in range(0, w - side, max(1, (w - side) // 6)):
                     y1 = (h - side) // 2
