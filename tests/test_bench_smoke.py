@@ -67,6 +67,10 @@ def test_convert_rows(bench):
         rounds = r["ours_vs_floor_rounds"]
         assert len(rounds) == r["repeats"] and all(map(_positive, rounds))
         assert min(rounds) - 0.002 <= r["ours_vs_floor"] <= max(rounds) + 0.002  # min(o)/min(f) always is
+        # the second floor (the fastest same-pixel decoder) and a run's fixed cost, apart
+        assert _positive(r["fast_floor_s"]) and _positive(r["ours_vs_fast_floor"]) and len(r["ours_vs_fast_floor_rounds"]) == r["repeats"]
+        assert _positive(r["ours_fixed_s"]) and _positive(r["floor_fixed_s"]) and _positive(r["startup_s"])
+        assert isinstance(r["less_fixed"], float) and r["goal_less_fixed"] == {"kitti": 1.2, "sav": 1.1}[r["dataset"]]
         for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
             v = r[f"{peer}_vs_ours"]
             assert _positive(v) or (isinstance(v, str) and v.startswith("unavailable: ")), (peer, v)
@@ -93,7 +97,9 @@ def test_stream_raw_rows(bench):
     raw = bench[0]["results"]["stream"]["raw"]
     assert raw["samples"] > 0 and _positive(raw["ours_vs_floor"]) and raw["ours_s"] > 0 and raw["floor_s"] > 0
     assert {r["ratio_is"] for r in bench[0]["results"]["stream"]["raw_rows"]} == {
-        "ours time / decode the same bytes", "member checks: verified / unverified - 1"}
+        "ours time / decode the same bytes", "ours time / fastest same-pixel decode of the same bytes",
+        "member checks: verified / unverified - 1"}
+    assert _positive(raw["ours_vs_fast_floor"]) and raw["fast_floor_s"] > 0
 
 
 def test_convert_scale_smoke(tmp_path):
@@ -164,6 +170,8 @@ def test_table_rows_carry_the_per_round_spread(bench):
     conv = [r for r in table if r["ratio_is"] == "ours time / decode floor"]
     # --quick runs one round: its single paired ratio, which is then the measured one
     assert len(conv) == 2 and all(r["per_round"] == f"{r['measured']:.3g}" for r in conv)
+    assert len([r for r in table if r["ratio_is"] == "ours time / fastest same-pixel decode floor"]) == 2
+    assert len([r for r in table if r["ratio_is"].startswith("the same, fixed costs apart")]) == 2
     floor = next(r for r in table if r["ratio_is"].startswith("floor/ours"))
     assert floor["per_round"] == f"{floor['measured']:.3g}"
 
