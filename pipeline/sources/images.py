@@ -27,10 +27,9 @@ import sys
 import cv2
 import numpy as np
 
+from ..defaults import DEFAULT_MAX_PIXELS  # noqa: F401 (re-exported)
 from ..errors import InputError
 from . import decode
-
-from ..defaults import DEFAULT_MAX_PIXELS  # noqa: F401 (re-exported)
 
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOI = b"\xff\xd8"
@@ -118,13 +117,13 @@ def decode_image(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS
     Raises :class:`InputError` naming ``path`` for an empty, unknown, truncated or corrupt
     file and for an image above ``max_pixels`` (checked from the header, before decoding).
     """
-    fmt, w, h = check_complete(data, path, max_pixels)
+    fmt = check_complete(data, path, max_pixels)[0]
     return decode.pixels(data, fmt, path)
 
 
 def decode_rgb(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:
     """Bytes -> (H, W, 3) uint8 RGB: :func:`decode_image`'s checks and pixels, in RGB order."""
-    fmt, w, h = check_complete(data, path, max_pixels)
+    fmt = check_complete(data, path, max_pixels)[0]
     return decode.pixels(data, fmt, path, rgb=True)
 
 
