@@ -199,9 +199,10 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
     its samples; default all), with only the image members named in ``images`` (e.g.
     ``("front",)``; default all) read, besides the JSON; the rest is passed over unread.
     ``verify``: check every member read against its table row (and read by the table's
-    plan where it matches: see the module docstring)."""
+    plan where it matches: see the module docstring). ``fetched``: the shard's bytes in
+    memory, read instead of the store's file, with the same checks."""
     keep = np.ones(shard.samples, bool) if keep is None else keep
-    exp = expected_members(shard) if verify else None
+    exp = expected_members(shard, fetched.table if fetched else None) if verify else None
     if exp is not None and len(exp["key"]) != shard.samples:
         raise InputError(Store(shard.url).display(shard.name), None,
                          f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")

@@ -54,6 +54,9 @@ from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
 from ..storage.store import Store
 from .versions import read_version, shards_digest, version_of
+from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
+from ..storage.store import is_url
+from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
 from .tensors import collate as default_collate
 
@@ -95,7 +98,8 @@ class ShardStream(IterableDataset):
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None):
+                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT):
         self.shards: list[Shard] = []
         self.manifests = []
         versions = [None] * len(urls) if versions is None else list(versions)
@@ -113,6 +117,12 @@ class ShardStream(IterableDataset):
             raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
         self.shuffle, self.seed, self.buffer_size = shuffle, seed, buffer_size
         self.transform, self.decode, self.verify = transform, decode, verify
+        if prefetch_bytes is None:  # local files have the page cache; a copy in memory would only add to it
+            prefetch_bytes = DEFAULT_PREFETCH_BYTES if any(is_url(u) and not u.startswith("file://") for u in urls) else 0
+        if isinstance(prefetch_bytes, bool) or not isinstance(prefetch_bytes, int) or prefetch_bytes < 0:
+            raise ValueError(f"prefetch_bytes must be a number of bytes >= 0, got {prefetch_bytes!r}")
+        self.prefetch_bytes = prefetch_bytes
+        self.cache = FileCache(cache_dir, cache_limit) if cache_dir is not None else None
         # Which image members to read ("front", "top"); the others are never extracted or decoded.
         self.images = None if images is None else tuple(images)
         self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
@@ -305,13 +315,11 @@ class ShardStream(IterableDataset):
         return self._starts[-1]
 
     # --- reading --------------------------------------------------------------------
-    def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
-        return read_shard(self.shards[i], keep, self.images, verify=self.verify)
-
     def _items(self, plan, first: int):
         """The stream's items (key, members) from item ``first`` on, in plan order; shards
-        before it are skipped unopened and its samples before it unread."""
-        skip = first
+        before it are skipped unopened and its samples before it unread. With a prefetch
+        budget or a cache, whole shards are fetched ahead (:mod:`.fetch`), checked the same way."""
+        todo, skip = [], first
         for i, keep in self._kept(plan):
             n = int(keep.sum())
             if skip >= n:
@@ -321,7 +329,17 @@ class ShardStream(IterableDataset):
                 keep = keep.copy()
                 keep[np.flatnonzero(keep)[:skip]] = False
                 skip = 0
-            yield from self._samples(i, keep)
+            todo.append((i, keep))
+        if not self.prefetch_bytes and self.cache is None:
+            for i, keep in todo:
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
+            return
+        fetcher = Prefetcher([self.shards[i] for i, _ in todo], self.prefetch_bytes, self.cache)
+        try:
+            for k, (i, keep) in enumerate(todo):
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify, fetched=fetcher.get(k))
+        finally:
+            fetcher.close()
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
@@ -441,7 +459,8 @@ def merge_states(states: list[dict]) -> dict:
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, version=None) -> ShardStream:
+                 images: tuple[str, ...] | None = None, verify: bool = True, version=None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
@@ -449,8 +468,14 @@ def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int
     verified as strictly; a stream keeps reading the version it opened while newer ones are committed.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     ``verify``: check every member read against its table row (default; see the module docstring).
+    ``prefetch_bytes``: per stream, whole shards fetched ahead while the current one is
+    decoded (default 64 MiB for object stores, 0 for local folders; :mod:`.fetch`).
+    ``cache_dir``: keep verified shards and tables there, by sha256, for the next epoch,
+    a resume and other workers of the node; ``cache_limit`` bytes (default 16 GiB, None: no
+    limit), least recently used evicted (:mod:`..storage.cache`).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
-                       decode=decode, images=images, verify=verify, versions=versions)
+                       decode=decode, images=images, verify=verify, versions=versions,
+                       prefetch_bytes=prefetch_bytes, cache_dir=cache_dir, cache_limit=cache_limit)

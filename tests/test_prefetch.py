@@ -1,0 +1,160 @@
+"""Prefetch and the local cache change where the bytes come from, never what is read."""
+
+import json
+import multiprocessing
+import os
+import threading
+
+import pytest
+
+from builders import sav_folder, sav_line
+from monobev_data.pipeline import convert as C
+from monobev_data.pipeline.format import fetch
+from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.storage.cache import FileCache
+
+
+def keep(x):
+    return {"key": x["__key__"], "json": x["json"]["key"]}
+
+
+def _keys(items):
+    return [it["key"] for it in items]
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    d = tmp_path_factory.mktemp("prefetch")
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(12) for v in range(3)]
+    sav_folder(d / "src", lines, size=(96, 54))
+    C.convert_sav(d / "src", d / "out", C.Options("sav", shard_size=6), workers=1, progress=False)
+    return str(d / "out")
+
+
+def _epoch(ds, workers=0, stop=None):
+    loader = ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys)
+    out = []
+    for i, b in enumerate(loader):
+        out += b
+        if stop is not None and i == stop:
+            break
+    return out, loader
+
+
+@pytest.mark.parametrize("opts", [dict(prefetch_bytes=1), dict(prefetch_bytes=1 << 30), dict(cache_dir="CACHE"),
+                                  dict(prefetch_bytes=0, cache_dir="CACHE", cache_limit=0)])
+def test_same_samples_order_and_resume_state(shards, tmp_path, opts):
+    opts = {k: str(tmp_path / v) if v == "CACHE" else v for k, v in opts.items()}
+
+    def make(**kw):
+        return open_dataset(shards, shuffle=True, seed=3, buffer_size=5, transform=keep, **kw)
+
+    plain, _ = _epoch(make(), workers=2)
+    assert len(plain) == 36
+    assert _epoch(make(**opts), workers=2)[0] == plain
+    head_a, la = _epoch(make(), workers=2, stop=3)
+    head_b, lb = _epoch(make(**opts), workers=2, stop=3)
+    assert head_a == head_b and la.state_dict() == lb.state_dict()
+    b = make(**opts)
+    b.load_state_dict(json.loads(json.dumps(lb.state_dict())))
+    assert head_b + _epoch(b, workers=2)[0] == plain
+
+
+def test_epoch_two_reads_the_cache(shards, tmp_path):
+    import shutil
+
+    src = tmp_path / "src"
+    shutil.copytree(shards, src)
+    ds = open_dataset(str(src), shuffle=True, seed=1, transform=keep, cache_dir=tmp_path / "cache")
+    e0 = [x["key"] for x in ds]
+    m = json.loads((src / "manifest.json").read_text())
+    cached = {e.name for e in os.scandir(tmp_path / "cache") if e.is_file()}
+    assert cached == {s["sha256"] for s in m["shards"]} | {s["table"]["sha256"] for s in m["shards"]}
+    for s in m["shards"]:  # the source is gone: what epoch 2 reads comes from the cache
+        (src / s["name"]).unlink()
+        (src / s["table"]["name"]).unlink()
+    ds.set_epoch(1)
+    e1 = [x["key"] for x in ds]
+    assert sorted(e1) == sorted(e0) and e1 != e0 and ds.cache.misses == 2 * len(m["shards"])
+
+
+def test_cache_evicts_least_recently_used_at_its_limit(shards, tmp_path):
+    m = json.loads(open(os.path.join(shards, "manifest.json")).read())
+    sizes = sorted(s["bytes"] for s in m["shards"])
+    limit = sizes[-1] + sizes[-2] + sum(s["table"]["bytes"] for s in m["shards"])  # two shards, every table
+    ds = open_dataset(shards, cache_dir=tmp_path / "cache", cache_limit=limit)
+    assert len(list(ds)) == 36
+    entries = ds.cache.entries()
+    assert sum(n for _, n, _ in entries) <= limit
+    names = {p.name for _, _, p in entries}
+    last = m["shards"][-1]  # read last (manifest order): kept
+    assert last["sha256"] in names and m["shards"][0]["sha256"] not in names
+    with pytest.raises(ValueError, match="cache_limit must be a number of bytes"):
+        open_dataset(shards, cache_dir=tmp_path / "c2", cache_limit="1GB")
+
+
+def test_a_corrupted_cache_entry_is_fetched_again(shards, tmp_path):
+    ds = open_dataset(shards, transform=keep, cache_dir=tmp_path / "cache")
+    first = [x["key"] for x in ds]
+    m = json.loads(open(os.path.join(shards, "manifest.json")).read())
+    entry = tmp_path / "cache" / m["shards"][1]["sha256"]
+    data = bytearray(entry.read_bytes())
+    data[700] ^= 0xFF
+    entry.write_bytes(bytes(data))
+    (tmp_path / "cache" / m["shards"][2]["sha256"]).write_bytes(b"torn")
+    again = open_dataset(shards, transform=keep, cache_dir=tmp_path / "cache")
+    assert [x["key"] for x in again] == first
+    assert again.cache.dropped == 2 and again.cache.misses == 2
+    assert entry.read_bytes() == open(os.path.join(shards, m["shards"][1]["name"]), "rb").read()
+
+
+def _fetch_one(root, sha, size, src, marks):
+    def download():
+        with open(os.path.join(marks, str(os.getpid())), "w"):
+            pass
+        threading.Event().wait(0.2)  # long enough for the others to find the download under way
+        return open(src, "rb").read()
+
+    FileCache(root).fetch(sha, size, download)
+
+
+def test_concurrent_workers_download_a_shard_once(shards, tmp_path):
+    m = json.loads(open(os.path.join(shards, "manifest.json")).read())
+    s = m["shards"][0]
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=_fetch_one, args=(tmp_path / "cache", s["sha256"], s["bytes"],
+                                                  os.path.join(shards, s["name"]), marks)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(30)
+    assert [p.exitcode for p in procs] == [0, 0, 0] and len(os.listdir(marks)) == 1
+    assert [p.name for _, _, p in FileCache(tmp_path / "cache").entries()] == [s["sha256"]]
+    # two DataLoader workers sharing one cache folder: the same samples, every shard cached once
+    ds = open_dataset(shards, shuffle=True, seed=2, transform=keep, cache_dir=tmp_path / "cache")
+    plain = _epoch(open_dataset(shards, shuffle=True, seed=2, transform=keep), workers=2)[0]
+    assert _epoch(ds, workers=2)[0] == plain
+    assert len(FileCache(tmp_path / "cache").entries()) == 2 * len(m["shards"])
+
+
+def test_a_stalled_fetch_fails_within_the_io_timeout(shards, monkeypatch):
+    release = threading.Event()
+    real = fetch.fetch_shard
+    name = json.loads(open(os.path.join(shards, "manifest.json")).read())["shards"][1]["name"]
+
+    def stalled(shard, cache=None, progress=lambda: None):
+        if shard.name == name:
+            release.wait(30)  # a server that never answers
+        return real(shard, cache, progress)
+
+    monkeypatch.setattr(fetch, "fetch_shard", stalled)
+    monkeypatch.setenv("MONOBEV_IO_TIMEOUT", "0.3")
+    ds = open_dataset(shards, transform=keep, prefetch_bytes=1 << 20)
+    got = []
+    with pytest.raises(OSError, match=rf"{name}: no data for 0.3 s \(a stalled fetch; --io-timeout sets it\)"):
+        for x in ds:
+            got.append(x["key"])
+    release.set()
+    assert len(got) == 6  # the first shard, then the stall
