@@ -8,7 +8,7 @@ STAMP := $(VENV)/.installed
 # pip on these machines warns once per missing local index folder; keep real messages
 QUIET := sed -e '/WARNING: Location .* is ignored/d' 
 
-.PHONY: demo test bench bench-scale bench-learn clean
+.PHONY: demo test bench bench-scale bench-learn bench-remote clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,11 @@ bench-scale: $(STAMP)
 bench-learn: $(STAMP)
 	mkdir -p bench_out
 	$(PY) tools/bench/learn.py --out bench_out/learn --json bench_out/learn.json
+
+# S3 (moto on loopback behind tools/bench/netproxy.py) against local disk, latency 0/30/100 ms
+bench-remote: $(STAMP)
+	mkdir -p bench_out
+	$(PY) tools/bench/remote_speed.py --json bench_out/remote.json
 
 clean:
 	rm -rf demo_out bench_out .pytest_cache

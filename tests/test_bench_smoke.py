@@ -33,7 +33,7 @@ def bench(tmp_path_factory):
 def test_bench_json_written(bench):
     result, out = bench
     data = json.loads((out / "bench.json").read_text())
-    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append"}
+    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append", "remote"}
     for k in ("platform", "cpu_count", "python", "torch"):
         assert k in data["machine"]
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
@@ -175,3 +175,12 @@ def test_append_rows(bench):
     # an append writes its shards and tables, one version record, and replaces the manifest: nothing else
     assert append["written"]["records"] == 1 and append["written"]["data_files"] >= 2 and append["written"]["other"] == []
     assert [r["met"] for r in opens] == [True, True]  # O(1) metadata reads, whatever the history
+
+
+def test_remote_rows(bench):
+    result, _ = bench
+    r = result["results"]["remote"]
+    assert {x["loader"] for x in r["rows"]} == {"s3 plain", "s3 prefetch", "s3 cached"} and {x["epoch"] for x in r["rows"]} == {1, 2}
+    cached2 = [x for x in r["runs"] if x["loader"] == "s3 cached" and x["epoch"] == 2]
+    assert cached2 and cached2[0]["requests_per_shard"] == 0  # epoch 2 from the cache: nothing downloaded
+    assert all(_positive(x["samples_per_s"]) for x in r["runs"]) and all(x["samples"] == r["runs"][0]["samples"] for x in r["runs"])

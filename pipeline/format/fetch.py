@@ -20,7 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from ..storage.cache import FileCache
 from ..storage.store import Store, io_timeout
 from .reader import Fetched, Shard
-from .tables import read_listed, read_listed_range
+from .tables import read_listed_range
 
 DEFAULT_PREFETCH_BYTES = 64 << 20  # per stream, remote datasets
 PART = 8 << 20  # range read size for a large shard
@@ -28,9 +28,11 @@ PARTS = 4  # range reads of one shard at a time
 
 
 def download(store: Store, name: str, size: int, progress=lambda: None) -> bytes:
-    """A listed file's bytes: one read, or ``PART``-byte ranges ``PARTS`` at a time."""
+    """A listed file's bytes: one read, or ``PART``-byte ranges ``PARTS`` at a time. Always
+    ranges of the listed size: a whole-file read first asks the store for the size (one
+    more request per file on S3)."""
     if size <= PART:
-        data = read_listed(store, name)
+        data = read_listed_range(store, name, 0, size)
         progress()
         return data
 

@@ -183,10 +183,14 @@ class NetProxy:
     async def _serve(self, ready: threading.Event) -> None:
         server = await asyncio.start_server(self._client, "127.0.0.1", self.port)
         self.port = server.sockets[0].getsockname()[1]
-        self._server, self._main = server, asyncio.current_task()
+        self._done = asyncio.Event()
         ready.set()
-        async with server:
-            await server.serve_forever()
+        await self._done.wait()
+        server.close()
+        tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
     def start(self) -> NetProxy:
         ready = threading.Event()
@@ -194,27 +198,16 @@ class NetProxy:
 
         def run():
             asyncio.set_event_loop(self._loop)
-            try:
-                self._loop.run_until_complete(self._serve(ready))
-            except asyncio.CancelledError:
-                pass
+            self._loop.run_until_complete(self._serve(ready))
 
         self._thread = threading.Thread(target=run, daemon=True, name="netproxy")
         self._thread.start()
         ready.wait(10)
         return self
 
-    async def _shutdown(self) -> None:
-        self._server.close()
-        tasks = [t for t in asyncio.all_tasks() if t not in (asyncio.current_task(), self._main)]
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        self._main.cancel()  # run_until_complete returns: the thread ends
-
     def stop(self) -> None:
         if self._loop is not None:
-            asyncio.run_coroutine_threadsafe(self._shutdown(), self._loop)
+            self._loop.call_soon_threadsafe(self._done.set)
             self._thread.join(10)
             self._loop = None
 

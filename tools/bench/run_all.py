@@ -1,6 +1,6 @@
 """Every benchmark in one run: one table of ratios next to their goals + bench.json.
 
-    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory,append]
+    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory,append,remote]
 
 Sizes are each benchmark's flags; pass them through with e.g. ``--convert "--frames 400"``.
 Every ratio is measured against baselines measured in the same run, on this machine.
@@ -30,7 +30,9 @@ QUICK = {  # minimal sizes (the smoke test)
     "train": "--samples 32 --cache-epochs 1 --workers 0",
     "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
     "append": "--frames 4 --base-samples 2000 --history 2 --repeats 1 --workers 1",
+    "remote": "--frames 6 --shard-size 8 --workers 1 --latency-ms 30",
 }
+SMALL = {"remote": "--frames 60 --shard-size 32 --latency-ms 30"}  # make bench's size: bench-remote sweeps more
 
 
 def _load(path: Path, name: str):
@@ -93,6 +95,10 @@ def summarize(results: dict) -> list[dict]:
     for r in results.get("append", {}).get("rows", []):
         rows.append({"benchmark": "versions", "ratio_is": r["what"], "measured": r["ratio"], "goal": r["goal"],
                      "met": r["met"], "per_round": spread(r.get("rounds", []))})
+    for r in results.get("remote", {}).get("rows", []):
+        rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"{r['loader']} / local samples/s, epoch {r['epoch']}",
+                     "measured": r["s3/local samples/s"], "goal": ">= 0.97" if r["epoch"] == 2 else ">= 0.90",
+                     "met": r["s3/local samples/s"] >= (0.97 if r["epoch"] == 2 else 0.90) if r["loader"] == "s3 cached" else ""})
     for r in results.get("memory", {}).get("rows", []):
         rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
                      "goal": r["goal"], "met": r["met"]})
@@ -102,17 +108,18 @@ def summarize(results: dict) -> list[dict]:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
-    ap.add_argument("--only", default="convert,stream,train,memory,append")
+    ap.add_argument("--only", default="convert,stream,train,memory,append,remote")
     ap.add_argument("--quick", action="store_true", help="minimal sizes (smoke run; ratios mean little)")
     for name in QUICK:
         ap.add_argument(f"--{name}", default="", help=f"extra flags for the {name} benchmark (quoted)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py"}
+    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py",
+            "remote": "remote_speed.py"}
     results, seconds = {}, {}
     info = machine()
     for name in a.only.split(","):
-        args = shlex.split(QUICK[name] if a.quick else "") + shlex.split(getattr(a, name))
+        args = shlex.split(QUICK[name] if a.quick else SMALL.get(name, "")) + shlex.split(getattr(a, name))
         print(f"\n=== {name} {' '.join(args)}", flush=True)
         t = time.perf_counter()
         results[name] = _train_cache(args) if name == "train" else _load(HERE / mods[name], f"bench_{name}").main(args)
