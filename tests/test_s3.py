@@ -126,3 +126,14 @@ def test_netproxy_forwards_and_counts(kitti_src, s3_bucket, proxy):
     got = {path.rsplit("/", 1)[-1] for path, n in s["paths"].items() if n}
     assert {x["name"].rsplit("/", 1)[-1] for x in m["shards"]} <= got and s["max_concurrency"] >= 1
     assert s["connections"] < s["requests"]  # kept alive across requests, as S3 does and moto does not
+
+
+def test_a_stalled_server_fails_the_prefetching_stream_within_the_io_timeout(kitti_src, s3_bucket, proxy, monkeypatch):
+    remote = f"{s3_bucket}/kitti-stall"
+    assert run("convert", "kitti", kitti_src, remote, "--shard-size", 5, "--workers", 1).exit_code == 0
+    ds = open_dataset(remote)  # the manifest read before the server stalls
+    assert ds.prefetch_bytes > 0  # an object store prefetches by default
+    monkeypatch.setenv("MONOBEV_IO_TIMEOUT", "1")
+    proxy.stall = True
+    with pytest.raises(OSError, match=r"kitti-stall/.*\.(tar|parquet)?.*no data for 1 s \(a stalled fetch"):
+        next(iter(ds))
