@@ -158,3 +158,23 @@ def test_a_stalled_fetch_fails_within_the_io_timeout(shards, monkeypatch):
             got.append(x["key"])
     release.set()
     assert len(got) == 6  # the first shard, then the stall
+
+
+@pytest.mark.parametrize("budget, ahead", [(0, 0), (99, 0), (250, 2), (10_000, 10)])
+def test_prefetch_holds_at_most_its_budget_plus_the_next_shard(budget, ahead, monkeypatch):
+    from monobev_data.pipeline.format.reader import Fetched, Shard
+
+    shards = [Shard("mem", f"s{k}", 1, 100, None) for k in range(10)]
+    fetched = []
+    monkeypatch.setattr(fetch, "fetch_shard", lambda s, cache=None, progress=None: fetched.append(s.name) or Fetched(b"x" * 100, None))
+    p = fetch.Prefetcher(shards, budget)
+    peak = 0
+    for k in range(len(shards)):
+        threading.Event().wait(0.02)  # the consumer decodes; the thread fetches ahead meanwhile
+        with p._cv:
+            peak = max(peak, p._held)
+            assert len(fetched) <= max(k + ahead, 1)  # never more ahead than the budget allows (the first: at once)
+        assert p.get(k).data == b"x" * 100
+    p.close()
+    # held (fetched, not yet taken) within the budget, except the one the consumer waits for
+    assert peak <= max(budget, 100) and fetched == [s.name for s in shards]
