@@ -48,17 +48,16 @@ from collections.abc import Callable, Iterator
 import fsspec
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, get_worker_info
 
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
-from ..storage.store import Store
-from .versions import read_version, shards_digest, version_of
 from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
-from ..storage.store import is_url
+from ..storage.store import Store, is_url
 from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
+from .loader import StreamLoader
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
-from .tensors import collate as default_collate
+from .versions import read_version, shards_digest, version_of
 
 STATE_VERSION = 3
 META_FIELDS = ("__stream__", "__streams__", "__workers__")
@@ -151,6 +150,11 @@ class ShardStream(IterableDataset):
         """Samples this rank delivers in the current epoch (all its DataLoader workers)."""
         rank, world = _dist()
         return self.rank_length(rank, world, self.num_workers)
+
+    @staticmethod
+    def rank_world() -> tuple[int, int]:
+        """(rank, world size) of this process (1 process: (0, 1))."""
+        return _dist()
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning (positions reset)."""
@@ -377,75 +381,6 @@ class ShardStream(IterableDataset):
         """A ``torch.utils.data.DataLoader`` (a :class:`StreamLoader`) over this stream that
         tracks positions itself; ``kwargs`` go to the DataLoader (pin_memory, prefetch_factor, ...)."""
         return StreamLoader(self, batch_size, num_workers, collate_fn, drop_last, **kwargs)
-
-
-class _TaggedCollate:
-    """Runs in the worker: splits each item's (stream, n_streams, workers) tag off, collates
-    the items with the user's collate, returns (tag, count, batch)."""
-
-    def __init__(self, collate_fn):
-        self.collate_fn = collate_fn
-
-    def __call__(self, pairs):
-        tag = pairs[0][0]
-        return tag, len(pairs), self.collate_fn([item for _, item in pairs])
-
-
-class StreamLoader(DataLoader):
-    """A ``torch.utils.data.DataLoader`` over a :class:`ShardStream` (``.dataset``) that
-    counts what it delivers, whatever the collate, so ``state_dict()`` is exact; ``len()``
-    is the exact number of batches of this rank's epoch; a full pass moves the stream to
-    the next epoch (``set_epoch(e)`` chooses one). As with torchdata's StatefulDataLoader,
-    a batch counts as consumed once the loader has yielded it.
-
-    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`);
-    ``.collate_fn`` wraps it (it also returns the batch's stream and count); a StreamLoader
-    built again from its attributes, as some libraries do, unwraps it. Every batch comes
-    from one worker's stream, as with any IterableDataset DataLoader.
-    """
-
-    def __init__(self, dataset: ShardStream, batch_size: int = 1, num_workers: int = 0, collate_fn: Callable | None = None,
-                 drop_last: bool = False, **kwargs):
-        if not isinstance(dataset, ShardStream):
-            raise ValueError(f"StreamLoader reads a ShardStream (open_dataset(...)), got {type(dataset).__name__}")
-        if batch_size is None or batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        for k in ("sampler", "batch_sampler", "shuffle"):
-            if kwargs.get(k) not in (None, False):
-                raise ValueError(f"{k}= does not apply to a stream: open_dataset(..., shuffle=True, seed=...) orders it")
-            kwargs.pop(k, None)
-        user = collate_fn.collate_fn if isinstance(collate_fn, _TaggedCollate) else collate_fn or default_collate
-        dataset.num_workers = num_workers
-        dataset._tagged = True
-        super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(user),
-                         drop_last=drop_last, **kwargs)
-
-    def __len__(self) -> int:
-        rank, world = _dist()
-        w = max(1, self.num_workers)
-        lengths = [self.dataset.stream_length(rank * w + i, world * w) for i in range(w)]
-        if self.drop_last:
-            return sum(n // self.batch_size for n in lengths)
-        return sum(-(-n // self.batch_size) for n in lengths)
-
-    def __iter__(self):
-        ds = self.dataset
-        rank, world = _dist()
-        ds._adopt((world, max(1, self.num_workers)))
-        for (stream, n_streams, workers), count, batch in super().__iter__():
-            ds._record(stream, count, n_streams, workers)
-            yield batch
-        ds.set_epoch(ds.epoch + 1)
-
-    def set_epoch(self, epoch: int) -> None:
-        """Start ``epoch`` from its beginning (as :meth:`ShardStream.set_epoch`)."""
-        self.dataset.set_epoch(epoch)
-
-    def state_dict(self) -> dict:
-        return self.dataset.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.dataset.load_state_dict(state)
 
 
 def merge_states(states: list[dict]) -> dict:
