@@ -179,6 +179,8 @@ def test_loader_is_a_dataloader(shards):
     assert [k for b in again for k in b] == first and len(again) == len(loader)
     with pytest.raises(ValueError, match="shuffle= does not apply to a stream"):
         ds.loader(batch_size=4, shuffle=True)
+    with pytest.raises(ValueError, match="persistent_workers=True does not apply to a stream"):
+        ds.loader(batch_size=4, num_workers=1, persistent_workers=True)
 
 
 def test_loader_state_is_exact_with_any_collate(shards):

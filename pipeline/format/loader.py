@@ -46,6 +46,9 @@ class StreamLoader(DataLoader):
             if kwargs.get(k) not in (None, False):
                 raise ValueError(f"{k}= does not apply to a stream: open_dataset(..., shuffle=True, seed=...) orders it")
             kwargs.pop(k, None)
+        if kwargs.get("persistent_workers"):  # its workers would keep the first epoch's copy of the stream
+            raise ValueError("persistent_workers=True does not apply to a stream: each epoch's workers must start "
+                             "from the stream's epoch and positions (set_epoch, load_state_dict)")
         user = collate_fn.collate_fn if isinstance(collate_fn, _TaggedCollate) else collate_fn or collate
         dataset.num_workers = num_workers
         dataset._tagged = True
