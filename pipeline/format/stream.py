@@ -48,14 +48,16 @@ from collections.abc import Callable, Iterator
 import fsspec
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, get_worker_info
 
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
-from ..storage.store import Store
-from .versions import read_version, shards_digest, version_of
+from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
+from ..storage.store import Store, is_url
+from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
+from .loader import StreamLoader
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
-from .tensors import collate as default_collate
+from .versions import read_version, shards_digest, version_of
 
 STATE_VERSION = 3
 META_FIELDS = ("__stream__", "__streams__", "__workers__")
@@ -95,7 +97,8 @@ class ShardStream(IterableDataset):
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None):
+                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT):
         self.shards: list[Shard] = []
         self.manifests = []
         versions = [None] * len(urls) if versions is None else list(versions)
@@ -113,6 +116,12 @@ class ShardStream(IterableDataset):
             raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
         self.shuffle, self.seed, self.buffer_size = shuffle, seed, buffer_size
         self.transform, self.decode, self.verify = transform, decode, verify
+        if prefetch_bytes is None:  # local files have the page cache; a copy in memory would only add to it
+            prefetch_bytes = DEFAULT_PREFETCH_BYTES if any(is_url(u) and not u.startswith("file://") for u in urls) else 0
+        if isinstance(prefetch_bytes, bool) or not isinstance(prefetch_bytes, int) or prefetch_bytes < 0:
+            raise ValueError(f"prefetch_bytes must be a number of bytes >= 0, got {prefetch_bytes!r}")
+        self.prefetch_bytes = prefetch_bytes
+        self.cache = FileCache(cache_dir, cache_limit) if cache_dir is not None else None
         # Which image members to read ("front", "top"); the others are never extracted or decoded.
         self.images = None if images is None else tuple(images)
         self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
@@ -141,6 +150,11 @@ class ShardStream(IterableDataset):
         """Samples this rank delivers in the current epoch (all its DataLoader workers)."""
         rank, world = _dist()
         return self.rank_length(rank, world, self.num_workers)
+
+    @staticmethod
+    def rank_world() -> tuple[int, int]:
+        """(rank, world size) of this process (1 process: (0, 1))."""
+        return _dist()
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning (positions reset)."""
@@ -305,13 +319,11 @@ class ShardStream(IterableDataset):
         return self._starts[-1]
 
     # --- reading --------------------------------------------------------------------
-    def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
-        return read_shard(self.shards[i], keep, self.images, verify=self.verify)
-
     def _items(self, plan, first: int):
         """The stream's items (key, members) from item ``first`` on, in plan order; shards
-        before it are skipped unopened and its samples before it unread."""
-        skip = first
+        before it are skipped unopened and its samples before it unread. With a prefetch
+        budget or a cache, whole shards are fetched ahead (:mod:`.fetch`), checked the same way."""
+        todo, skip = [], first
         for i, keep in self._kept(plan):
             n = int(keep.sum())
             if skip >= n:
@@ -321,7 +333,17 @@ class ShardStream(IterableDataset):
                 keep = keep.copy()
                 keep[np.flatnonzero(keep)[:skip]] = False
                 skip = 0
-            yield from self._samples(i, keep)
+            todo.append((i, keep))
+        if not self.prefetch_bytes and self.cache is None:
+            for i, keep in todo:
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
+            return
+        fetcher = Prefetcher([self.shards[i] for i, _ in todo], self.prefetch_bytes, self.cache)
+        try:
+            for k, (i, keep) in enumerate(todo):
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify, fetched=fetcher.get(k))
+        finally:
+            fetcher.close()
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
@@ -361,75 +383,6 @@ class ShardStream(IterableDataset):
         return StreamLoader(self, batch_size, num_workers, collate_fn, drop_last, **kwargs)
 
 
-class _TaggedCollate:
-    """Runs in the worker: splits each item's (stream, n_streams, workers) tag off, collates
-    the items with the user's collate, returns (tag, count, batch)."""
-
-    def __init__(self, collate_fn):
-        self.collate_fn = collate_fn
-
-    def __call__(self, pairs):
-        tag = pairs[0][0]
-        return tag, len(pairs), self.collate_fn([item for _, item in pairs])
-
-
-class StreamLoader(DataLoader):
-    """A ``torch.utils.data.DataLoader`` over a :class:`ShardStream` (``.dataset``) that
-    counts what it delivers, whatever the collate, so ``state_dict()`` is exact; ``len()``
-    is the exact number of batches of this rank's epoch; a full pass moves the stream to
-    the next epoch (``set_epoch(e)`` chooses one). As with torchdata's StatefulDataLoader,
-    a batch counts as consumed once the loader has yielded it.
-
-    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`);
-    ``.collate_fn`` wraps it (it also returns the batch's stream and count); a StreamLoader
-    built again from its attributes, as some libraries do, unwraps it. Every batch comes
-    from one worker's stream, as with any IterableDataset DataLoader.
-    """
-
-    def __init__(self, dataset: ShardStream, batch_size: int = 1, num_workers: int = 0, collate_fn: Callable | None = None,
-                 drop_last: bool = False, **kwargs):
-        if not isinstance(dataset, ShardStream):
-            raise ValueError(f"StreamLoader reads a ShardStream (open_dataset(...)), got {type(dataset).__name__}")
-        if batch_size is None or batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        for k in ("sampler", "batch_sampler", "shuffle"):
-            if kwargs.get(k) not in (None, False):
-                raise ValueError(f"{k}= does not apply to a stream: open_dataset(..., shuffle=True, seed=...) orders it")
-            kwargs.pop(k, None)
-        user = collate_fn.collate_fn if isinstance(collate_fn, _TaggedCollate) else collate_fn or default_collate
-        dataset.num_workers = num_workers
-        dataset._tagged = True
-        super().__init__(dataset, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(user),
-                         drop_last=drop_last, **kwargs)
-
-    def __len__(self) -> int:
-        rank, world = _dist()
-        w = max(1, self.num_workers)
-        lengths = [self.dataset.stream_length(rank * w + i, world * w) for i in range(w)]
-        if self.drop_last:
-            return sum(n // self.batch_size for n in lengths)
-        return sum(-(-n // self.batch_size) for n in lengths)
-
-    def __iter__(self):
-        ds = self.dataset
-        rank, world = _dist()
-        ds._adopt((world, max(1, self.num_workers)))
-        for (stream, n_streams, workers), count, batch in super().__iter__():
-            ds._record(stream, count, n_streams, workers)
-            yield batch
-        ds.set_epoch(ds.epoch + 1)
-
-    def set_epoch(self, epoch: int) -> None:
-        """Start ``epoch`` from its beginning (as :meth:`ShardStream.set_epoch`)."""
-        self.dataset.set_epoch(epoch)
-
-    def state_dict(self) -> dict:
-        return self.dataset.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.dataset.load_state_dict(state)
-
-
 def merge_states(states: list[dict]) -> dict:
     """One state from every rank's ``state_dict()`` (each rank knows only its own streams)."""
     out = {**states[0], "consumed": {}, "next_worker": {}, "excluded": dict(states[0].get("excluded", {}))}
@@ -441,7 +394,8 @@ def merge_states(states: list[dict]) -> dict:
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, version=None) -> ShardStream:
+                 images: tuple[str, ...] | None = None, verify: bool = True, version=None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
@@ -449,8 +403,14 @@ def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int
     verified as strictly; a stream keeps reading the version it opened while newer ones are committed.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     ``verify``: check every member read against its table row (default; see the module docstring).
+    ``prefetch_bytes``: per stream, whole shards fetched ahead while the current one is
+    decoded (default 64 MiB for object stores, 0 for local folders; :mod:`.fetch`).
+    ``cache_dir``: keep verified shards and tables there, by sha256, for the next epoch,
+    a resume and other workers of the node; ``cache_limit`` bytes (default 16 GiB, None: no
+    limit), least recently used evicted (:mod:`..storage.cache`).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
-                       decode=decode, images=images, verify=verify, versions=versions)
+                       decode=decode, images=images, verify=verify, versions=versions,
+                       prefetch_bytes=prefetch_bytes, cache_dir=cache_dir, cache_limit=cache_limit)
