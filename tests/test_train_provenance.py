@@ -8,6 +8,8 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
+import pyarrow.parquet as pq
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -15,6 +17,8 @@ from typer.testing import CliRunner
 from builders import synth_shards
 from monobev_data.pipeline.cli import app
 from monobev_data.pipeline.convert import Options, convert_kitti
+from monobev_data.pipeline.format import tables
+from monobev_data.pipeline.geometry.fit import fit_translation
 from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, SAV_TOP_FRAME
 from monobev_data.train.checkpoint import load_checkpoint
 from monobev_data.train.model import ModelConfig
@@ -118,6 +122,23 @@ def test_stage1_init_fine_tunes_into_the_data_frame_then_stage2_runs(sav_stage1,
     assert not all(torch.allclose(other[k], start["model"][k], atol=1e-6) for k in heads)
     train(cfg(stage=2, init=str(ft / "best.pt"), data=[shards["kitti"]], out=str(tmp_path / "s2")))
     assert torch.load(tmp_path / "s2" / "best.pt", weights_only=True)["config"]["top_frame"] == KITTI_TOP_FRAME
+
+    # the geometry refinement: an untruncated object's location is the fit of its 2D box
+    for position in ("br4", "fit2d"):
+        predict(tmp_path / "s2" / "best.pt", [shards["kitti"]], tmp_path / position, position=position)
+    br4, fit = (pq.read_table(tmp_path / p / "predictions.parquet").to_pylist() for p in ("br4", "fit2d"))
+    samples = {r["key"]: r for r in tables.read_table(shards["kitti"]).to_pylist()}
+    checked = 0
+    for a, b in zip(br4, fit):
+        s = samples[a["key"]]
+        assert a["pred_dimensions_hwl"] == b["pred_dimensions_hwl"] and a["pred_rotation_y"] == b["pred_rotation_y"]
+        if s["truncated"] > 0:
+            assert a["pred_location"] == b["pred_location"]
+            continue
+        want, _ = fit_translation(s["front_box_px"], b["pred_dimensions_hwl"], b["pred_rotation_y"], s["P2"])
+        assert np.allclose(b["pred_location"], want) and not np.allclose(a["pred_location"], want)
+        checked += 1
+    assert checked > 0
 
 
 def test_predict_and_eval_print_the_digest_and_read_a_pinned_version(sav_stage1, shards, tmp_path):

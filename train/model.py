@@ -44,6 +44,7 @@ BR4_INPUTS: dict[str, tuple[str, ...]] = {
     "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
 }
 
+POSITIONS = ("br4", "fit2d")
 YAW_TARGETS = ("alpha", "rotation_y")
 
 RANDOM_INIT_WARNING = (
@@ -77,6 +78,11 @@ class ModelConfig:
     # Measured on held-out frames (README, Training): rotation_y 3.07 deg median Car yaw error,
     # alpha 3.23, AOS 99.26 vs 99.28; rotation_y stays the default, alpha is one switch away.
     yaw: str = "rotation_y"
+    # Where predict takes a KITTI object's location from: "br4" (BR-4's X, Y, Z) or "fit2d" (the
+    # translation that makes the 3D box of BR-4's dimensions and yaw fit the 2D box, Deep3DBox's
+    # geometry, pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's). Not trained:
+    # predict/eval --position overrides it.
+    position: str = "br4"
 
     @classmethod
     def from_saved(cls, saved: dict) -> ModelConfig:
@@ -94,6 +100,8 @@ class ModelConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.yaw not in YAW_TARGETS:
             raise ValueError(f"yaw {self.yaw!r} is not one of {list(YAW_TARGETS)}")
+        if self.position not in POSITIONS:
+            raise ValueError(f"position {self.position!r} is not one of {list(POSITIONS)}")
         if self.depth_loss_weight < 0:
             raise ValueError(f"depth_loss_weight must be >= 0, got {self.depth_loss_weight}")
         if min(self.box_layers, self.top_layers, self.target_layers) < 1:

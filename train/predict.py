@@ -8,6 +8,9 @@ where gt is null), and for stage-2 checkpoints pred_target (8, Eq. 1 with sin/co
 a BR-4 that regresses alpha is converted with its own X and Z), pred_location (x, y, z m),
 pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 
+With ``position="fit2d"`` a KITTI object's pred_location is the translation that fits its 3D
+box to its 2D box (:func:`fitted_location`), not BR-4's X, Y, Z.
+
 ``OUT/kitti/<frame>.txt`` for KITTI data (stage-2 checkpoints), the 16-field result format:
 ``class -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score``. The model predicts no 2D box,
 so bbox is the ground-truth ``front_box_px`` of the crop, and truncation and occlusion are
@@ -34,6 +37,7 @@ from torch.utils.data import DataLoader
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
+from monobev_data.pipeline.geometry.fit import fit_translation
 from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
 from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, alpha_from_rotation, decode_target, top_box_to_metres
 from monobev_data.pipeline.storage.files import atomic_write
@@ -42,11 +46,12 @@ from .checkpoint import load_checkpoint, model_from_checkpoint
 from .distributed import resolve_device
 from .batches import resize_crop
 from .features import normalize_features
-from .model import alpha_to_yaw
+from .model import POSITIONS, alpha_to_yaw
 from .provenance import check_frame, data_records
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
-        "truncated", "occluded")
+        "truncated", "occluded", "P2")
+FILE_ONLY = ("front_box_px", "truncated", "occluded", "P2")  # read for the KITTI files and the fit, not table columns
 MIN_DIM_M = 0.01  # a saturated tanh decodes to a zero size; KITTI files need positive h w l
 SCORE = 1.0
 
@@ -73,13 +78,27 @@ def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hw
     return f"{cls} {truncated:.2f} {int(occluded)} " + " ".join(f"{v:.6g}" for v in vals)
 
 
+def fitted_location(meta: dict, location, hwl, ry: float):
+    """The location whose 3D box (BR-4's dimensions and yaw) fits the object's 2D box
+    (:func:`..pipeline.geometry.fit.fit_translation`); BR-4's ``location`` where there is no
+    P2, the object is cut by the image edge (its 2D box is not the projection's) or no fit exists."""
+    if meta.get("P2") is None or (meta.get("truncated") or 0.0) > 0.0:
+        return location
+    try:
+        loc, _ = fit_translation(meta["front_box_px"], [max(float(v), MIN_DIM_M) for v in hwl], ry, meta["P2"])
+    except ValueError:
+        return location
+    return tuple(float(v) for v in loc)
+
+
 def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
-            device: str = "auto", kitti_frames=None, version=None) -> dict:
+            device: str = "auto", kitti_frames=None, version=None, position: str | None = None) -> dict:
     """Run ``checkpoint`` over every sample of ``data_urls`` (``version``: None for the current
     version, an int, or one per URL); write the files the module docstring lists. Returns
     {objects, frames, stage, parquet, kitti_dir or None, datasets (URL, version, digest read)}.
     A checkpoint whose BR-3 learned its top boxes in another top-view frame than the data's
-    is refused (``provenance.check_frame``)."""
+    is refused (``provenance.check_frame``). ``position``: where a stage-2 location comes from
+    (``ModelConfig.position``; None: the checkpoint's)."""
     ck = load_checkpoint(checkpoint)
     stage = int(ck["config"]["stage"])
     if stage == 0:
@@ -114,16 +133,21 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     has_gt = np.array([g is not None for g in gt], dtype=bool)
     gt_arr = np.array([g if g is not None else [0.0] * 4 for g in gt], dtype=np.float64).reshape(-1, 4)
     iou = box2d_iou_pairs(top, gt_arr)
-    cols = {k: [m[k] for m in meta] for k in META if k not in ("front_box_px", "truncated", "occluded")}
+    cols = {k: [m[k] for m in meta] for k in META if k not in FILE_ONLY}
     cols["pred_top_box"] = top.tolist()
     cols["pred_top_box_m"] = [list(top_box_to_metres(t)) if m["top_box_frame"] == KITTI_TOP_FRAME else None
                               for t, m in zip(top, meta)]
     cols["gt_top_box"] = [list(map(float, g)) if g is not None else None for g in gt]
     cols["top_iou"] = [float(v) if h else None for v, h in zip(iou, has_gt)]
     decoded = []
+    position = position or model.config.position
+    if position not in POSITIONS:
+        raise ValueError(f"position {position!r} is not one of {', '.join(POSITIONS)}")
     if stage == 2:
-        for t in target:
+        for t, m in zip(target, meta):
             (x, y, z), hwl, ry = decode_target(t)
+            if position == "fit2d":
+                x, y, z = fitted_location(m, (x, y, z), hwl, ry)
             decoded.append(((x, y, z), hwl, ry, alpha_from_rotation(ry, x, z)))
         cols["pred_target"] = target.tolist()
         cols["pred_location"] = [list(map(float, d[0])) for d in decoded]

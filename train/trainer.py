@@ -307,7 +307,7 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
     else:
         check_frame(cfg.init, ck["config"].get("top_frame"), cfg.datasets.get("train", []), "stage 2")
         m = {**asdict(saved), "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight,
-             "yaw": cfg.model.yaw}
+             "yaw": cfg.model.yaw, "position": cfg.model.position}
         if cfg.model.br4_input != saved.br4_input:
             m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
     resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"],

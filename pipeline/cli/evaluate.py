@@ -81,6 +81,7 @@ def eval_cmd(
     batch_size: Annotated[int, typer.Option(min=1)] = 64,
     workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
     version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
+    position: Annotated[Optional[str], typer.Option(help="Where a KITTI object's location comes from: br4 or fit2d (the 3D box fitted to the 2D box); default: the checkpoint's.")] = None,
     quiet_: Quiet = False,
 ) -> None:
     """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
@@ -91,7 +92,8 @@ def eval_cmd(
     _checked(["Car"], ious, "--iou")
     with fail(), quiet(quiet_):
         result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
-                              workers=default_loader_workers() if workers is None else workers, version=version)
+                              workers=default_loader_workers() if workers is None else workers, version=version,
+                              position=position)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())

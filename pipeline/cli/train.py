@@ -25,6 +25,8 @@ ScheduleChoice = choices("ScheduleChoice", "step", "cosine")
 Br3Choice = choices("Br3Choice", "feat+enc", "enc")
 Br4Choice = choices("Br4Choice", "feat+top", "feat", "feat+enc", "feat+top+box")
 YawChoice = choices("YawChoice", "alpha", "rotation_y")
+PositionChoice = choices("PositionChoice", "br4", "fit2d")
+POSITION_HELP = "Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z) or fit2d (the 3D box of BR-4's size and yaw fitted to the 2D box, Deep3DBox)."
 
 
 Data = Annotated[list[str], typer.Option("--data", help="Shard dataset URL to train on (repeatable; folder, file://, s3://).")]
@@ -140,9 +142,11 @@ def stage2(data: Data, out: Out,
            yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
            depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
            version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2,
+           position: Annotated[PositionChoice, typer.Option(help=POSITION_HELP + " Saved for predict/eval.")] = PositionChoice["br4"],
            quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
-    _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight}, stage=2,
+    _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight, "position": position},
+         stage=2,
          init=str(init), grad_clip=grad_clip, dropout=dropout, cache_features=cache_features, views=views,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
                    val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
@@ -154,6 +158,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
                 out: Annotated[Path, typer.Option("--out", file_okay=False, help="Writes predictions.parquet (and kitti/<frame>.txt).")],
                 batch_size: BatchSize = 64, workers: Workers = None, split: Split = None,
                 version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
+                position: Annotated[Optional[PositionChoice], typer.Option(help=POSITION_HELP + " Default: the checkpoint's.")] = None,
                 quiet_: Quiet = False):
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
@@ -161,6 +166,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
 
     with fail(), quiet(quiet_):
         summary = predict(checkpoint, data, out, batch_size=batch_size, split=split, version=version,
+                          position=position.value if position else None,
                           workers=default_loader_workers() if workers is None else workers)
     for line in describe(summary["datasets"]):
         typer.echo(line)
