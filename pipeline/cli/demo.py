@@ -117,12 +117,12 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
         m = read_version(Store(data))
         return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
 
-    quiet_runs = dict(keep_checkpoints=1)
+    quiet_runs = dict(keep_checkpoints=1)  # and each run saves once, at its end (save_epochs below)
     echo(f"stage 0 (KITTI+SAV): pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
     with quiet(True):  # the steps' progress lines; the trainer still prints first and last epoch
         train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
                           out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16,
-                          log_epochs=backbone_epochs, **quiet_runs))
+                          log_epochs=backbone_epochs, save_epochs=backbone_epochs, **quiet_runs))
     weights = str(runs / "backbone" / "backbone.pt")
     heads = ModelConfig(top_hidden=DEMO_HEAD_WIDTH, target_hidden=DEMO_HEAD_WIDTH)
     jobs = [
@@ -138,7 +138,7 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
         echo(f"{label}: training {name} ({epochs} epochs) ...")
         with quiet(True):
             train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")),
-                              log_epochs=epochs, **quiet_runs, **kw))
+                              log_epochs=epochs, save_epochs=epochs, **quiet_runs, **kw))
         atomic_write(pic / f"loss_{name}.png", (runs / name / "loss.png").read_bytes())
     atomic_write(pic / "loss_backbone.png", (runs / "backbone" / "loss.png").read_bytes())
     for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
