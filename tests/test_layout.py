@@ -8,7 +8,7 @@ from pathlib import Path
 
 from conftest import ROOT
 
-# A package may import itself and packages of a lower rank only (README, "Layout").
+# A package may import itself and packages of a lower rank only (docs/layout.md).
 RANK = {
     "monobev_data": 0, "schemas": 0, "pipeline.errors": 0, "pipeline.storage": 0,
     "pipeline.sources": 1, "pipeline.geometry": 1,

@@ -226,7 +226,9 @@ def _open_checked(store: Store, shard: Shard, fetched: Fetched | None = None):
     else:
         f = open_listed(store, shard.name, block_size=1 << 22)
     size = getattr(f, "size", None)
-    size = store.size(shard.name) if size is None else size
+    if size is None:  # the open file's own size: its name may have moved to the history since
+        size = f.seek(0, io.SEEK_END)
+        f.seek(0)
     if size != shard.bytes:
         f.close()
         raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
