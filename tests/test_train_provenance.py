@@ -166,3 +166,25 @@ def test_a_checkpoint_with_its_tag_and_no_body_is_one_line(shards, tmp_path):
     r = CliRunner().invoke(app, ["predict", "--checkpoint", str(bad), "--data", shards["sav"], "--out", str(tmp_path / "p")])
     assert r.exit_code == 1 and "KeyError" not in r.output and "not a complete checkpoint" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+def test_training_streams_through_the_shard_cache(shards, tmp_path):
+    """--cache-dir: the run keeps every shard and table it read, by sha256, and a second
+    run reads them from there (here with the dataset's shards and tables gone)."""
+    data = tmp_path / "sav"
+    shutil.copytree(shards["sav"], data)
+    cache = tmp_path / "cache"
+    train(cfg(data=[str(data)], out=str(tmp_path / "a"), cache_features=False, cache_dir=str(cache)))
+    manifest = json.loads((data / "manifest.json").read_text())
+    want = {s["sha256"] for s in manifest["shards"]} | {s["table"]["sha256"] for s in manifest["shards"]}
+    assert want <= {p.name for p in cache.iterdir()}
+    shutil.rmtree(data / "shards")
+    shutil.rmtree(data / "tables")
+    train(cfg(data=[str(data)], out=str(tmp_path / "b"), cache_features=False, cache_dir=str(cache)))
+    assert (tmp_path / "b" / "best.pt").is_file()
+
+
+def test_cache_options_are_checked(tmp_path):
+    r = CliRunner().invoke(app, ["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
+                                 "--cache-limit", "0"])
+    assert r.exit_code == 2 and "--cache-limit" in r.output

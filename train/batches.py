@@ -67,6 +67,14 @@ class SampleTransform:
         return out
 
 
+def stream_options(cfg) -> dict:
+    """The trainer config's storage settings, as :func:`open_dataset` takes them."""
+    kw = {"cache_dir": cfg.cache_dir, "prefetch_bytes": cfg.prefetch_bytes}
+    if cfg.cache_limit is not None:
+        kw["cache_limit"] = cfg.cache_limit
+    return kw
+
+
 def steps_per_epoch(ds, world: int, workers: int, batch_size: int) -> int:
     """Full batches every rank can deliver this epoch: the min over ranks, computed alike on
     every rank from the manifest (no communication). Each DataLoader worker batches its own
@@ -87,7 +95,8 @@ class StreamBatches:
         self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p, image_size=cfg.image_size,
                                          appearance=cfg.stage == 0)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
-                               transform=self.transform, images=("front",), version=versions)
+                               transform=self.transform, images=("front",), version=versions,
+                               **stream_options(cfg))
 
     def steps(self, epoch: int) -> int:
         self.ds.set_epoch(epoch)

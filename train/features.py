@@ -41,7 +41,7 @@ from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_document, sha256_file
 
-from .batches import SampleTransform
+from .batches import SampleTransform, stream_options
 from .distributed import all_sum, barrier
 from .model import MonoBEVNet
 from .provenance import data_records
@@ -219,7 +219,8 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     barrier()
     t0 = time.time()
     tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True, image_size=cfg.image_size)
-    ds = open_dataset(urls, split=split, transform=tf, images=("front",), version=[r["version"] for r in records])
+    ds = open_dataset(urls, split=split, transform=tf, images=("front",), version=[r["version"] for r in records],
+                      **stream_options(cfg))
     n_rows = 0
     for view in range(views):
         # view 0 is the crop as stored; later views are augmented (seeded by view and key)

@@ -127,6 +127,10 @@ class TrainConfig:
     augment: bool | None = None  # paper: flip, brightness, contrast, hue/saturation, noise
     augment_p: float = 0.25  # probability of each augmentation (paper)
     shuffle_buffer: int = 1000  # block size of the stream's shuffle
+    cache_dir: str | None = None  # keep verified shards of the data on local disk here, shared by the node's
+    # workers and ranks (open_dataset's cache_dir): epoch 2 and --resume read object storage no more
+    cache_limit: int | None = None  # bytes the cache may hold, least recently used evicted (None: 16 GiB)
+    prefetch_bytes: int | None = None  # per stream, shards fetched ahead (None: 64 MiB from object stores, 0 local)
     workers: int = 0  # DataLoader workers per rank
     seed: int = 0
     resume: bool = False  # continue from RUN_DIR/last.pt at its epoch and step

@@ -59,33 +59,34 @@ MaxSteps = Annotated[int, typer.Option(min=0, help="Stop after this many steps (
 Device = Annotated[str, typer.Option(help="auto|cpu|cuda.")]
 Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version of every --data to read (default: the current one; --resume: the one it started on).")]
 ValVersion = Annotated[Optional[int], typer.Option("--val-version", min=0, help="Dataset version of every --val-data to read (default: as --version).")]
+CacheDir = Annotated[Optional[Path], typer.Option(file_okay=False, help="Keep verified shards of --data/--val-data on local disk here (shared by the node's workers and ranks): epoch 2 and --resume read no object storage.")]
+CacheLimit = Annotated[Optional[int], typer.Option(min=1, help="Bytes --cache-dir may hold, least recently used evicted (default: 16 GiB).")]
+PrefetchBytes = Annotated[Optional[int], typer.Option(min=0, help="Per stream, bytes of shards fetched ahead (default: 64 MiB from object stores, 0 from local folders).")]
 Keep = Annotated[int, typer.Option("--keep-checkpoints", min=1, max=2, help="2: best.pt (weights) and last.pt (resume state); 1: best.pt only (last.pt removed when the run ends).")]
 
 
-def _run(q: bool, model: dict | None = None, **kw) -> None:
+# What the commands pass to the model's config; every other option is a TrainConfig field of
+# the same name (train/trainer.py), so a command's signature is the one place it is spelled.
+MODEL_FIELDS = ("br3_input", "br4_input", "yaw", "depth_loss_weight", "position")
+
+
+def _run(stage: int, options: dict) -> None:
+    """Train with a command's options (its ``locals()``): paths as strings, choices as their
+    values, the model's fields into ModelConfig, the rest into TrainConfig."""
     from monobev_data.train import distributed, trainer
     from monobev_data.train.model import ModelConfig
 
-    def plain(d: dict) -> dict:
-        return {k: (v.value if isinstance(v, Enum) else v) for k, v in d.items()}
-
-    kw = plain(kw)
+    kw = {k: (v.value if isinstance(v, Enum) else str(v) if isinstance(v, Path) else v) for k, v in options.items()}
+    q = kw.pop("quiet_")
+    model = {k: kw.pop(k) for k in MODEL_FIELDS if k in kw}
+    kw["val_data"] = kw["val_data"] or []
     kw["workers"] = default_loader_workers() if kw["workers"] is None else kw["workers"]
     with fail(), quiet(q):
-        cfg = trainer.TrainConfig(model=ModelConfig(**plain(model or {})), **kw)
+        cfg = trainer.TrainConfig(stage=stage, model=ModelConfig(**model), **kw)
         try:
             trainer.train(cfg)
         finally:
             distributed.shutdown()
-
-
-def _common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay, val_data,
-            augment, workers, resume, seed, split, val_split, max_steps, device, version=None, val_version=None,
-            keep_checkpoints=2) -> dict:
-    return dict(version=version, val_version=val_version, keep_checkpoints=keep_checkpoints,data=data, out=str(out), recipe=recipe, epochs=epochs, batch_size=batch_size, optimizer=optimizer, lr=lr,
-                schedule=schedule, lr_step=lr_step, momentum=momentum, weight_decay=weight_decay,
-                val_data=val_data or [], augment=augment, workers=workers, resume=resume, seed=seed, split=split,
-                val_split=val_split, max_steps=max_steps, device=device)
 
 
 @app.command("backbone")
@@ -97,13 +98,10 @@ def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
              grad_clip: GradClip = None, val_data: ValData = None, augment: Augment = None, workers: Workers = None,
              resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
              max_steps: MaxSteps = 0, device: Device = "auto", version: Version = None, val_version: ValVersion = None,
-             keep_checkpoints: Keep = 2, quiet_: Quiet = False):
+             keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
+           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None, quiet_: Quiet = False):
     """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
-    _run(quiet_, stage=0, backbone=backbone, image_size=image_size, grad_clip=grad_clip,
-         backbone_weights=str(backbone_weights) if backbone_weights else None,
-         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
-                   keep_checkpoints))
+    _run(0, locals())
 
 
 @app.command("stage1")
@@ -117,16 +115,11 @@ def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbon
            max_steps: MaxSteps = 0, device: Device = "auto",
            br3_input: Annotated[Br3Choice, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).")] = Br3Choice["feat+enc"],
            init: Annotated[Optional[Path], typer.Option("--init", help="A stage-1 checkpoint to fine-tune (e.g. SAV's, into KITTI's top-view frame); its BR-1, architecture and image size win.")] = None,
-           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2,
+           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
+           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
            quiet_: Quiet = False):
     """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
-    _run(quiet_, model={"br3_input": br3_input}, stage=1, backbone=backbone, image_size=image_size,
-         init=str(init) if init else None,
-         backbone_weights=str(backbone_weights) if backbone_weights else None, grad_clip=grad_clip, dropout=dropout,
-         cache_features=cache_features, views=views, standardize_features=standardize_features,
-         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
-                   keep_checkpoints))
+    _run(1, locals())
 
 
 @app.command("stage2")
@@ -141,16 +134,12 @@ def stage2(data: Data, out: Out,
            br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
            yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
            depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
-           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2,
+           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
+           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
            position: Annotated[PositionChoice, typer.Option(help=POSITION_HELP + " Saved for predict/eval.")] = PositionChoice["br4"],
            quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
-    _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight, "position": position},
-         stage=2,
-         init=str(init), grad_clip=grad_clip, dropout=dropout, cache_features=cache_features, views=views,
-         **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
-                   val_data, augment, workers, resume, seed, split, val_split, max_steps, device, version, val_version,
-                   keep_checkpoints))
+    _run(2, locals())
 
 
 def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
