@@ -21,6 +21,8 @@ runner = CliRunner()
 
 def _run(*args) -> tuple[int, str]:
     r = runner.invoke(app, [str(a) for a in args])
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        return 99, f"{type(r.exception).__name__}: {r.exception}"  # escaped the CLI's error handling
     return r.exit_code, r.output
 
 
@@ -146,3 +148,105 @@ def test_a_sentinel_secret_appears_in_nothing_written_or_printed(tmp_path, monke
     assert len(written) > 4  # manifest, version record, shard, table, rejects
     for blob in written + [s.encode() for s in printed]:
         assert SENTINEL.encode() not in blob
+
+
+# --- item 7: one storage budget per command, botocore's timeouts inside it -----------------
+@pytest.fixture
+def stoppable_s3(monkeypatch):
+    """A moto S3 server in its own process (so ``kill -STOP`` can stall it) with a bucket."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("moto.server")
+    boto3 = pytest.importorskip("boto3")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    for k, v in {"AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+                 "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        monkeypatch.setenv(k, v)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                boto3.client("s3", endpoint_url=endpoint).create_bucket(Bucket="stall")
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        yield proc
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+BUDGET = 2.0
+
+
+def _timed(*args) -> tuple[int, str, float]:
+    import time
+
+    t0 = time.monotonic()
+    code, output = _run(*args)
+    return code, output, time.monotonic() - t0
+
+
+def test_a_stalled_store_fails_each_command_within_its_budget(stoppable_s3, tmp_path):
+    import signal
+
+    src = kitti_tree(tmp_path / "kitti", {f: [car(10, 10, 60, 50)] for f in ("000000", "000001")})
+    code, output = _run("convert", "kitti", src, "s3://stall/ds", "--workers", 1, "--quiet")
+    assert code == 0, output
+    import monobev_data.pipeline.format.stream  # noqa: F401 - imported before the clock runs (torch: seconds)
+
+    os.kill(stoppable_s3.pid, signal.SIGSTOP)  # the server accepts connections and never answers
+    for args in (["verify", "s3://stall/ds"], ["head", "s3://stall/ds", "-n", 1], ["log", "s3://stall/ds"],
+                 ["stats", "s3://stall/ds"], ["convert", "kitti", src, "s3://stall/other", "--workers", 1, "--quiet"]):
+        code, output, took = _timed(*args, "--io-timeout", BUDGET)
+        assert code == 1 and "Traceback" not in output, (args, output)
+        assert _last(output).startswith("error: s3://stall/") and f"gave up after {BUDGET:g} s" in _last(output), (args, output)
+        assert took < 3 * BUDGET + 4, (args, took)  # before: botocore's 60 s read timeout, per operation
+
+
+def test_a_refused_store_waits_one_budget_in_all(tmp_path, monkeypatch):
+    """Every operation of a command draws on one budget: ``head`` gave up after about 3x it."""
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    for k, v in {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        monkeypatch.setenv(k, v)
+    import s3fs  # noqa: F401 - imported before the clock runs
+    import monobev_data.pipeline.format.stream  # noqa: F401
+
+    code, output, took = _timed("head", "s3://nowhere/ds", "--io-timeout", 1.5)
+    assert code == 1 and "gave up after 1.5 s" in _last(output), output
+    assert took < 2 * 1.5 + 1.5
+
+
+@pytest.mark.parametrize("command", ["verify", "head", "log", "stats", "show", "vacuum", "convert kitti", "convert sav"])
+def test_every_storage_command_takes_io_timeout(command):
+    code, output = _run(*command.split(), "-h")
+    assert code == 0 and "--io-timeout" in output, output
+
+
+def test_the_lock_release_never_masks_the_first_error(monkeypatch):
+    from monobev_data.pipeline.format.lock import writer_lock
+    from monobev_data.pipeline.storage.store import Store
+
+    def release_fails(self, name):
+        raise RuntimeError("release failed")
+
+    out = Store("memory://lockmask/ds")
+    monkeypatch.setattr(Store, "rm", release_fails)
+    with pytest.raises(ValueError, match="^the block's own error$"):
+        with writer_lock(out):
+            raise ValueError("the block's own error")
+    with pytest.raises(RuntimeError, match="release failed"):  # after a success it is the error
+        with writer_lock(Store("memory://lockmask/other")):
+            pass

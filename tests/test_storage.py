@@ -5,7 +5,7 @@ import time
 import pytest
 
 from monobev_data.pipeline.storage import store as storage
-from monobev_data.pipeline.storage.store import Store, retry
+from monobev_data.pipeline.storage.store import IoBudget, Store, retry
 
 
 def test_retry_transient_then_success():
@@ -37,7 +37,7 @@ def test_retry_gives_up_within_its_budget_and_never_retries_missing_files():
 
     t0 = time.monotonic()
     with pytest.raises(TimeoutError):
-        retry(down, timeout=0.3, backoff=0.05)
+        retry(down, budget=IoBudget(0.3), backoff=0.05)
     assert 1 + 2 <= len(calls) <= 1 + 4  # 0.05, 0.1 fit in 0.3 s; 0.2 more would not
     assert time.monotonic() - t0 < 2
 
@@ -54,7 +54,7 @@ def test_remote_errors_become_one_oserror_naming_the_url(monkeypatch):
         raise BotocoreLikeError("Could not connect to the endpoint URL: http://127.0.0.1:9/x\nmore")
 
     with pytest.raises(OSError, match=r"^s3://b/x: Could not connect to the endpoint URL: http://127.0.0.1:9/x \(gave up after 0.2 s"):
-        retry(refused, where="s3://b/x", timeout=0.2, backoff=0.05)
+        retry(refused, where="s3://b/x", budget=IoBudget(0.2), backoff=0.05)
 
     class NoCredentialsError(Exception):
         pass
@@ -67,11 +67,10 @@ def test_remote_errors_become_one_oserror_naming_the_url(monkeypatch):
         raise NoCredentialsError("Unable to locate credentials")
 
     with pytest.raises(OSError, match="^s3://b: Unable to locate credentials$"):
-        retry(nocreds, where="s3://b", timeout=5)
+        retry(nocreds, where="s3://b", budget=IoBudget(5))
     assert len(calls) == 1  # never retried: waiting brings no credentials
-    monkeypatch.setenv(storage.IO_TIMEOUT_ENV, "0")
-    with pytest.raises(ValueError, match="MONOBEV_IO_TIMEOUT='0' must be > 0"):
-        retry(lambda: None)
+    with pytest.raises(ValueError, match="io timeout 0 must be a number of seconds > 0"):
+        IoBudget(0)
 
 
 @pytest.mark.parametrize("kind", ["path", "file_url", "memory"])
@@ -113,5 +112,22 @@ def test_permission_errors_fail_at_once():
         raise PermissionError("read-only file system: /out/_lock.json")
 
     with pytest.raises(PermissionError, match="read-only"):
-        retry(read_only, timeout=5)
+        retry(read_only, budget=IoBudget(5))
     assert len(calls) == 1
+
+
+def test_one_budget_bounds_a_run_of_failing_operations_as_a_whole():
+    """Operations that fail one after another share the budget: the second one does not
+    start its own (issue 27 item 7: 'head' waited 3 x the budget against a refused port)."""
+    budget = IoBudget(0.4)
+
+    def refused():
+        raise ConnectionRefusedError("connection refused")
+
+    t0 = time.monotonic()
+    for _ in range(4):
+        with pytest.raises(OSError, match=r"gave up after 0.4 s"):
+            retry(refused, where="s3://b/x", budget=budget, backoff=0.05)
+    assert time.monotonic() - t0 < 0.4 + 0.3
+    retry(lambda: None, budget=budget)  # a success: the next failure has the whole budget again
+    assert budget.left() == 0.4

@@ -78,6 +78,9 @@ def default_loader_workers() -> int:
 
 
 Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: the CPU cores this process may use).")]
+IoTimeout = Annotated[float, typer.Option("--io-timeout", min=0.1, help=(
+    "Seconds the command may wait on storage without progress (retries of refused connections, timeouts, "
+    "a stalled server), over all its operations, before it fails."))]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
 
 

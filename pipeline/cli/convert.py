@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from typing import Annotated, Optional
 
 import typer
@@ -12,8 +11,8 @@ from ..convert.run import Interrupted
 from ..sources.images import DEFAULT_MAX_PIXELS, worker_setup
 from ..sources.discover import DEFAULT_SPLIT
 from ..sources.kitti import LABELED_CLASSES
-from ..storage.store import IO_TIMEOUT_ENV
-from .common import Quiet, Workers, choices, default_workers, fail, new_app, quiet, report
+from ..storage.store import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, Quiet, Workers, choices, default_workers, fail, new_app, quiet, report
 
 app = new_app("Convert a native dataset (KITTI, SAV) into monobev shards.")
 
@@ -38,7 +37,6 @@ RayForwardCredentials = Annotated[bool, typer.Option(
          "shows them to whoever can list its jobs (dashboard, job API). Default: only endpoint, region and timeouts "
          "travel; each node uses its own credentials (instance role, profile, its environment).")]
 BreakLock = Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if another run's lock file is there (that run was killed).")]
-IoTimeout = Annotated[float, typer.Option(min=0.1, help="Seconds one storage operation may keep retrying connection errors before failing.")]
 MaxPixels = Annotated[int, typer.Option(min=1, help="Refuse source frames larger than this (width x height, read from the header before decoding).")]
 Append = Annotated[bool, typer.Option(help="Add SRC's frames to OUT's dataset as a new version (the committed files stay untouched) instead of replacing its shard list.")]
 OnDuplicateChoice = choices("OnDuplicateChoice", "fail", "skip")
@@ -55,20 +53,12 @@ def _classes(text: Optional[str]):
 
 
 def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> None:
-    old = os.environ.get(IO_TIMEOUT_ENV)
-    os.environ[IO_TIMEOUT_ENV] = str(io_timeout)  # read by every Store, in this process and in its workers
-    try:
-        with quiet(quiet_flag), fail():
-            try:
-                rep = fn(src, out, C.Options(**opts), **run)
-            except Interrupted as e:
-                typer.echo(str(e), err=True)
-                raise typer.Exit(130) from None
-    finally:
-        if old is None:
-            os.environ.pop(IO_TIMEOUT_ENV, None)
-        else:
-            os.environ[IO_TIMEOUT_ENV] = old
+    with quiet(quiet_flag), fail():
+        try:
+            rep = fn(src, out, C.Options(**opts), **run, io_timeout=io_timeout)
+        except Interrupted as e:
+            typer.echo(str(e), err=True)
+            raise typer.Exit(130) from None
     report(out, rep, resume=run["resume"])
 
 
@@ -102,7 +92,7 @@ def kitti_cmd(
     ray_address: RayAddress = None,
     ray_forward_credentials: RayForwardCredentials = False,
     break_lock: BreakLock = False,
-    io_timeout: IoTimeout = 10.0,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
     append: Append = False,
     on_duplicate: OnDuplicate = OnDuplicateChoice.fail,
@@ -135,7 +125,7 @@ def sav_cmd(
     ray_address: RayAddress = None,
     ray_forward_credentials: RayForwardCredentials = False,
     break_lock: BreakLock = False,
-    io_timeout: IoTimeout = 10.0,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
     max_pixels: MaxPixels = DEFAULT_MAX_PIXELS,
     append: Append = False,
     on_duplicate: OnDuplicate = OnDuplicateChoice.fail,

@@ -10,8 +10,8 @@ import typer
 from ..format import vacuum as vac
 from ..format import versions as V
 from ..format.verify import verify
-from ..storage.store import Store
-from .common import fail, plural
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
+from .common import IoTimeout, fail, plural
 
 Url = Annotated[str, typer.Argument(help="A shard dataset: folder or URL holding manifest.json.")]
 Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Read this version (default: the current one; `monobev-data log` lists them).")]
@@ -19,10 +19,11 @@ Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Read t
 
 def verify_cmd(url: Url, shallow: Annotated[bool, typer.Option("--shallow", help="Hashes and table rows only; do not read the tars' members.")] = False,
                version: Version = None,
-               repair: Annotated[bool, typer.Option("--repair", help="First finish publishing a commit that a killed run left unfinished.")] = False):
+               repair: Annotated[bool, typer.Option("--repair", help="First finish publishing a commit that a killed run left unfinished.")] = False,
+               io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """Check every shard, table and rejects file against the manifest and its digest; report missing, corrupt and extra files."""
     with fail():
-        rep = verify(url, deep=not shallow, version=version, repair=repair)
+        rep = verify(url, deep=not shallow, version=version, repair=repair, budget=IoBudget(io_timeout))
     if rep.repaired is not None:
         typer.echo(f"repaired: finished publishing version {rep.repaired}", err=True)
     for kind, names in (("missing", rep.missing), ("corrupt", rep.corrupt), ("extra", rep.extra)):
@@ -41,12 +42,13 @@ def verify_cmd(url: Url, shallow: Annotated[bool, typer.Option("--shallow", help
 
 
 def head_cmd(url: Url, n: Annotated[int, typer.Option("-n", min=0, help="How many samples.")] = 5,
-             split: Annotated[Optional[str], typer.Option(help="Only this split.")] = None, version: Version = None):
+             split: Annotated[Optional[str], typer.Option(help="Only this split.")] = None, version: Version = None,
+             io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """Print the first N samples' JSON, one per line (streamed; images are not decoded)."""
     from ..format.stream import open_dataset  # torch: loaded only by the commands that read
 
     with fail():
-        ds = open_dataset(url, split=split, decode=False, images=(), version=version)
+        ds = open_dataset(url, split=split, decode=False, images=(), version=version, io_timeout=io_timeout)
         for i, item in enumerate(ds):
             if i >= n:
                 break
@@ -54,10 +56,10 @@ def head_cmd(url: Url, n: Annotated[int, typer.Option("-n", min=0, help="How man
             typer.echo(json.dumps(json.loads(item[name]), sort_keys=True))
 
 
-def log_cmd(url: Url):
+def log_cmd(url: Url, io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """The dataset's history: one line per version, newest first."""
     with fail():
-        out = Store(url)
+        out = Store(url, IoBudget(io_timeout))
         current = V.version_of(V.read_version(out))
         numbers = V.numbers(out)
         gone = V.vacuumed(out)
@@ -76,7 +78,8 @@ def vacuum_cmd(url: Url,
                keep: Annotated[Optional[int], typer.Option(min=1, help="Keep the newest N versions (the current one included).")] = None,
                older_than: Annotated[Optional[str], typer.Option(help="Keep versions younger than this (e.g. 7d, 12h; units s, m, h, d, w).")] = None,
                yes: Annotated[bool, typer.Option("--yes", help="Delete (without it: list what would be deleted).")] = False,
-               break_lock: Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if a killed run's lock file is there.")] = False):
+               break_lock: Annotated[bool, typer.Option(help="Object stores: take OUT's lock even if a killed run's lock file is there.")] = False,
+               io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """Delete the files of versions no longer kept (a dry run unless --yes). Readers pinned to such a version lose it."""
     if keep is None and older_than is None:
         raise typer.BadParameter("give --keep N and/or --older-than DURATION", param_hint="'--keep'")
@@ -85,7 +88,7 @@ def vacuum_cmd(url: Url,
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="'--older-than'") from None
     with fail():
-        p = vac.vacuum(url, keep, age, delete=yes)
+        p = vac.vacuum(url, keep, age, delete=yes, break_lock=break_lock, budget=IoBudget(io_timeout))
     mb = p.bytes / 1e6
     if not p.dropped:
         typer.echo(f"nothing to vacuum: every version is kept ({', '.join(map(str, p.retained))})")

@@ -17,9 +17,9 @@ from ..geometry import targets as T
 from ..sources import crops, kitti
 from ..sources.discover import read_source
 from ..sources.images import decode_rgb
-from ..storage.store import Store
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from ..viz import frames, plots
-from .common import fail
+from .common import IoTimeout, fail
 from .shards import Version
 
 CANVAS_GREY = 96  # what no stored crop covers, in frames rebuilt from crops
@@ -35,7 +35,7 @@ def _paste(canvas: np.ndarray, crop: np.ndarray, window) -> None:
         canvas[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_AREA)
 
 
-def _canvas_from_crops(url: str, rows: list[dict], version: int | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+def _canvas_from_crops(url: str, rows: list[dict], version: int | None, budget: IoBudget) -> tuple[np.ndarray, np.ndarray | None]:
     """No source frame at hand: each stored crop pasted back into its window on grey.
 
     Returns (frontal (H, W, 3), SAV bird's-eye (H, W, 3) or None). The bird's-eye frame's
@@ -52,7 +52,7 @@ def _canvas_from_crops(url: str, rows: list[dict], version: int | None = None) -
     want = {r["key"]: r for r in rows}
     splits = {r["split"] for r in rows}
     for item in open_dataset(url, splits.pop() if len(splits) == 1 else None, images=("front", "top") if sav else ("front",),
-                             version=version):
+                             version=version, io_timeout=budget.seconds):
         r = want.pop(item["__key__"], None)
         if r is None:
             continue
@@ -73,10 +73,10 @@ def read_predictions(path: Path, keys: set[str]) -> dict[str, dict]:
     return {r["key"]: r for r in table.to_pylist()}
 
 
-def kitti_dontcare(src: str, frame: str) -> list[list[float]]:
+def kitti_dontcare(src: str, frame: str, budget: IoBudget | None = None) -> list[list[float]]:
     """The DontCare boxes (x1, y1, x2, y2) px of frame ``frame`` in the KITTI root ``src``
     (the converter leaves them out of the shards); [] for an SAV folder."""
-    store = Store(src)
+    store = Store(src, budget)
     if not store.isdir(kitti.LABEL_DIR):
         return []
     name = kitti.frame_names(frame)["label"]
@@ -91,35 +91,38 @@ def show_cmd(
     src: Annotated[Optional[str], typer.Option(help="Source folder for the full frames when PATH is a shard dataset.")] = None,
     predictions: Annotated[Optional[Path], typer.Option(exists=True, dir_okay=False, help="predictions.parquet from `predict`: drawn in blue, tagged with the ground truth's object index.")] = None,
     version: Version = None,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
 ):
     """The frontal frame with its 2D boxes beside its bird's-eye view (paper Figs. 6-7):
     the KITTI 80 m x 100 m grid with 3D footprints, or the real SAV bird's-eye frame."""
+    budget = IoBudget(io_timeout)
     with fail():
         bev, note, dontcare = None, "", None
-        if tables.is_dataset(path):
-            table = tables.read_table(path, version=version)
+        if tables.is_dataset(path, budget):
+            table = tables.read_table(path, version=version, budget=budget)
             rows = table.filter(pc.equal(table["frame"], frame)).to_pylist()
             if not rows:
                 raise ValueError(f"{path}: no samples of frame {frame!r}")
             if src:
-                sf = frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None)
+                sf = frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None,
+                                            budget)
                 img = decode_rgb(sf.image, f"{src} frame {frame}")
                 if sf.birdseye is not None:
                     bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
-                dontcare = kitti_dontcare(src, frame)
+                dontcare = kitti_dontcare(src, frame, budget)
             else:
-                img, bev = _canvas_from_crops(path, rows, version)
+                img, bev = _canvas_from_crops(path, rows, version, budget)
                 note = "rebuilt from the stored top crops" if bev is not None else ""
         else:
-            sf = frame_rows_from_source(path, frame)
+            sf = frame_rows_from_source(path, frame, budget=budget)
             rows = sf.rows
             img = decode_rgb(sf.image, f"{path} frame {frame}")
             if sf.birdseye is not None:
                 bev = decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
-            dontcare = kitti_dontcare(path, frame)
+            dontcare = kitti_dontcare(path, frame, budget)
         rows = sorted(rows, key=lambda r: r["object_index"])
         preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None
-        title = f"{frames.dataset_title(rows, frame)} in {path}" + ("" if src or not tables.is_dataset(path) else " (rebuilt from the stored crops)")
+        title = f"{frames.dataset_title(rows, frame)} in {path}" + ("" if src or not tables.is_dataset(path, budget) else " (rebuilt from the stored crops)")
         fig = frames.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note, dontcare=dontcare)
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out)
@@ -134,11 +137,12 @@ def stats_cmd(
     plots_dir: Annotated[Optional[Path], typer.Option("--plots", file_okay=False, help="Write the Figure 4 histograms (per class) here.")] = None,
     split: Annotated[Optional[str], typer.Option(help="Only this split.")] = None,
     version: Version = None,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
 ):
     """Distributions per class (paper Fig. 4: x, y, z, yaw, w, l, h with Eq. 1's window;
     SAV: distance, yaw) and the share of normalised values outside [-1, 1]."""
     with fail():
-        rows = tables.read_table(url, split, columns=STATS_COLUMNS, version=version).to_pylist()
+        rows = tables.read_table(url, split, columns=STATS_COLUMNS, version=version, budget=IoBudget(io_timeout)).to_pylist()
     typer.echo(f"{len(rows)} samples")
     typer.echo(f"{'field':8} {'known':>7} {'outside':>8} {'share':>7}   (normalised values outside [-1, 1])")
     for r in plots.range_report(rows):

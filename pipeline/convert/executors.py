@@ -25,7 +25,7 @@ from ..format import manifest as M
 from ..format.shards import warm_arrow
 from ..sources.images import opencv_fork_safe, worker_setup
 from ..storage.files import canonical_json
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from .plan import Options, Task
 from .tasks import PartResult, TaskResult, assemble, run_part, run_task
 
@@ -90,23 +90,26 @@ def _reporting(sink, every_s: float = 0.25):
             report.flush()
 
 
-def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, sink=None, every_s: float = 0.25) -> dict:
+def task_and_sidecar(src_url: str, out_url: str, task: Task, opts: Options, sink=None, every_s: float = 0.25,
+                     budget: IoBudget | None = None) -> dict:
     """Run one task, then leave its sidecar in the staging area. ``sink(n)``: where progress
-    counts go, at most every ``every_s`` (default: a pool worker's queue, if any)."""
+    counts go, at most every ``every_s`` (default: a pool worker's queue, if any);
+    ``budget``: the command's storage budget (a worker counts its own waits)."""
+    budget = IoBudget() if budget is None else budget
     with _reporting(sink, every_s) as report:
-        result = run_task(src_url, out_url, task, opts, report)
-    return leave_sidecar(Store(out_url), task, opts, result)
+        result = run_task(src_url, out_url, task, opts, report, budget)
+    return leave_sidecar(Store(out_url, budget), task, opts, result)
 
 
-def part_job(src_url: str, out_url: str, task: Task, part: int, opts: Options) -> PartResult:
+def part_job(src_url: str, out_url: str, task: Task, part: int, opts: Options, budget: IoBudget | None = None) -> PartResult:
     """One part of a task in a pool worker (progress through the worker's queue)."""
     with _reporting(None) as report:
-        return run_part(src_url, out_url, task, part, opts, report)
+        return run_part(src_url, out_url, task, part, opts, report, budget)
 
 
 def finish_parts(out: Store, task: Task, opts: Options, parts) -> dict:
     """Write a task's shard from its parts (in the driver, as they arrive), then its sidecar."""
-    return leave_sidecar(out, task, opts, assemble(out.url, task, parts))
+    return leave_sidecar(out, task, opts, assemble(out.url, task, parts, out.budget))
 
 
 def _watch_parent(parent: int) -> None:
@@ -148,7 +151,7 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
     workers uses them all."""
     if workers <= 1 or not todo:
         for t in todo:
-            done(t, leave_sidecar(out, t, opts, run_task(src.url, out.url, t, opts, progress)))
+            done(t, leave_sidecar(out, t, opts, run_task(src.url, out.url, t, opts, progress, out.budget)))
         return
     cut = max(0, len(todo) - workers)
     parted = [t for t in todo[cut:] if len(t.parts) > 1]
@@ -163,8 +166,8 @@ def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: 
         # the first submit forks every worker; the driver itself runs no OpenCV meanwhile
         with opencv_fork_safe(), ProcessPoolExecutor(min(workers, jobs), mp_context=ctx, initializer=_worker_init,
                                                      initargs=(queue, os.getpid())) as pool:
-            whole_futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts): t for t in whole}
-            part_futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts) for i in range(len(t.parts))]
+            whole_futs = {pool.submit(task_and_sidecar, src.url, out.url, t, opts, budget=out.budget): t for t in whole}
+            part_futs = {t: [pool.submit(part_job, src.url, out.url, t, i, opts, out.budget) for i in range(len(t.parts))]
                          for t in parted}
             drain.start()  # the workers are forked by now: threads are safe
             if parted:
@@ -222,11 +225,11 @@ class _RaySink:
         self.counter.add.remote(n)
 
 
-def ray_task(src_url: str, out_url: str, task: Task, opts: Options, counter) -> dict:
+def ray_task(src_url: str, out_url: str, task: Task, opts: Options, counter, budget: IoBudget | None = None) -> dict:
     """:func:`task_and_sidecar` in a Ray worker, set up as pool workers are."""
     worker_setup()
     # an actor call costs more than a pipe write: once a second is enough for a cluster's bar
-    return task_and_sidecar(src_url, out_url, task, opts, _RaySink(counter), every_s=1.0)
+    return task_and_sidecar(src_url, out_url, task, opts, _RaySink(counter), every_s=1.0, budget=budget)
 
 
 def _counter_class(ray):
@@ -262,7 +265,7 @@ def run_ray(src: Store, out: Store, todo: list[Task], opts: Options, workers: in
                  runtime_env={"env_vars": env}, **kwargs)
     counter = _counter_class(ray).remote()
     remote = ray.remote(num_cpus=1, max_retries=3, retry_exceptions=[OSError, ConnectionError])(ray_task)
-    refs = {remote.remote(src.url, out.url, t, opts, counter): t for t in todo}
+    refs = {remote.remote(src.url, out.url, t, opts, counter, out.budget): t for t in todo}
     pending = list(refs)
     try:
         while pending:

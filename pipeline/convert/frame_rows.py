@@ -8,7 +8,7 @@ from typing import NamedTuple
 from ..sources import crops, images, kitti, sav
 from ..sources.discover import read_source, sav_source
 from ..storage.files import bounded_lines
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from .samples import kitti_sample, sav_sample
 
 
@@ -24,11 +24,12 @@ class SourceFrame(NamedTuple):
     birdseye_path: str | None = None
 
 
-def frame_rows_from_source(src: str, frame: str, annotation: str | None = None) -> SourceFrame:
+def frame_rows_from_source(src: str, frame: str, annotation: str | None = None,
+                           budget: IoBudget | None = None) -> SourceFrame:
     """One frame of a KITTI root or an SAV folder (``frame``: a KITTI id, or an SAV frontal
     frame path relative to SRC). ``annotation``: SAV only, the annotation file (relative to
     SRC, a sample's ``source``) to search, instead of every file under SRC."""
-    store = Store(src)
+    store = Store(src, budget)
     if store.isdir(kitti.LABEL_DIR):
         names = kitti.frame_names(frame)
         objs = [o for o in kitti.parse_label_file(read_source(store, names["label"]), store.display(names["label"]))
@@ -39,7 +40,7 @@ def frame_rows_from_source(src: str, frame: str, annotation: str | None = None) 
         rows = [kitti_sample(o, frame=frame, split="source", source=names["label"], image_size=(w, h), P2=P2,
                              window=crops.kitti_window(o.bbox, w, h)) for o in objs]
         return SourceFrame(rows, data)
-    root, files = sav_source(src)
+    root, files = sav_source(src, budget)
     if annotation is not None:
         if annotation not in files:
             raise FileNotFoundError(f"{src}: no annotation file {annotation!r} under it")

@@ -35,7 +35,7 @@ from ..format.tables import CommittedKeys, read_listed
 from ..geometry import targets as T
 from ..sources.discover import DEFAULT_SPLIT, check_split_name, kitti_splits, sav_source
 from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, read_document, sha256_stream
-from ..storage.store import Store
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from .executors import EXECUTORS, run_local, run_ray
 from ..format.lock import writer_lock
 from .plan import Options, Planned, Task, plan_kitti, plan_sav
@@ -68,6 +68,7 @@ class Run:
     append: bool = False
     on_duplicate: str = "fail"  # an append's committed keys: "fail" (refuse) or "skip" (leave those frames out)
     retry_on_conflict: bool = False  # another writer holds OUT or commits first: wait, then commit on top of it
+    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # the command's storage budget (IoBudget), workers included
 
     def __post_init__(self):
         if self.executor not in EXECUTORS:
@@ -404,14 +405,14 @@ def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **r
     bad arguments, before OUT is touched.
     """
     run = Run(**run)
-    src_s = Store(src)
+    src_s = Store(src, IoBudget(run.io_timeout))
     chosen = kitti_splits(src_s, splits, split_files)
 
     def plan(stage, first, dup):
         picked = {s: [f for f in frames if dup is None or dup.keep_frame(f)] for s, frames in chosen.items()}
         return plan_kitti(src_s, picked, opts, stage=stage, first=first)
 
-    return convert("kitti", src_s, Store(out), plan, opts, run,
+    return convert("kitti", src_s, src_s.at(out), plan, opts, run,
                    _command("convert kitti", src, opts, run, splits=sorted(chosen)))
 
 
@@ -420,12 +421,12 @@ def convert_sav(src, out, opts: Options, *, split: str = DEFAULT_SPLIT, **run) -
     (see :func:`convert_kitti`)."""
     run = Run(**run)
     check_split_name(split)
-    root, files = sav_source(str(src))
+    root, files = sav_source(str(src), IoBudget(run.io_timeout))
 
     def plan(stage, first, dup):
         return plan_sav(root, files, split, opts, stage, first=first.get(split, 0),
                         keep=None if dup is None else dup.keep_group)
 
-    return convert("sav", root, Store(out), plan, opts, run,
+    return convert("sav", root, root.at(out), plan, opts, run,
                    _command("convert sav", src, opts, run, splits=[split]))
 

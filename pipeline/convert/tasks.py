@@ -13,7 +13,7 @@ from ..errors import InputError
 from ..format.layout import shard_stem
 from ..format.shards import ShardWriter, encode_sample
 from ..sources import crops, discover, fields, images, kitti, sav
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from .plan import Options, Staged, Task
 from .samples import kitti_sample, sav_sample
 
@@ -54,7 +54,7 @@ class Inputs:
 
     def _staged(self) -> bytes:
         if self._blob is None:
-            self._blob = Store(self._out).read_bytes(self._name)
+            self._blob = self.src.at(self._out).read_bytes(self._name)
         return self._blob
 
     def read(self, name: str, confined: bool = False) -> bytes:
@@ -206,16 +206,18 @@ def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink,
     return dontcare
 
 
-def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None) -> TaskResult:
+def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None,
+             budget: IoBudget | None = None) -> TaskResult:
     """Convert one shard task: its tar and its table, staged (see ``format.manifest``).
 
     Arguments are plain data (URLs, dataclasses), so this runs in any process or on Ray.
     ``report(n)``: called after each frame with the objects it held (progress).
     With ``on_error='fail'`` the first bad input raises :class:`InputError` and nothing
-    of this shard is written.
+    of this shard is written. ``budget``: the storage wait this task may spend (its copy).
     """
     report = report or (lambda n: None)
-    src, out = Inputs(Store(src_url), out_url, task.cache), Store(out_url)
+    budget = IoBudget() if budget is None else budget
+    src, out = Inputs(Store(src_url, budget), out_url, task.cache), Store(out_url, budget)
     reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
     writer = ShardWriter(out, task.split, task.index)
@@ -227,7 +229,8 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None)
     return TaskResult(writer.close(), reject.items, dict(oor), dontcare, writer.etag)
 
 
-def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, report=None) -> PartResult:
+def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, report=None,
+             budget: IoBudget | None = None) -> PartResult:
     """Convert part ``part`` of a task (its ``parts[part]`` units) into memory; the driver
     writes the parts of a shard in order (:func:`assemble`), so the bytes equal
     :func:`run_task`'s."""
@@ -235,16 +238,16 @@ def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, r
     result = PartResult()
     reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
-    result.dontcare = _convert(Inputs(Store(src_url), out_url, task.cache), task.parts[part], task.split, opts, reject,
+    result.dontcare = _convert(Inputs(Store(src_url, budget), out_url, task.cache), task.parts[part], task.split, opts, reject,
                                result, oor, report)
     result.rejects, result.out_of_range = reject.items, dict(oor)
     return result
 
 
-def assemble(out_url: str, task: Task, parts) -> TaskResult:
+def assemble(out_url: str, task: Task, parts, budget: IoBudget | None = None) -> TaskResult:
     """The shard of a task from its parts' results (any iterable, consumed in part order as
     they arrive, so the driver appends while later parts still run)."""
-    writer = ShardWriter(Store(out_url), task.split, task.index)
+    writer = ShardWriter(Store(out_url, budget), task.split, task.index)
     oor: Counter = Counter()
     rejects, dontcare = [], 0
     try:

@@ -97,11 +97,14 @@ def writer_lock(out: Store, *, break_lock: bool = False, wait: bool = False):
             raise _busy(where, _describe(out.read_bytes(LOCK, MAX_DOCUMENT_BYTES)),
                         "if that run is no longer alive, rerun with --break-lock; --retry-on-conflict waits for it")
         time.sleep(POLL_S)
+    ok = False
     try:
         yield
+        ok = True
     finally:
         try:
             out.rm(LOCK)
-        except OSError:
-            if sys.exc_info()[0] is None:
+        except Exception:
+            if ok:
                 raise  # the block succeeded: a lock left behind is worth an error
+            # else the block's own error is the one the user sees, never the release's

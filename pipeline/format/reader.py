@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..storage.store import Store
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from .shards import header_checksum, member_digest, tar_end, tar_headers
 from .tables import checked_table, open_listed
 
@@ -38,15 +38,19 @@ class Shard:
     samples: int
     bytes: int
     table: dict | None  # version 2: the table record (name, bytes, sha256), for member checks
+    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # the storage budget of each read of it
+
+    def store(self) -> Store:
+        return Store(self.url, IoBudget(self.io_timeout))
 
     @property
     def id(self) -> str:
         return f"{self.url}|{self.name}"
 
 
-def shards_of(url: str, manifest: dict, split: str | None = None) -> list[Shard]:
+def shards_of(url: str, manifest: dict, split: str | None = None, io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> list[Shard]:
     """The shards a manifest lists (of one split), in manifest order."""
-    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None)
+    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None, io_timeout)
             for s in manifest["shards"] if split is None or s["split"] == split]
 
 
@@ -55,7 +59,7 @@ def expected_members(shard: Shard) -> dict[str, list] | None:
     order), from its table once that matches the manifest; None for a version 1 shard."""
     if shard.table is None:
         return None
-    return checked_table(Store(shard.url), shard.table, ["key", "members", "member_bytes", "member_crc32"]).to_pydict()
+    return checked_table(shard.store(), shard.table, ["key", "members", "member_bytes", "member_crc32"]).to_pydict()
 
 
 class MalformedTar(ValueError):
@@ -189,7 +193,7 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
     keep = np.ones(shard.samples, bool) if keep is None else keep
     exp = expected_members(shard) if verify else None
     if exp is not None and len(exp["key"]) != shard.samples:
-        raise InputError(Store(shard.url).display(shard.name), None,
+        raise InputError(shard.store().display(shard.name), None,
                          f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
     plan = _plan(exp, shard.bytes) if exp is not None else None
     if plan is None:
@@ -218,7 +222,7 @@ def _open_checked(store: Store, shard: Shard):
 def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan):
     """:func:`read_shard` by the plan, window by window; from a window that differs from
     it, :func:`_read_members` (which re-reads the shard and yields only what is left)."""
-    store = Store(shard.url)
+    store = shard.store()
     wanted = [_wanted(ext, images) for exts in exp["members"] for ext in exts]
     crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
     at, sizes, first, take = plan.at, plan.sizes.tolist(), plan.first, keep.tolist()
@@ -261,7 +265,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
 
 def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None):
     """The member-by-member reader: any tar :class:`TarStream` reads, every header parsed."""
-    store = Store(shard.url)
+    store = shard.store()
     where = store.display(shard.name)
     keep = keep.tolist()
     skip_exts = set()  # image members not wanted: known from the first sample's names

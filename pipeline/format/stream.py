@@ -49,7 +49,7 @@ from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
-from ..storage.store import Store
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from .versions import read_version, shards_digest, version_of
 from .reader import Shard, read_shard, shards_of
 from .tensors import collate as default_collate
@@ -92,16 +92,17 @@ class ShardStream(IterableDataset):
 
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None):
+                 images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None,
+                 io_timeout: float = DEFAULT_IO_TIMEOUT_S):
         self.shards: list[Shard] = []
         self.manifests = []
         versions = [None] * len(urls) if versions is None else list(versions)
         if len(versions) != len(urls):
             raise ValueError(f"{len(versions)} versions for {len(urls)} datasets: give one version per URL")
         for url, version in zip(urls, versions):
-            m = read_version(Store(url), version)
+            m = read_version(Store(url, IoBudget(io_timeout)), version)
             self.manifests.append(m)
-            self.shards += shards_of(url, m, split)
+            self.shards += shards_of(url, m, split, io_timeout)
         self.urls = list(urls)
         if split is not None and not self.shards:
             have = sorted({s for m in self.manifests for s in m["splits"]})
@@ -389,7 +390,8 @@ def merge_states(states: list[dict]) -> dict:
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
-                 images: tuple[str, ...] | None = None, verify: bool = True, version=None) -> ShardStream:
+                 images: tuple[str, ...] | None = None, verify: bool = True, version=None,
+                 io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
@@ -397,8 +399,10 @@ def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int
     verified as strictly; a stream keeps reading the version it opened while newer ones are committed.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     ``verify``: check every member read against its table row (default; see the module docstring).
+    ``io_timeout``: seconds a read may wait on storage without progress (a stalled store fails it).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
-                       decode=decode, images=images, verify=verify, versions=versions)
+                       decode=decode, images=images, verify=verify, versions=versions,
+                       io_timeout=io_timeout)

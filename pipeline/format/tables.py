@@ -12,7 +12,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..errors import InputError
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from .layout import locations
 from .versions import read_version
 
@@ -38,8 +38,8 @@ def read_listed(store: Store, name: str) -> bytes:
     raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
 
 
-def is_dataset(url: str) -> bool:
-    return Store(url).exists("manifest.json")
+def is_dataset(url: str, budget: IoBudget | None = None) -> bool:
+    return Store(url, budget).exists("manifest.json")
 
 
 def checked_table(store: Store, record: dict, columns: list[str] | None = None) -> pa.Table:
@@ -54,10 +54,10 @@ def checked_table(store: Store, record: dict, columns: list[str] | None = None) 
 
 
 def read_table(url: str, split: str | None = None, columns: list[str] | None = None, *,
-               version: int | None = None) -> pa.Table:
+               version: int | None = None, budget: IoBudget | None = None) -> pa.Table:
     """Every listed shard's table of ``version`` (default: the current one), concatenated
     in manifest order (each checked against its sha256 there: a changed table raises InputError)."""
-    store = Store(url)
+    store = Store(url, budget)
     m = read_version(store, version)
     parts = [checked_table(store, s["table"], columns) for s in m["shards"] if split is None or s["split"] == split]
     if not parts:

@@ -17,7 +17,7 @@ import re
 from dataclasses import dataclass, field
 
 from ..storage.files import canonical_json
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from . import commit as K
 from .lock import writer_lock
 from . import layout as L
@@ -72,9 +72,9 @@ def plan(out: Store, keep: int | None, older_than: dt.timedelta | None, now: dt.
 
 
 def vacuum(url: str, keep: int | None = None, older_than: dt.timedelta | None = None, *, delete: bool = False,
-           break_lock: bool = False) -> Plan:
+           break_lock: bool = False, budget: IoBudget | None = None) -> Plan:
     """Plan a vacuum of the dataset at ``url`` and, with ``delete``, carry it out."""
-    out = Store(url)
+    out = Store(url, budget)
     with writer_lock(out, break_lock=break_lock):
         K.roll_forward(out, V.read_version(out) if out.exists(L.MANIFEST) else None)
         p = plan(out, keep, older_than)

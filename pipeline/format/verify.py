@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 
 from ..errors import InputError
 from ..storage.files import RefusedFile, sha256_stream
-from ..storage.store import Store
+from ..storage.store import IoBudget, Store
 from . import commit as K
 from .lock import writer_lock
 from . import layout as L
@@ -109,12 +109,13 @@ def _strays(out: Store, rep: Report, m: dict) -> None:
         rep.uncommitted.append(f"{L.STAGING}/")
 
 
-def verify(url: str, deep: bool = True, version: int | None = None, repair: bool = False) -> Report:
+def verify(url: str, deep: bool = True, version: int | None = None, repair: bool = False,
+           budget: IoBudget | None = None) -> Report:
     """Check ``version`` (None: the current one) of the dataset at ``url``; ``deep``: also
     read every shard through the checking reader (sample counts and keys, every member
     against its table row). ``repair``: first finish publishing a commit a killed run left
-    unfinished (under the writer's lock)."""
-    out = Store(url)
+    unfinished (under the writer's lock). ``budget``: the storage wait allowed (:class:`IoBudget`)."""
+    out = Store(url, budget)
     rep = Report()
     if repair:
         with writer_lock(out):
@@ -141,7 +142,7 @@ def verify(url: str, deep: bool = True, version: int | None = None, repair: bool
                 rep.corrupt.append(f"{table}: {rows} rows, manifest says {s['samples']}")
     _check_rejects(out, rep, m, M.rejects_files(m), at)
     if deep:
-        for shard, s in zip(shards_of(url, m), m["shards"]):
+        for shard, s in zip(shards_of(url, m, io_timeout=out.budget.seconds), m["shards"]):
             if s["name"] in at and s["table"]["name"] in at:
                 try:
                     for _ in read_shard(shard):

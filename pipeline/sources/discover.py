@@ -18,7 +18,7 @@ import re
 
 from ..errors import InputError
 from ..storage.files import RefusedFile
-from ..storage.store import Store, is_url
+from ..storage.store import IoBudget, Store, is_url
 from . import kitti
 
 SAV_PATTERN = ".txt"
@@ -97,7 +97,7 @@ def kitti_splits(src: Store, split_names: list[str] | None, split_files: list | 
         out[name] = kitti.parse_split_list(read_source(src, rel), src.display(rel))
         origin[name] = src.display(rel)
     for p in split_files or []:
-        s = Store(p)
+        s = src.at(p)
         stem = check_split_name(s.root.rsplit("/", 1)[-1].rsplit(".", 1)[0], f"--split-file {p}: split name")
         try:
             data = s.read_bytes("")
@@ -137,17 +137,17 @@ def list_kitti_frames(src: Store) -> list[str]:
     return sorted(n.rsplit("/", 1)[-1][:-4] for n in src.listdir(d) if n.endswith(".txt"))
 
 
-def sav_source(src: str) -> tuple[Store, list[str]]:
+def sav_source(src: str, budget: IoBudget | None = None) -> tuple[Store, list[str]]:
     """(root store, annotation files relative to it, sorted). SRC is a file or a folder.
 
     In a folder, an annotation file that resolves outside it (a symlink) is refused."""
-    s = Store(src)
+    s = Store(src, budget)
     if s.fs.isfile(s.root):
         if is_url(s.url):
             parent, name = s.url.rstrip("/").rsplit("/", 1)
         else:
             parent, name = os.path.dirname(s.root), os.path.basename(s.root)
-        return Store(parent), [name]
+        return s.at(parent), [name]
     if not s.isdir():
         raise FileNotFoundError(f"{src}: no such annotation file or folder")
     files = [n for n in s.find() if n.endswith(SAV_PATTERN) and not n.rsplit("/", 1)[-1].startswith(".")]

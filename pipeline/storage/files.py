@@ -69,7 +69,9 @@ def open_regular(path: str | os.PathLike, where: str | None = None) -> BinaryIO:
             kind = next((k for test, k in _KINDS.items() if test(mode)), "not a plain file")
             raise RefusedFile(where, f"not a regular file ({kind}); only regular files are read")
         os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
+        f = os.fdopen(fd, "rb")
+        f.size = os.fstat(fd).st_size  # as fsspec's files have it
+        return f
     except BaseException:
         os.close(fd)
         raise

@@ -3,7 +3,8 @@
 S3 goes through s3fs with the standard AWS configuration (``AWS_ENDPOINT_URL``,
 credentials, region), so MinIO, S3 and R2 all work. Writes are atomic: locally
 :func:`.files.atomic_write`; on object stores a single upload of a finished local file (an
-object appears whole or not at all). Transient errors are retried with exponential backoff.
+object appears whole or not at all). Transient errors are retried with exponential backoff
+within the command's :class:`IoBudget`, which every Store of the command shares.
 """
 
 from __future__ import annotations
@@ -17,33 +18,57 @@ from fsspec.implementations.local import LocalFileSystem
 
 from .files import MAX_FILE_BYTES, RefusedFile, atomic_write, exclusive_write, open_regular, read_regular
 
-# How long one operation may keep retrying transient errors (connection refused, timeouts,
-# 5xx), in seconds: an unreachable store fails within this budget, not after minutes.
-# MONOBEV_IO_TIMEOUT sets it (the CLI's --io-timeout does), default 10 s.
-IO_TIMEOUT_ENV = "MONOBEV_IO_TIMEOUT"
+# How long a command may wait on storage without progress (connection refused, timeouts,
+# 5xx, a stalled server), in seconds: an unreachable store fails within this, not after
+# minutes. The CLI's --io-timeout sets it.
 DEFAULT_IO_TIMEOUT_S = 10.0
 BACKOFF_S = 0.25
-# botocore's own retries and timeouts, so that ours (and s3fs's few short ones, < 2 s) are
-# the only ones: one attempt each, a connect timeout well inside the budget. The instance-metadata lookup for credentials
-# (AWS_METADATA_SERVICE_*) gets one short attempt unless the user configured it.
-S3_OPTIONS = {"config_kwargs": {"connect_timeout": 3, "read_timeout": 60, "retries": {"max_attempts": 1, "mode": "standard"}},
-              # no cached listings: a file's size and ETag are always the store's, never a stale copy
-              "use_listings_cache": False}
+CONNECT_TIMEOUT_S = 3.0
 _AWS_DEFAULTS = {"AWS_METADATA_SERVICE_TIMEOUT": "1", "AWS_METADATA_SERVICE_NUM_ATTEMPTS": "1"}
 _PERMANENT = (RefusedFile, FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
-def io_timeout() -> float:
-    text = os.environ.get(IO_TIMEOUT_ENV)
-    if text is None:
-        return DEFAULT_IO_TIMEOUT_S
-    try:
-        value = float(text)
-    except ValueError:
-        raise ValueError(f"{IO_TIMEOUT_ENV}={text!r} is not a number of seconds") from None
-    if not value > 0:
-        raise ValueError(f"{IO_TIMEOUT_ENV}={text!r} must be > 0 seconds")
-    return value
+class IoBudget:
+    """How long a command waits on storage without progress, over all its operations.
+
+    The clock starts with the first attempt that fails and stops at the next success: an
+    operation that fails retries only within what is left, so ten failing operations in a
+    row wait ``seconds`` in all, not ten times that. Plain data (pickled to pool workers and
+    Ray tasks, which each count their own waits from a fresh copy)."""
+
+    def __init__(self, seconds: float = DEFAULT_IO_TIMEOUT_S):
+        if not (isinstance(seconds, (int, float)) and seconds > 0):
+            raise ValueError(f"io timeout {seconds!r} must be a number of seconds > 0")
+        self.seconds = float(seconds)
+        self.stalled_since: float | None = None
+
+    def __getstate__(self):
+        return {"seconds": self.seconds, "stalled_since": None}  # another process: its own clock
+
+    def failed(self, attempt_started: float) -> None:
+        if self.stalled_since is None:
+            self.stalled_since = attempt_started
+
+    def progressed(self) -> None:
+        self.stalled_since = None
+
+    def left(self, now: float | None = None) -> float:
+        if self.stalled_since is None:
+            return self.seconds
+        return self.seconds - ((time.monotonic() if now is None else now) - self.stalled_since)
+
+
+def s3_options(budget: IoBudget) -> dict:
+    """s3fs options: botocore's own retries off and its timeouts inside the budget, so that
+    ours are the only retries and a stalled server ends an attempt within the budget. The
+    instance-metadata lookup for credentials (AWS_METADATA_SERVICE_*) gets one short attempt
+    unless the user configured it."""
+    return {"config_kwargs": {"connect_timeout": min(CONNECT_TIMEOUT_S, budget.seconds), "read_timeout": budget.seconds,
+                              "retries": {"max_attempts": 1, "mode": "standard"}},
+            # no cached listings: a file's size and ETag are always the store's, never a stale copy
+            "use_listings_cache": False,
+            # part of s3fs's instance-cache key: a changed endpoint never reuses an old client
+            "endpoint_url": os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")}
 
 
 def _transient(exc: BaseException) -> bool:
@@ -57,7 +82,7 @@ def _transient(exc: BaseException) -> bool:
 
 def _like(e: BaseException, message: str) -> OSError:
     """An error of ``e``'s kind (FileNotFoundError stays one) carrying ``message``."""
-    if isinstance(e, OSError):
+    if isinstance(e, OSError) and type(e).__module__ == "builtins":  # botocore's take other arguments
         try:
             return type(e)(message)
         except TypeError:  # a subclass with another signature
@@ -68,26 +93,30 @@ def _like(e: BaseException, message: str) -> OSError:
     return OSError(message)
 
 
-def retry(fn, *args, where: str = "", timeout: float | None = None, backoff: float = BACKOFF_S, **kwargs):
-    """Call ``fn``; retry transient errors with exponential backoff for at most ``timeout``
-    seconds (default :func:`io_timeout`). A failure that is not already an ``OSError`` or
+def retry(fn, *args, where: str = "", budget: IoBudget | None = None, backoff: float = BACKOFF_S, **kwargs):
+    """Call ``fn``; retry transient errors with exponential backoff within ``budget`` (what
+    is left of it: see :class:`IoBudget`). A failure that is not already an ``OSError`` or
     ``ValueError`` (botocore's, aiohttp's) is re-raised as ``OSError("<where>: <reason>")``,
     so every storage failure reaches the user as one line naming the file or URL."""
-    budget = io_timeout() if timeout is None else timeout
-    deadline = time.monotonic() + budget
+    budget = IoBudget() if budget is None else budget
     attempt = 0
     while True:
+        started = time.monotonic()
         try:
-            return fn(*args, **kwargs)
+            out = fn(*args, **kwargs)
+            budget.progressed()
+            return out
         except BaseException as e:  # noqa: BLE001 - re-raised unless transient
             wait = backoff * 2**attempt
-            if not _transient(e) or time.monotonic() + wait > deadline:
+            if _transient(e):
+                budget.failed(started)
+            if not _transient(e) or budget.left() < wait:
                 if isinstance(e, ValueError) or not isinstance(e, Exception):
                     raise
                 reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-                if isinstance(e, OSError) and (not where or where in reason or "/" in reason):
-                    raise  # already names its file
-                gave_up = f" (gave up after {budget:g} s; --io-timeout sets it)" if _transient(e) else ""
+                if isinstance(e, OSError) and (not where or where in reason or ("/" in reason and not _transient(e))):
+                    raise  # already names its file (a transient one gets the budget's note too)
+                gave_up = f" (gave up after {budget.seconds:g} s; --io-timeout sets it)" if _transient(e) else ""
                 raise _like(e, f"{where or 'storage'}: {reason}{gave_up}") from e
             time.sleep(wait)
             attempt += 1
@@ -111,20 +140,28 @@ class Store:
     with an error naming the file as the user would type it (:meth:`display`).
     """
 
-    def __init__(self, url):
+    def __init__(self, url, budget: IoBudget | None = None):
         url = str(url)
+        self.budget = IoBudget() if budget is None else budget
         if is_url(url):
             options = {}
-            if url.startswith(("s3://", "s3a://")):
-                options = S3_OPTIONS
+            s3 = url.startswith(("s3://", "s3a://"))
+            if s3:
+                options = s3_options(self.budget)
                 for k, v in _AWS_DEFAULTS.items():
                     os.environ.setdefault(k, v)
             self.fs, root = fsspec.core.url_to_fs(url, **options)
+            if s3:
+                self.fs.retries = 1  # s3fs's own retry loop would repeat a stalled read: ours bound it
         else:
             self.fs, root = LocalFileSystem(), os.path.abspath(url)
         self.local = isinstance(self.fs, LocalFileSystem)
         self.root = root.rstrip("/")
         self.url = url
+
+    def at(self, url) -> "Store":
+        """Another location of the same command: it shares this store's budget."""
+        return Store(url, self.budget)
 
     def __repr__(self) -> str:
         return f"Store({self.url!r})"
@@ -138,7 +175,7 @@ class Store:
         return f"{base}/{name}" if name else base
 
     def _retry(self, fn, name: str, *args, **kwargs):
-        return retry(fn, *args, where=self.display(name), **kwargs)
+        return retry(fn, *args, where=self.display(name), budget=self.budget, **kwargs)
 
     # reads ---------------------------------------------------------------------------
     def exists(self, name: str) -> bool:
