@@ -229,7 +229,8 @@ def test_a_refused_store_waits_one_budget_in_all(tmp_path, monkeypatch):
     assert took < 2 * 1.5 + 1.5
 
 
-@pytest.mark.parametrize("command", ["verify", "head", "log", "stats", "show", "vacuum", "convert kitti", "convert sav"])
+@pytest.mark.parametrize("command", ["verify", "head", "log", "stats", "show", "vacuum", "convert kitti", "convert sav",
+                                     "train backbone", "train stage1", "train stage2", "predict", "eval"])
 def test_every_storage_command_takes_io_timeout(command):
     code, output = _run(*command.split(), "-h")
     assert code == 0 and "--io-timeout" in output, output

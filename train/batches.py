@@ -87,7 +87,7 @@ class StreamBatches:
         self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p, image_size=cfg.image_size,
                                          appearance=cfg.stage == 0)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
-                               transform=self.transform, images=("front",))
+                               transform=self.transform, images=("front",), io_timeout=cfg.io_timeout)
 
     def steps(self, epoch: int) -> int:
         self.ds.set_epoch(epoch)

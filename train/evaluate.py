@@ -13,20 +13,21 @@ import pyarrow.parquet as pq
 
 from monobev_data.pipeline.eval import kitti_eval, top_view
 from monobev_data.pipeline.eval.kitti_files import json_safe, load_frames, read_annos
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.format import tables
 
 from .predict import predict
 
 
 def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, ious=top_view.TOP_IOUS, batch_size: int = 64,
-                 workers: int = 0, split: str | None = None) -> dict:
+                 workers: int = 0, split: str | None = None, io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> dict:
     """Predict with ``checkpoint`` over ``data_urls`` into ``out_dir``, then measure.
 
     Returns ``{"rows", "errors", "stage", "objects"}``; rows share eval-kitti's format,
     with ``metric: "top"`` rows also carrying ``hit_rate``.
     """
     out = Path(out_dir)
-    info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split)
+    info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split, io_timeout=io_timeout)
     preds = {r["key"]: r for r in pq.read_table(out / "predictions.parquet").to_pylist()}
     samples = [r for u in data_urls for r in tables.read_table(str(u), split).to_pylist() if r["key"] in preds]
     rows = [{**s, **{k: v for k, v in preds[s["key"]].items() if k.startswith(("pred_", "top_iou"))}} for s in samples]

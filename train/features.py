@@ -215,7 +215,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     barrier()
     t0 = time.time()
     tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True, image_size=cfg.image_size)
-    ds = open_dataset(urls, split=split, transform=tf, images=("front",))
+    ds = open_dataset(urls, split=split, transform=tf, images=("front",), io_timeout=cfg.io_timeout)
     n_rows = 0
     for view in range(views):
         # view 0 is the crop as stored; later views are augmented (seeded by view and key)

@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader
 
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
 from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
 from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, alpha_from_rotation, decode_target, top_box_to_metres
@@ -73,7 +74,7 @@ def kitti_line(cls: str, truncated: float, occluded: int, alpha: float, bbox, hw
 
 
 def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
-            device: str = "auto", kitti_frames=None) -> dict:
+            device: str = "auto", kitti_frames=None, io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> dict:
     """Run ``checkpoint`` over every sample of ``data_urls``; write the files the module
     docstring lists. Returns {objects, frames, stage, parquet, kitti_dir or None}."""
     ck = load_checkpoint(checkpoint)
@@ -87,7 +88,8 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
-    ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",))
+    ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",),
+                      io_timeout=io_timeout)
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad(), progress.bar("predict", len(ds), "object") as bar:

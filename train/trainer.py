@@ -51,6 +51,7 @@ import torch
 
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import merge_states
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json
 from monobev_data.pipeline.viz.plots import loss_curves
 
@@ -132,6 +133,7 @@ class TrainConfig:
     save_every: int = 0  # also save last.pt every N steps (mid-epoch resume); 0: epoch ends only
     save_epochs: int = 0  # epochs between epoch-end saves of last.pt/best.pt (and the last epoch); 0: ~20 per run
     device: str = "auto"  # auto: cuda if available, else cpu
+    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # seconds a read may wait on storage without progress (--io-timeout)
     model: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self):

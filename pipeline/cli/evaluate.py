@@ -17,7 +17,8 @@ import typer
 from ..eval import kitti_eval, top_view
 from ..eval.kitti_files import json_safe, load_frames, markdown_table
 from ..storage.files import atomic_write, pretty_json
-from .common import Quiet, default_loader_workers, fail, quiet
+from ..storage.store import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, Quiet, default_loader_workers, fail, quiet
 
 
 def _list(text: str, what: str, conv) -> list:
@@ -80,6 +81,7 @@ def eval_cmd(
     iou: Annotated[str, typer.Option("--iou", help="IoU thresholds, comma-separated.")] = "0.5,0.75,0.9",
     batch_size: Annotated[int, typer.Option(min=1)] = 64,
     workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
     quiet_: Quiet = False,
 ) -> None:
     """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
@@ -89,7 +91,7 @@ def eval_cmd(
     _checked(["Car"], ious, "--iou")
     with fail(), quiet(quiet_):
         result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
-                              workers=default_loader_workers() if workers is None else workers)
+                              workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())

@@ -13,7 +13,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import Quiet, choices, default_loader_workers, fail, new_app, quiet
+from ..storage.store import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app, quiet
 
 app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
@@ -90,9 +91,10 @@ def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
              lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
              grad_clip: GradClip = None, val_data: ValData = None, augment: Augment = None, workers: Workers = None,
              resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
-             max_steps: MaxSteps = 0, device: Device = "auto", quiet_: Quiet = False):
+             max_steps: MaxSteps = 0, device: Device = "auto", io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
+             quiet_: Quiet = False):
     """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
-    _run(quiet_, stage=0, backbone=backbone, image_size=image_size, grad_clip=grad_clip,
+    _run(quiet_, io_timeout=io_timeout, stage=0, backbone=backbone, image_size=image_size, grad_clip=grad_clip,
          backbone_weights=str(backbone_weights) if backbone_weights else None,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
                    val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
@@ -108,9 +110,9 @@ def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbon
            resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
            max_steps: MaxSteps = 0, device: Device = "auto",
            br3_input: Annotated[Br3Choice, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).")] = Br3Choice["feat+enc"],
-           quiet_: Quiet = False):
+           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
-    _run(quiet_, model={"br3_input": br3_input}, stage=1, backbone=backbone, image_size=image_size,
+    _run(quiet_, io_timeout=io_timeout, model={"br3_input": br3_input}, stage=1, backbone=backbone, image_size=image_size,
          backbone_weights=str(backbone_weights) if backbone_weights else None, grad_clip=grad_clip, dropout=dropout,
          cache_features=cache_features, views=views, standardize_features=standardize_features,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
@@ -129,9 +131,9 @@ def stage2(data: Data, out: Out,
            br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
            yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
            depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
-           quiet_: Quiet = False):
+           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
-    _run(quiet_, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight}, stage=2,
+    _run(quiet_, io_timeout=io_timeout, model={"br4_input": br4_input, "yaw": yaw, "depth_loss_weight": depth_loss_weight}, stage=2,
          init=str(init), grad_clip=grad_clip, dropout=dropout, cache_features=cache_features, views=views,
          **_common(data, out, recipe, epochs, batch_size, optimizer, lr, schedule, lr_step, momentum, weight_decay,
                    val_data, augment, workers, resume, seed, split, val_split, max_steps, device))
@@ -140,11 +142,12 @@ def stage2(data: Data, out: Out,
 def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
                 data: Annotated[list[str], typer.Option("--data", help="Shard dataset URL to predict on (repeatable).")],
                 out: Annotated[Path, typer.Option("--out", file_okay=False, help="Writes predictions.parquet (and kitti/<frame>.txt).")],
-                batch_size: BatchSize = 64, workers: Workers = None, split: Split = None, quiet_: Quiet = False):
+                batch_size: BatchSize = 64, workers: Workers = None, split: Split = None,
+                io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
 
     with fail(), quiet(quiet_):
         summary = predict(checkpoint, data, out, batch_size=batch_size, split=split,
-                          workers=default_loader_workers() if workers is None else workers)
+                          workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")
