@@ -33,7 +33,7 @@ def bench(tmp_path_factory):
 def test_bench_json_written(bench):
     result, out = bench
     data = json.loads((out / "bench.json").read_text())
-    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append"}
+    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append", "eval_memory"}
     for k in ("platform", "cpu_count", "python", "torch"):
         assert k in data["machine"]
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])

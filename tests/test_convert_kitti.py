@@ -245,12 +245,12 @@ class InProcess:
     def __exit__(self, *a):
         return False
 
-    def submit(self, fn, *args):
+    def submit(self, fn, *args, **kw):
         from concurrent.futures import Future
 
         self.submitted.append((fn.__name__, self.n))
         f = Future()
-        f.set_result(fn(*args))
+        f.set_result(fn(*args, **kw))
         return f
 
     def shutdown(self, wait=True):

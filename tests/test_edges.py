@@ -251,3 +251,32 @@ def test_the_lock_release_never_masks_the_first_error(monkeypatch):
     with pytest.raises(RuntimeError, match="release failed"):  # after a success it is the error
         with writer_lock(Store("memory://lockmask/other")):
             pass
+
+
+# --- item 12: eval-kitti parses result files as a stream --------------------------------
+def test_result_files_are_parsed_as_a_stream_of_packed_rows(tmp_path):
+    import io
+
+    import numpy as np
+
+    from monobev_data.pipeline.eval.kitti_eval import Annos
+    from monobev_data.pipeline.sources.kitti import iter_label_file
+
+    line = b"Car -1 -1 0.10 10.00 20.00 90.00 70.00 1.50 1.60 3.90 1.00 1.60 20.00 -1.55 0.9\n"
+    a = Annos.from_objects(iter_label_file(io.BytesIO(line * 3 + b"\n" + line.replace(b"0.9\n", b"0.5\r")), "r.txt", result=True))
+    assert len(a) == 4 and a.bbox.shape == (4, 4) and a.location.shape == (4, 3)  # a generator, consumed once
+    assert np.allclose(a.score, [0.9, 0.9, 0.9, 0.5]) and list(a.name) == ["Car"] * 4
+    bad = line * 2 + b"Car 1 2\n"
+    with pytest.raises(Exception, match=r"^r\.txt:3: expected 16 fields, got 3$"):
+        Annos.from_objects(iter_label_file(io.BytesIO(bad), "r.txt", result=True))
+
+
+def test_eval_kitti_refuses_a_result_file_that_is_a_fifo(tmp_path):
+    gt, pred = tmp_path / "label_2", tmp_path / "pred"
+    gt.mkdir()
+    pred.mkdir()
+    (gt / "000000.txt").write_text(car(10, 10, 60, 50) + "\n")
+    os.mkfifo(pred / "000000.txt")
+    code, output = _run("eval-kitti", gt, pred, "--out", tmp_path / "res.json")
+    assert code == 1 and "Traceback" not in output
+    assert _last(output) == f"error: {pred}/000000.txt: not a regular file (a FIFO); only regular files are read"

@@ -36,13 +36,14 @@ Reproduced on ``../shared/data/kitti_devkit_case`` (tests/test_kitti_eval.py).
 
 from __future__ import annotations
 
+from array import array
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from ..geometry import iou as _iou
-from ..sources.kitti import DIFFICULTY_LEVELS, DIFFICULTY_NAMES, KittiObject
+from ..sources.kitti import CLASSES, DIFFICULTY_LEVELS, DIFFICULTY_NAMES, KittiObject
 
 EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist", "Van", "Person_sitting", "Truck")
 # The devkit's first ("official") overlap set, same for bbox, bev and 3d
@@ -62,6 +63,9 @@ DEFAULT_PROTOCOL = "devkit"
 def check_protocol(protocol: str) -> None:
     if protocol not in PROTOCOLS:
         raise ValueError(f"protocol {protocol!r} is unknown (allowed: {', '.join(PROTOCOLS)})")
+
+
+_CLASS_NAMES = {c: c for c in CLASSES}
 
 
 @dataclass(frozen=True)
@@ -84,19 +88,21 @@ class Annos:
     score: np.ndarray
 
     @classmethod
-    def from_objects(cls, objs: Sequence[KittiObject]) -> "Annos":
-        f = lambda get, shape: np.array([get(o) for o in objs], dtype=np.float64).reshape(shape)  # noqa: E731
-        return cls(
-            name=np.array([o.cls for o in objs], dtype=object),
-            truncated=f(lambda o: o.truncated, (-1,)),
-            occluded=np.array([o.occluded for o in objs], dtype=np.int64),
-            alpha=f(lambda o: o.alpha, (-1,)),
-            bbox=f(lambda o: o.bbox, (-1, 4)),
-            dimensions_hwl=f(lambda o: o.dimensions_hwl, (-1, 3)),
-            location=f(lambda o: o.location, (-1, 3)),
-            rotation_y=f(lambda o: o.rotation_y, (-1,)),
-            score=f(lambda o: 0.0 if o.score is None else o.score, (-1,)),
-        )
+    def from_objects(cls, objs: Iterable[KittiObject]) -> "Annos":
+        """Any iterable, consumed once (a stream of a result file's lines): each object
+        becomes 14 packed floats at once, never a list of Python objects."""
+        names, occluded, v = [], array("q"), array("d")
+        for o in objs:
+            names.append(_CLASS_NAMES.get(o.cls, o.cls))  # one shared str per class
+            occluded.append(o.occluded)
+            v.extend((o.truncated, o.alpha, *o.bbox, *o.dimensions_hwl, *o.location, o.rotation_y,
+                      0.0 if o.score is None else o.score))
+        a = np.frombuffer(v, dtype=np.float64).reshape(-1, 14) if v else np.zeros((0, 14))  # a view: no copy
+        name = np.empty(len(names), dtype=object)
+        name[:] = names
+        occ = np.frombuffer(occluded, dtype=np.int64) if occluded else np.zeros(0, np.int64)
+        return cls(name=name, truncated=a[:, 0], occluded=occ, alpha=a[:, 1], bbox=a[:, 2:6], dimensions_hwl=a[:, 6:9], location=a[:, 9:12],
+                   rotation_y=a[:, 12], score=a[:, 13])
 
     def __len__(self) -> int:
         return len(self.name)

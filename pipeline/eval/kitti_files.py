@@ -6,8 +6,8 @@ import math
 from pathlib import Path
 
 from . import kitti_eval
-from ..sources.kitti import LABEL_DIR, parse_label_file
-from ..storage.files import read_regular
+from ..sources.kitti import LABEL_DIR, iter_label_file
+from ..storage.files import open_regular
 
 
 def label_dir(gt_dir: Path) -> Path:
@@ -23,11 +23,13 @@ def label_dir(gt_dir: Path) -> Path:
 
 
 def read_annos(path: Path, *, result: bool = False) -> kitti_eval.Annos:
-    """One label (or result) file as Annos; a missing result file means no detections."""
+    """One label (or result) file as Annos, parsed as a stream (memory: the arrays, not the
+    file); a missing result file means no detections."""
     path = Path(path)
-    if result and not path.is_file():
+    if result and not path.exists():  # a FIFO or a folder there is refused below, not taken for none
         return kitti_eval.Annos.from_objects([])
-    return kitti_eval.Annos.from_objects(parse_label_file(read_regular(path), str(path), result=result))
+    with open_regular(path) as f:
+        return kitti_eval.Annos.from_objects(iter_label_file(f, str(path), result=result))
 
 
 def load_frames(gt_dir: Path, pred_dir: Path, frames: list[str] | None = None):

@@ -12,8 +12,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from collections.abc import Iterator
+from typing import BinaryIO
+
 from ..errors import InputError
-from .fields import finite_floats, text_lines
+from ..storage.files import bounded_lines
+from .fields import decode_line, finite_floats, text_lines
 
 # The object benchmark's layout below its root (posix, relative to SRC).
 IMAGE_DIR, LABEL_DIR, CALIB_DIR = "training/image_2", "training/label_2", "training/calib"
@@ -98,6 +102,19 @@ def parse_label_file(data: bytes | str, path: str = "<label>", *, result: bool =
     """Every non-blank line of a label file, its bytes as read or its text (an empty file
     is valid: no objects). Decoding follows :func:`.fields.text_lines`."""
     return [parse_label_line(ln, path, i, result=result) for i, ln in enumerate(text_lines(data, path)) if ln.strip()]
+
+
+def iter_label_file(f: BinaryIO, path: str = "<label>", *, result: bool = False) -> Iterator[KittiObject]:
+    """:func:`parse_label_file` of a binary stream, one line at a time (a result file of
+    millions of detections is never held whole; each line at most the line cap)."""
+    i = 0
+    for raw in bounded_lines(f, path):
+        # a bare '\r' breaks a line too, as in text_lines (readline splits at '\n' only)
+        for part in raw.splitlines() if b"\r" in raw.rstrip(b"\r\n") else (raw,):
+            ln = decode_line(part, path, i + 1)
+            if ln.strip():
+                yield parse_label_line(ln, path, i, result=result)
+            i += 1
 
 
 def parse_calib(data: bytes | str, path: str = "<calib>") -> dict[str, list[float]]:

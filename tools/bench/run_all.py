@@ -30,6 +30,7 @@ QUICK = {  # minimal sizes (the smoke test)
     "train": "--samples 32 --cache-epochs 1 --workers 0",
     "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
     "append": "--frames 4 --base-samples 2000 --history 2 --repeats 1 --workers 1",
+    "eval_memory": "--lines 2000,8000",
 }
 
 
@@ -96,19 +97,23 @@ def summarize(results: dict) -> list[dict]:
     for r in results.get("memory", {}).get("rows", []):
         rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
                      "goal": r["goal"], "met": r["met"]})
+    for r in results.get("eval_memory", {}).get("rows", []):
+        rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
+                     "goal": r["goal"], "met": r["met"]})
     return rows
 
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
-    ap.add_argument("--only", default="convert,stream,train,memory,append")
+    ap.add_argument("--only", default="convert,stream,train,memory,append,eval_memory")
     ap.add_argument("--quick", action="store_true", help="minimal sizes (smoke run; ratios mean little)")
     for name in QUICK:
         ap.add_argument(f"--{name}", default="", help=f"extra flags for the {name} benchmark (quoted)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py"}
+    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py",
+            "eval_memory": "eval_memory.py"}
     results, seconds = {}, {}
     info = machine()
     for name in a.only.split(","):
