@@ -5,6 +5,7 @@ it: one line, exit 1, no traceback (docs/reliability.md)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -280,3 +281,100 @@ def test_eval_kitti_refuses_a_result_file_that_is_a_fifo(tmp_path):
     code, output = _run("eval-kitti", gt, pred, "--out", tmp_path / "res.json")
     assert code == 1 and "Traceback" not in output
     assert _last(output) == f"error: {pred}/000000.txt: not a regular file (a FIFO); only regular files are read"
+
+
+# --- item 11: Ctrl-C at start-up, SIGTERM ----------------------------------------------------
+_CTRL_C_DURING_IMPORTS = """
+import builtins
+real = builtins.__import__
+def hook(name, *a, **k):
+    if name.startswith("pyarrow"):
+        raise KeyboardInterrupt  # as if Ctrl-C landed while the command's modules load
+    return real(name, *a, **k)
+builtins.__import__ = hook
+from monobev_data.pipeline.cli import main
+main()
+"""
+
+
+def test_ctrl_c_during_start_up_is_one_line():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _CTRL_C_DURING_IMPORTS, "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 130 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip() == "interrupted while starting: nothing was done"
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(FileNotFoundError):
+            out |= {int(c) for c in (task / "children").read_text().split()}
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+def test_sigterm_stops_the_convert_workers_within_a_second(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from builders import sav_folder, sav_line
+
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(60) for v in range(3)]
+    src = sav_folder(tmp_path / "src", lines, size=(320, 180))
+    p = subprocess.Popen([sys.executable, "-m", "monobev_data", "convert", "sav", str(src), str(tmp_path / "out"),
+                          "--shard-size", "9", "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        workers: set[int] = set()
+        while len(workers) < 2 and p.poll() is None and time.monotonic() < deadline:
+            workers = _children(p.pid)
+            time.sleep(0.05)
+        assert p.poll() is None and len(workers) >= 2, "the run ended before its workers could be seen"
+        time.sleep(0.3)  # the workers are converting
+        p.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        while any(_alive(w) for w in workers) and time.monotonic() - t0 < 5:
+            time.sleep(0.02)
+        took = time.monotonic() - t0
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert took < 1.5, took  # before: the driver died and its workers ran on for seconds
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].rsplit("\r", 1)[-1].startswith("interrupted: ")
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EFBIG"])
+def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeypatch, code):
+    import errno
+
+    from monobev_data.pipeline.storage import files
+
+    real = files.HashingWriter.write
+
+    def write(self, b):
+        if self.size + len(b) > 4000:  # the disk fills up during the first shard
+            raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)))
+        return real(self, b)
+
+    monkeypatch.setattr(files.HashingWriter, "write", write)
+    src = kitti_tree(tmp_path / "kitti", {f: [car(10, 10, 60, 50)] for f in ("000000", "000001")})
+    out = tmp_path / "out"
+    code_, output = _run("convert", "kitti", src, out, "--workers", 1, "--quiet")
+    assert code_ == 1 and "Traceback" not in output
+    assert _last(output) == (f"error: [Errno {getattr(errno, code)}] {os.strerror(getattr(errno, code))}: "
+                             f"'{out}/_staging/shards/train-000000.tar'")
+    assert not (out / "manifest.json").exists()
+    assert [p.name for p in out.rglob("*.tmp-*")] == []  # the partial shard is not left taking the space

@@ -6,12 +6,18 @@ command body: ``monobev-data --help`` and ``convert`` then start without loading
 
 from __future__ import annotations
 
-import typer
+import sys
 
-from monobev_data import __version__
+try:  # the imports are most of a start-up: Ctrl-C there is one line too, not a traceback
+    import typer
 
-from . import convert, demo, evaluate, shards, synth, train, viz
-from .common import new_app, tidy_help
+    from monobev_data import __version__
+
+    from . import convert, demo, evaluate, shards, synth, train, viz
+    from .common import new_app, tidy_help
+except KeyboardInterrupt:
+    sys.stderr.write("interrupted while starting: nothing was done\n")
+    raise SystemExit(130) from None
 
 app = new_app("monobev-data: KITTI and SAV into streamable shards, synthetic scenes, training, evaluation.",
               add_completion=False)
@@ -74,4 +80,9 @@ def command():
 
 
 def main() -> None:
-    command()(prog_name="monobev-data")
+    try:
+        cmd = command()
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted while starting: nothing was done\n")
+        raise SystemExit(130) from None
+    cmd(prog_name="monobev-data")  # click: Ctrl-C in a command is one line ("Aborted!") or the command's own

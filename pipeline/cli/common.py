@@ -13,7 +13,10 @@ Errors, one idiom for every command:
 from __future__ import annotations
 
 import contextlib
+import multiprocessing
 import os
+import signal
+import threading
 from enum import Enum
 from typing import Annotated, Optional, get_args
 
@@ -92,6 +95,28 @@ def quiet(on: bool):
         yield
     finally:
         progress.QUIET = old
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt():
+    """SIGTERM (``kill PID``, a scheduler's stop) handled as Ctrl-C is: the worker processes
+    get SIGINT (Ctrl-C reaches them through the process group, SIGTERM does not), and this
+    process a KeyboardInterrupt, so they stop at once and the run ends with its one line."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers belong to the main thread
+        return
+
+    def on_term(signum, frame):
+        for child in multiprocessing.active_children():
+            with contextlib.suppress(OSError):
+                os.kill(child.pid, signal.SIGINT)
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def one_line(e: BaseException) -> str:

@@ -12,7 +12,8 @@ from ..sources.images import DEFAULT_MAX_PIXELS, worker_setup
 from ..sources.discover import DEFAULT_SPLIT
 from ..sources.kitti import LABELED_CLASSES
 from ..storage.store import DEFAULT_IO_TIMEOUT_S
-from .common import IoTimeout, Quiet, Workers, choices, default_workers, fail, new_app, quiet, report
+from .common import (IoTimeout, Quiet, Workers, choices, default_workers, fail, new_app, quiet, report,
+                     terminate_as_interrupt)
 
 app = new_app("Convert a native dataset (KITTI, SAV) into monobev shards.")
 
@@ -53,7 +54,7 @@ def _classes(text: Optional[str]):
 
 
 def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> None:
-    with quiet(quiet_flag), fail():
+    with quiet(quiet_flag), fail(), terminate_as_interrupt():
         try:
             rep = fn(src, out, C.Options(**opts), **run, io_timeout=io_timeout)
         except Interrupted as e:

@@ -9,6 +9,7 @@ and the manifest are :mod:`.manifest`'s.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import tarfile
@@ -23,7 +24,7 @@ import pyarrow.parquet as pq
 
 from monobev_data import schemas
 
-from ..storage.files import HashingWriter, canonical_json
+from ..storage.files import HashingWriter, canonical_json, naming_errors
 from ..storage.store import Store
 from .commit import upload_note
 from .layout import SHARDS_DIR, TABLES_DIR, shard_name, shard_stem, staged, table_name, tar_staging
@@ -218,7 +219,14 @@ class ShardWriter:
         self._validate = validate
         self.etag: str | None = None  # object stores: the uploaded tar's ETag, once closed (resume compares it)
 
+    def _where(self) -> str:
+        return self.out.display(staged(f"{SHARDS_DIR}/{self.stem}.tar"))
+
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
+        with naming_errors(self._where()):
+            self._add(sample, files)
+
+    def _add(self, sample: dict, files: dict[str, bytes]) -> None:
         first = not self._keys
         key, chunk, row = encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and first))
         self._key(key)
@@ -244,20 +252,24 @@ class ShardWriter:
             raise ValueError(f"shard {self.stem}: a part of {len(members)} samples with {len(rows)} table rows")
         for key, _ in members:
             self._key(key)
-        for _, chunk in members:
-            self._tar.add_raw(chunk)
+        with naming_errors(self._where()):
+            for _, chunk in members:
+                self._tar.add_raw(chunk)
         self._table_rows()
         self._tables.append(rows_table(rows))
 
     def abort(self) -> None:
-        self._tar.close()
-        self._file.close()
+        """Drop the unfinished tar. Nothing more is written (a full disk would fail that
+        too and hide the first error); the temporary file goes, so its space comes back."""
+        with contextlib.suppress(OSError):
+            self._file.close()
         self._tmp.unlink(missing_ok=True)
 
     def close(self) -> dict:
         try:
-            self._tar.close()
-            self._file.flush()
+            with naming_errors(self._where()):
+                self._tar.close()
+                self._file.flush()
             tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             name = shard_name(self.stem, tar_sha)
             # the tar's fsync (9-10 ms for an 11 MB shard here, measured) waits on the disk
@@ -270,8 +282,9 @@ class ShardWriter:
                 pq.write_table(table, buf, compression="zstd")
                 table_bytes = buf.getvalue().to_pybytes()
                 table_sha = hashlib.sha256(table_bytes).hexdigest()
-            synced.result()
-            self._file.close()
+            with naming_errors(self._where()):
+                synced.result()
+                self._file.close()
             os.chmod(self._tmp, 0o644)  # mkstemp makes 0600: a shard must be readable by others
             if tar_bytes != self._tmp.stat().st_size:
                 raise OSError(f"{self._tmp}: {self._tmp.stat().st_size} bytes on disk, {tar_bytes} written: the disk lost data")

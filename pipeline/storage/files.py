@@ -109,6 +109,18 @@ def bounded_lines(f: BinaryIO, where: str, limit: int = MAX_LINE_BYTES) -> Itera
 
 
 @contextlib.contextmanager
+def naming_errors(where: str) -> Iterator[None]:
+    """An OSError that names no file (a full disk: ENOSPC, EFBIG, EDQUOT from a write or a
+    flush) re-raised naming ``where``, so the user learns which file could not be written."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is not None or e.errno is None or where in str(e):
+            raise
+        raise type(e)(e.errno, e.strerror, where) from e
+
+
+@contextlib.contextmanager
 def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
     """``with atomic_open(p) as f: f.write(...)``: ``p`` is replaced only if the block succeeds.
 
@@ -118,7 +130,7 @@ def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with naming_errors(str(path)), os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
