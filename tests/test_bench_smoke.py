@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.bench
+
 BENCH = Path(__file__).resolve().parent.parent / "tools" / "bench"
 
 
@@ -33,7 +35,7 @@ def bench(tmp_path_factory):
 def test_bench_json_written(bench):
     result, out = bench
     data = json.loads((out / "bench.json").read_text())
-    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append", "eval_memory"}
+    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append", "remote", "eval_memory"}
     for k in ("platform", "cpu_count", "python", "torch"):
         assert k in data["machine"]
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
@@ -67,6 +69,10 @@ def test_convert_rows(bench):
         rounds = r["ours_vs_floor_rounds"]
         assert len(rounds) == r["repeats"] and all(map(_positive, rounds))
         assert min(rounds) - 0.002 <= r["ours_vs_floor"] <= max(rounds) + 0.002  # min(o)/min(f) always is
+        # the second floor (the fastest same-pixel decoder) and a run's fixed cost, apart
+        assert _positive(r["fast_floor_s"]) and _positive(r["ours_vs_fast_floor"]) and len(r["ours_vs_fast_floor_rounds"]) == r["repeats"]
+        assert _positive(r["ours_fixed_s"]) and _positive(r["floor_fixed_s"]) and _positive(r["startup_s"])
+        assert isinstance(r["less_fixed"], float) and r["goal_less_fixed"] == {"kitti": 1.2, "sav": 1.1}[r["dataset"]]
         for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
             v = r[f"{peer}_vs_ours"]
             assert _positive(v) or (isinstance(v, str) and v.startswith("unavailable: ")), (peer, v)
@@ -93,7 +99,9 @@ def test_stream_raw_rows(bench):
     raw = bench[0]["results"]["stream"]["raw"]
     assert raw["samples"] > 0 and _positive(raw["ours_vs_floor"]) and raw["ours_s"] > 0 and raw["floor_s"] > 0
     assert {r["ratio_is"] for r in bench[0]["results"]["stream"]["raw_rows"]} == {
-        "ours time / decode the same bytes", "member checks: verified / unverified - 1"}
+        "ours time / decode the same bytes", "ours time / fastest same-pixel decode of the same bytes",
+        "member checks: verified / unverified - 1"}
+    assert _positive(raw["ours_vs_fast_floor"]) and raw["fast_floor_s"] > 0
 
 
 def test_convert_scale_smoke(tmp_path):
@@ -138,13 +146,17 @@ def test_synth_speed_smoke(capsys):
 def test_learn_smoke(tmp_path):
     """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
     learn = _load("learn")
-    assert learn.main(["--smoke", "--ablations", "random", "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
+    assert learn.main(["--smoke", "--ablations", "random,transfer", "--out", str(tmp_path / "l"),
+                       "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
-    assert [r["run"] for r in data["rows"]] == ["main", "random_BR1"]
+    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1"]
     for r in data["rows"]:
-        assert set(learn.METRICS) <= set(r)
+        assert set(learn.METRICS + learn.EXTRA) <= set(r)
         assert r["yaw_median_deg"] is not None and 0 <= r["yaw_median_deg"] <= 180
-        assert 0 <= r["sav_top_hit_0.5"] <= 1
+        assert 0 <= r["kitti_top_hit_0.5"] <= 1
+        assert r["run"] == "sav_pretrain" or 0 <= r["sav_top_hit_0.5"] <= 1
+    tuned = json.loads((tmp_path / "l" / "runs" / "sav_pretrain-kitti-s1" / "config.json").read_text())
+    assert tuned["init"].endswith("main-sav-s1/best.pt") and tuned["top_frame"] == "kitti_bev_80x100m"
     assert [g["metric"] for g in data["goals"]][:5] == learn.METRICS
     assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
@@ -164,6 +176,8 @@ def test_table_rows_carry_the_per_round_spread(bench):
     conv = [r for r in table if r["ratio_is"] == "ours time / decode floor"]
     # --quick runs one round: its single paired ratio, which is then the measured one
     assert len(conv) == 2 and all(r["per_round"] == f"{r['measured']:.3g}" for r in conv)
+    assert len([r for r in table if r["ratio_is"] == "ours time / fastest same-pixel decode floor"]) == 2
+    assert len([r for r in table if r["ratio_is"].startswith("the same, fixed costs apart")]) == 2
     floor = next(r for r in table if r["ratio_is"].startswith("floor/ours"))
     assert floor["per_round"] == f"{floor['measured']:.3g}"
 
@@ -175,3 +189,12 @@ def test_append_rows(bench):
     # an append writes its shards and tables, one version record, and replaces the manifest: nothing else
     assert append["written"]["records"] == 1 and append["written"]["data_files"] >= 2 and append["written"]["other"] == []
     assert [r["met"] for r in opens] == [True, True]  # O(1) metadata reads, whatever the history
+
+
+def test_remote_rows(bench):
+    result, _ = bench
+    r = result["results"]["remote"]
+    assert {x["loader"] for x in r["rows"]} == {"s3 plain", "s3 prefetch", "s3 cached"} and {x["epoch"] for x in r["rows"]} == {1, 2}
+    cached2 = [x for x in r["runs"] if x["loader"] == "s3 cached" and x["epoch"] == 2]
+    assert cached2 and cached2[0]["requests_per_shard"] == 0  # epoch 2 from the cache: nothing downloaded
+    assert all(_positive(x["samples_per_s"]) for x in r["runs"]) and all(x["samples"] == r["runs"][0]["samples"] for x in r["runs"])

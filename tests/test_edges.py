@@ -288,7 +288,7 @@ _CTRL_C_DURING_IMPORTS = """
 import builtins
 real = builtins.__import__
 def hook(name, *a, **k):
-    if name.startswith("pyarrow"):
+    if name == "typer" or name.startswith("typer."):
         raise KeyboardInterrupt  # as if Ctrl-C landed while the command's modules load
     return real(name, *a, **k)
 builtins.__import__ = hook
@@ -312,6 +312,13 @@ def _children(pid: int) -> set[int]:
         with contextlib.suppress(FileNotFoundError):
             out |= {int(c) for c in (task / "children").read_text().split()}
     return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
+        return b""
 
 
 def _alive(pid: int) -> bool:
@@ -338,7 +345,7 @@ def test_sigterm_stops_the_convert_workers_within_a_second(tmp_path):
         deadline = time.monotonic() + 60
         workers: set[int] = set()
         while len(workers) < 2 and p.poll() is None and time.monotonic() < deadline:
-            workers = _children(p.pid)
+            workers = {c for c in _children(p.pid) if b"resource_tracker" not in _cmdline(c)}
             time.sleep(0.05)
         assert p.poll() is None and len(workers) >= 2, "the run ended before its workers could be seen"
         time.sleep(0.3)  # the workers are converting
@@ -378,3 +385,10 @@ def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeyp
                              f"'{out}/_staging/shards/train-000000.tar'")
     assert not (out / "manifest.json").exists()
     assert [p.name for p in out.rglob("*.tmp-*")] == []  # the partial shard is not left taking the space
+
+
+def test_the_help_shows_the_storage_layers_default_budget():
+    from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S as shown
+    from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget
+
+    assert shown == DEFAULT_IO_TIMEOUT_S == IoBudget().seconds

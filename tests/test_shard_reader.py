@@ -13,7 +13,7 @@ from builders import kitti_tree, sav_folder, sav_line, tars
 from monobev_data.pipeline import convert as C
 from monobev_data.pipeline.errors import InputError
 from monobev_data.pipeline.format import reader as R
-from monobev_data.pipeline.format.shards import tar_header
+from monobev_data.pipeline.format.tar import tar_header
 from monobev_data.pipeline.format.stream import open_dataset
 
 
@@ -39,9 +39,9 @@ def _count_fallbacks(monkeypatch) -> list:
     calls = []
     inner = R._read_members
 
-    def spy(shard, keep, images, exp):
+    def spy(shard, keep, images, exp, fetched=None):
         calls.append(int(np.flatnonzero(keep)[0]) if keep.any() else None)
-        return inner(shard, keep, images, exp)
+        return inner(shard, keep, images, exp, fetched)
 
     monkeypatch.setattr(R, "_read_members", spy)
     return calls

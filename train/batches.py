@@ -2,7 +2,7 @@
 
 The augmentation of a sample is reseeded from (seed, epoch, view, key), so a sample's
 augmented views do not depend on the worker, rank or position that delivers it; that
-keeps resume and DDP exact (1.7 ms per reseed; a ResNet forward costs far more).
+keeps resume and DDP exact (a reseed costs far less than a ResNet forward).
 """
 
 from __future__ import annotations
@@ -82,12 +82,13 @@ class StreamBatches:
     workers, batch_size are read).
     """
 
-    def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool):
+    def __init__(self, cfg, urls: list[str], split: str | None, world: int, train: bool, versions=None):
         self.cfg, self.world, self.train = cfg, world, train
         self.transform = SampleTransform(cfg.seed, cfg.augment and train, cfg.augment_p, image_size=cfg.image_size,
                                          appearance=cfg.stage == 0)
         self.ds = open_dataset(urls, split=split, shuffle=train, seed=cfg.seed, buffer_size=cfg.shuffle_buffer,
-                               transform=self.transform, images=("front",), io_timeout=cfg.io_timeout)
+                               transform=self.transform, images=("front",), version=versions,
+                               io_timeout=cfg.io_timeout)
 
     def steps(self, epoch: int) -> int:
         self.ds.set_epoch(epoch)

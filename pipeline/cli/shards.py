@@ -7,11 +7,13 @@ from typing import Annotated, Optional
 
 import typer
 
-from ..format import vacuum as vac
-from ..format import versions as V
-from ..format.verify import verify
-from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
-from .common import IoTimeout, fail, plural
+from ..defaults import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, fail, lazy, plural
+
+vac = lazy("..format.vacuum", __package__)
+V = lazy("..format.versions", __package__)
+verify_ = lazy("..format.verify", __package__)
+stores = lazy("..storage.store", __package__)
 
 Url = Annotated[str, typer.Argument(help="A shard dataset: folder or URL holding manifest.json.")]
 Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Read this version (default: the current one; `monobev-data log` lists them).")]
@@ -23,7 +25,7 @@ def verify_cmd(url: Url, shallow: Annotated[bool, typer.Option("--shallow", help
                io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """Check every shard, table and rejects file against the manifest and its digest; report missing, corrupt and extra files."""
     with fail():
-        rep = verify(url, deep=not shallow, version=version, repair=repair, budget=IoBudget(io_timeout))
+        rep = verify_.verify(url, deep=not shallow, version=version, repair=repair, budget=stores.IoBudget(io_timeout))
     if rep.repaired is not None:
         typer.echo(f"repaired: finished publishing version {rep.repaired}", err=True)
     for kind, names in (("missing", rep.missing), ("corrupt", rep.corrupt), ("extra", rep.extra)):
@@ -59,7 +61,7 @@ def head_cmd(url: Url, n: Annotated[int, typer.Option("-n", min=0, help="How man
 def log_cmd(url: Url, io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S):
     """The dataset's history: one line per version, newest first."""
     with fail():
-        out = Store(url, IoBudget(io_timeout))
+        out = stores.Store(url, stores.IoBudget(io_timeout))
         current = V.version_of(V.read_version(out))
         numbers = V.numbers(out)
         gone = V.vacuumed(out)
@@ -88,7 +90,7 @@ def vacuum_cmd(url: Url,
     except ValueError as e:
         raise typer.BadParameter(str(e), param_hint="'--older-than'") from None
     with fail():
-        p = vac.vacuum(url, keep, age, delete=yes, break_lock=break_lock, budget=IoBudget(io_timeout))
+        p = vac.vacuum(url, keep, age, delete=yes, break_lock=break_lock, budget=stores.IoBudget(io_timeout))
     mb = p.bytes / 1e6
     if not p.dropped:
         typer.echo(f"nothing to vacuum: every version is kept ({', '.join(map(str, p.retained))})")

@@ -5,22 +5,26 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated, Optional
 
-import cv2
-import numpy as np
-import pyarrow.compute as pc
-import pyarrow.parquet as pq
 import typer
 
-from ..convert.frame_rows import frame_rows_from_source
-from ..format import tables
-from ..geometry import targets as T
-from ..sources import crops, kitti
-from ..sources.discover import read_source
-from ..sources.images import decode_rgb
-from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
-from ..viz import frames, plots
-from .common import IoTimeout, fail
+from ..defaults import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, fail, lazy
 from .shards import Version
+
+cv2 = lazy("cv2")
+np = lazy("numpy")
+pc = lazy("pyarrow.compute")
+pq = lazy("pyarrow.parquet")
+frame_rows = lazy("..convert.frame_rows", __package__)
+tables = lazy("..format.tables", __package__)
+T = lazy("..geometry.targets", __package__)
+crops = lazy("..sources.crops", __package__)
+kitti = lazy("..sources.kitti", __package__)
+discover = lazy("..sources.discover", __package__)
+images = lazy("..sources.images", __package__)
+stores = lazy("..storage.store", __package__)
+frames = lazy("..viz.frames", __package__)
+plots = lazy("..viz.plots", __package__)
 
 CANVAS_GREY = 96  # what no stored crop covers, in frames rebuilt from crops
 # Columns `stats` reads: the histograms' and the range report's (not the whole table).
@@ -35,7 +39,7 @@ def _paste(canvas: np.ndarray, crop: np.ndarray, window) -> None:
         canvas[y1:y2, x1:x2] = cv2.resize(crop, (x2 - x1, y2 - y1), interpolation=cv2.INTER_AREA)
 
 
-def _canvas_from_crops(url: str, rows: list[dict], version: int | None, budget: IoBudget) -> tuple[np.ndarray, np.ndarray | None]:
+def _canvas_from_crops(url: str, rows: list[dict], version: int | None, budget) -> tuple[np.ndarray, np.ndarray | None]:
     """No source frame at hand: each stored crop pasted back into its window on grey.
 
     Returns (frontal (H, W, 3), SAV bird's-eye (H, W, 3) or None). The bird's-eye frame's
@@ -73,14 +77,14 @@ def read_predictions(path: Path, keys: set[str]) -> dict[str, dict]:
     return {r["key"]: r for r in table.to_pylist()}
 
 
-def kitti_dontcare(src: str, frame: str, budget: IoBudget | None = None) -> list[list[float]]:
+def kitti_dontcare(src: str, frame: str, budget=None) -> list[list[float]]:
     """The DontCare boxes (x1, y1, x2, y2) px of frame ``frame`` in the KITTI root ``src``
     (the converter leaves them out of the shards); [] for an SAV folder."""
-    store = Store(src, budget)
+    store = stores.Store(src, budget)
     if not store.isdir(kitti.LABEL_DIR):
         return []
     name = kitti.frame_names(frame)["label"]
-    objs = kitti.parse_label_file(read_source(store, name), store.display(name))
+    objs = kitti.parse_label_file(discover.read_source(store, name), store.display(name))
     return [list(o.bbox) for o in objs if o.cls == "DontCare"]
 
 
@@ -95,7 +99,7 @@ def show_cmd(
 ):
     """The frontal frame with its 2D boxes beside its bird's-eye view (paper Figs. 6-7):
     the KITTI 80 m x 100 m grid with 3D footprints, or the real SAV bird's-eye frame."""
-    budget = IoBudget(io_timeout)
+    budget = stores.IoBudget(io_timeout)
     with fail():
         bev, note, dontcare = None, "", None
         if tables.is_dataset(path, budget):
@@ -104,21 +108,21 @@ def show_cmd(
             if not rows:
                 raise ValueError(f"{path}: no samples of frame {frame!r}")
             if src:
-                sf = frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None,
-                                            budget)
-                img = decode_rgb(sf.image, f"{src} frame {frame}")
+                sf = frame_rows.frame_rows_from_source(src, frame, rows[0]["source"] if rows[0]["top_box_frame"] == T.SAV_TOP_FRAME else None,
+                                                       budget)
+                img = images.decode_rgb(sf.image, f"{src} frame {frame}")
                 if sf.birdseye is not None:
-                    bev = decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
+                    bev = images.decode_rgb(sf.birdseye, f"{src} {sf.birdseye_path}")
                 dontcare = kitti_dontcare(src, frame, budget)
             else:
                 img, bev = _canvas_from_crops(path, rows, version, budget)
                 note = "rebuilt from the stored top crops" if bev is not None else ""
         else:
-            sf = frame_rows_from_source(path, frame, budget=budget)
+            sf = frame_rows.frame_rows_from_source(path, frame, budget=budget)
             rows = sf.rows
-            img = decode_rgb(sf.image, f"{path} frame {frame}")
+            img = images.decode_rgb(sf.image, f"{path} frame {frame}")
             if sf.birdseye is not None:
-                bev = decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
+                bev = images.decode_rgb(sf.birdseye, f"{path} {sf.birdseye_path}")
             dontcare = kitti_dontcare(path, frame, budget)
         rows = sorted(rows, key=lambda r: r["object_index"])
         preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None
@@ -142,7 +146,7 @@ def stats_cmd(
     """Distributions per class (paper Fig. 4: x, y, z, yaw, w, l, h with Eq. 1's window;
     SAV: distance, yaw) and the share of normalised values outside [-1, 1]."""
     with fail():
-        rows = tables.read_table(url, split, columns=STATS_COLUMNS, version=version, budget=IoBudget(io_timeout)).to_pylist()
+        rows = tables.read_table(url, split, columns=STATS_COLUMNS, version=version, budget=stores.IoBudget(io_timeout)).to_pylist()
     typer.echo(f"{len(rows)} samples")
     typer.echo(f"{'field':8} {'known':>7} {'outside':>8} {'share':>7}   (normalised values outside [-1, 1])")
     for r in plots.range_report(rows):

@@ -26,7 +26,7 @@ from ..sources import fields, images, kitti
 from ..storage.files import bounded_lines
 from ..storage.store import Store
 
-DEFAULT_SHARD_SIZE = 4096  # ~100-200 MB of 224x224 JPEG crops: the range object stores and readers like
+from ..defaults import DEFAULT_SHARD_SIZE  # noqa: E402 (re-exported)
 
 
 @dataclass(frozen=True)
@@ -133,8 +133,7 @@ class Task:
 
 # A task's parts by their share of its objects: equal ones, then halving, so that the last
 # parts a pool runs are small and its workers finish together. The run ends when the
-# slowest worker does: with 16 equal parts of an 800-frame KITTI shard, one of 2 workers
-# sat idle at the end for a median 224 ms (8 runs), with these 37 ms. The first part is
+# slowest worker does, and equal parts leave one idle at the end (docs/benchmarks.md, "Behind the code"). The first part is
 # 1/15.5 of the task, so up to 15 workers still share a single task evenly.
 PART_WEIGHTS = (1.0,) * 12 + (0.5,) * 4 + (0.25,) * 4 + (0.125,) * 4
 

@@ -29,30 +29,35 @@ whole shards and blocks without decoding them. Resumed with another number of ra
 workers, the samples consumed so far are worked out from the old layout's positions and
 left out of the rest of the epoch: none is seen twice or skipped, in a new order.
 
-Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a DataLoader that counts
-what it delivers (any collate), knows its exact length and moves to the next epoch after
-a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
+Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a
+``torch.utils.data.DataLoader`` subclass (:class:`StreamLoader`: ``.dataset``,
+``.num_workers``, ``set_epoch``, ``state_dict``) that counts what it delivers (any
+collate), knows its exact length and moves to the next epoch after a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
 must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoch(e)``.
 """
 
 from __future__ import annotations
 
 import base64
+import bisect
 import importlib
 import json
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
 
 import fsspec
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+from torch.utils.data import IterableDataset, get_worker_info
 
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
-from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
+from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store, is_url
+from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
+from .loader import StreamLoader
+from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
 from .versions import read_version, shards_digest, version_of
-from .reader import Shard, read_shard, shards_of
-from .tensors import collate as default_collate
 
 STATE_VERSION = 3
 META_FIELDS = ("__stream__", "__streams__", "__workers__")
@@ -93,6 +98,7 @@ class ShardStream(IterableDataset):
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
                  images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT,
                  io_timeout: float = DEFAULT_IO_TIMEOUT_S):
         self.shards: list[Shard] = []
         self.manifests = []
@@ -111,6 +117,12 @@ class ShardStream(IterableDataset):
             raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
         self.shuffle, self.seed, self.buffer_size = shuffle, seed, buffer_size
         self.transform, self.decode, self.verify = transform, decode, verify
+        if prefetch_bytes is None:  # local files have the page cache; a copy in memory would only add to it
+            prefetch_bytes = DEFAULT_PREFETCH_BYTES if any(is_url(u) and not u.startswith("file://") for u in urls) else 0
+        if isinstance(prefetch_bytes, bool) or not isinstance(prefetch_bytes, int) or prefetch_bytes < 0:
+            raise ValueError(f"prefetch_bytes must be a number of bytes >= 0, got {prefetch_bytes!r}")
+        self.prefetch_bytes = prefetch_bytes
+        self.cache = FileCache(cache_dir, cache_limit) if cache_dir is not None else None
         # Which image members to read ("front", "top"); the others are never extracted or decoded.
         self.images = None if images is None else tuple(images)
         self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
@@ -125,6 +137,8 @@ class ShardStream(IterableDataset):
         self._rotation: dict[int, int] = {}  # rank -> local stream served by worker 0
         self._next: dict[int, int] = {}
         self._tagged = False  # set by loader(): items travel as (position, item) pairs
+        self._starts = np.cumsum([0] + [s.samples for s in self.shards]).tolist()  # for ds[i]
+        self._layouts: OrderedDict[int, Layout] = OrderedDict()  # of the shards ds[i] read last
 
     def identity(self) -> list[dict]:
         """What this stream reads, per dataset: URL, version and content digest (of every
@@ -137,6 +151,11 @@ class ShardStream(IterableDataset):
         """Samples this rank delivers in the current epoch (all its DataLoader workers)."""
         rank, world = _dist()
         return self.rank_length(rank, world, self.num_workers)
+
+    @staticmethod
+    def rank_world() -> tuple[int, int]:
+        """(rank, world size) of this process (1 process: (0, 1))."""
+        return _dist()
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning (positions reset)."""
@@ -269,14 +288,43 @@ class ShardStream(IterableDataset):
         w = max(1, num_workers)
         return sum(self.stream_length(rank * w + i, world_size * w) for i in range(w))
 
-    # --- reading --------------------------------------------------------------------
-    def _samples(self, i: int, keep: np.ndarray) -> Iterator[tuple[str, dict[str, bytes]]]:
-        return read_shard(self.shards[i], keep, self.images, verify=self.verify)
+    # --- random access ---------------------------------------------------------------
+    LAYOUTS = 8  # shards whose checked tables ds[i] keeps (a few: memory must not grow with the dataset)
 
+    def __getitem__(self, i: int) -> dict:
+        """Sample ``i`` of the datasets' shards in manifest order (0 .. the number of
+        samples - 1; negative counts from the end), read alone by its table row's offsets
+        and verified as the stream verifies it. The item is the stream's (``json``, images,
+        ``__key__``) with ``__index__`` for the stream's position fields; ``transform`` runs on it."""
+        n = self._starts[-1]
+        if not isinstance(i, (int, np.integer)) or isinstance(i, bool):
+            raise TypeError(f"a sample index is an int, got {type(i).__name__}")
+        if not -n <= i < n:
+            raise IndexError(f"sample {i} of a dataset of {n} samples")
+        i = int(i) % n
+        k = bisect.bisect_right(self._starts, i) - 1
+        if k not in self._layouts:
+            self._layouts[k] = shard_layout(self.shards[k], self.verify)
+            while len(self._layouts) > self.LAYOUTS:
+                self._layouts.popitem(last=False)
+        self._layouts.move_to_end(k)
+        key, members = read_sample(self.shards[k], self._layouts[k], i - self._starts[k], self.images)
+        item = decode_sample(members) if self.decode else dict(members)
+        item.update({"__key__": key, "__index__": i})
+        return self.transform(item) if self.transform else item
+
+    at = __getitem__
+
+    def samples(self) -> int:
+        """Samples the datasets list (of the split), across ranks: the range of ``ds[i]``."""
+        return self._starts[-1]
+
+    # --- reading --------------------------------------------------------------------
     def _items(self, plan, first: int):
         """The stream's items (key, members) from item ``first`` on, in plan order; shards
-        before it are skipped unopened and its samples before it unread."""
-        skip = first
+        before it are skipped unopened and its samples before it unread. With a prefetch
+        budget or a cache, whole shards are fetched ahead (:mod:`.fetch`), checked the same way."""
+        todo, skip = [], first
         for i, keep in self._kept(plan):
             n = int(keep.sum())
             if skip >= n:
@@ -286,7 +334,17 @@ class ShardStream(IterableDataset):
                 keep = keep.copy()
                 keep[np.flatnonzero(keep)[:skip]] = False
                 skip = 0
-            yield from self._samples(i, keep)
+            todo.append((i, keep))
+        if not self.prefetch_bytes and self.cache is None:
+            for i, keep in todo:
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
+            return
+        fetcher = Prefetcher([self.shards[i] for i, _ in todo], self.prefetch_bytes, self.cache)
+        try:
+            for k, (i, keep) in enumerate(todo):
+                yield from read_shard(self.shards[i], keep, self.images, verify=self.verify, fetched=fetcher.get(k))
+        finally:
+            fetcher.close()
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
@@ -321,62 +379,9 @@ class ShardStream(IterableDataset):
 
     def loader(self, batch_size: int, num_workers: int = 0, collate_fn: Callable | None = None,
                drop_last: bool = False, **kwargs) -> StreamLoader:
-        """A DataLoader over this stream that tracks positions itself: see :class:`StreamLoader`."""
-        return StreamLoader(self, batch_size, num_workers, collate_fn or default_collate, drop_last, **kwargs)
-
-
-class _TaggedCollate:
-    """Runs in the worker: splits each item's (stream, n_streams, workers) tag off, collates
-    the items with the user's collate, returns (tag, count, batch)."""
-
-    def __init__(self, collate_fn):
-        self.collate_fn = collate_fn
-
-    def __call__(self, pairs):
-        tag = pairs[0][0]
-        return tag, len(pairs), self.collate_fn([item for _, item in pairs])
-
-
-class StreamLoader:
-    """A DataLoader over a :class:`ShardStream` that counts what it delivers, whatever the
-    collate, so ``state_dict()`` is exact; ``len()`` is the exact number of batches of this
-    rank's epoch; a full pass moves the stream to the next epoch. As with torchdata's
-    StatefulDataLoader, a batch counts as consumed once the loader has yielded it.
-
-    ``collate_fn`` gets the transformed items of one batch (default :func:`.tensors.collate`).
-    Every batch comes from one worker's stream, as with any IterableDataset DataLoader.
-    """
-
-    def __init__(self, ds: ShardStream, batch_size: int, num_workers: int, collate_fn: Callable, drop_last: bool, **kwargs):
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.ds, self.batch_size, self.drop_last = ds, batch_size, drop_last
-        ds.num_workers = num_workers
-        ds._tagged = True
-        self._loader = DataLoader(ds, batch_size=batch_size, num_workers=num_workers, collate_fn=_TaggedCollate(collate_fn),
-                                  drop_last=drop_last, **kwargs)
-
-    def __len__(self) -> int:
-        rank, world = _dist()
-        w = max(1, self.ds.num_workers)
-        lengths = [self.ds.stream_length(rank * w + i, world * w) for i in range(w)]
-        if self.drop_last:
-            return sum(n // self.batch_size for n in lengths)
-        return sum(-(-n // self.batch_size) for n in lengths)
-
-    def __iter__(self):
-        rank, world = _dist()
-        self.ds._adopt((world, max(1, self.ds.num_workers)))
-        for (stream, n_streams, workers), count, batch in self._loader:
-            self.ds._record(stream, count, n_streams, workers)
-            yield batch
-        self.ds.set_epoch(self.ds.epoch + 1)
-
-    def state_dict(self) -> dict:
-        return self.ds.state_dict()
-
-    def load_state_dict(self, state: dict) -> None:
-        self.ds.load_state_dict(state)
+        """A ``torch.utils.data.DataLoader`` (a :class:`StreamLoader`) over this stream that
+        tracks positions itself; ``kwargs`` go to the DataLoader (pin_memory, prefetch_factor, ...)."""
+        return StreamLoader(self, batch_size, num_workers, collate_fn, drop_last, **kwargs)
 
 
 def merge_states(states: list[dict]) -> dict:
@@ -391,6 +396,7 @@ def merge_states(states: list[dict]) -> dict:
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
                  images: tuple[str, ...] | None = None, verify: bool = True, version=None,
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT,
                  io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
@@ -399,10 +405,15 @@ def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int
     verified as strictly; a stream keeps reading the version it opened while newer ones are committed.
     ``images``: the image members to read, e.g. ``("front",)`` for training (default: all).
     ``verify``: check every member read against its table row (default; see the module docstring).
+    ``prefetch_bytes``: per stream, whole shards fetched ahead while the current one is
+    decoded (default 64 MiB for object stores, 0 for local folders; :mod:`.fetch`).
+    ``cache_dir``: keep verified shards and tables there, by sha256, for the next epoch,
+    a resume and other workers of the node; ``cache_limit`` bytes (default 16 GiB, None: no
+    limit), least recently used evicted (:mod:`..storage.cache`).
     ``io_timeout``: seconds a read may wait on storage without progress (a stalled store fails it).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
                        decode=decode, images=images, verify=verify, versions=versions,
-                       io_timeout=io_timeout)
+                       prefetch_bytes=prefetch_bytes, cache_dir=cache_dir, cache_limit=cache_limit, io_timeout=io_timeout)

@@ -26,7 +26,7 @@ SAV_PATTERN = ".txt"
 # temporary names): a plain stem, short enough for any filesystem's 255-byte file names.
 _SPLIT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_-]*")
 MAX_SPLIT_NAME = 64
-DEFAULT_SPLIT = "train"  # the split of a KITTI conversion without split lists, and of an SAV one
+from ..defaults import DEFAULT_SPLIT  # noqa: E402 (re-exported)
 
 
 def check_split_name(name: str, what: str = "split name") -> str:
@@ -42,7 +42,7 @@ def check_split_name(name: str, what: str = "split name") -> str:
 @functools.lru_cache(maxsize=4096)
 def _realpath(folder: str) -> str:
     """realpath of a folder, cached: a conversion asks for the same few folders per frame
-    (realpath costs one lstat per path component, ~0.2 ms)."""
+    (realpath costs one lstat per path component)."""
     return os.path.realpath(folder)
 
 
