@@ -11,3 +11,6 @@ DEFAULT_SPLIT = "train"  # the split of a KITTI conversion without split lists, 
 # bigger header is a hostile or broken file. 100 MP decodes to 300 MB of BGR.
 DEFAULT_MAX_PIXELS = 100_000_000
 DEFAULT_PROTOCOL = "devkit"  # KITTI evaluation: the official devkit's semantics
+# How long a command may wait on storage without progress (--io-timeout); the storage
+# layer, which imports nothing of the package, holds the same value (a test compares them).
+DEFAULT_IO_TIMEOUT_S = 10.0

@@ -5,6 +5,7 @@ it: one line, exit 1, no traceback (docs/reliability.md)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from pathlib import Path
@@ -21,6 +22,8 @@ runner = CliRunner()
 
 def _run(*args) -> tuple[int, str]:
     r = runner.invoke(app, [str(a) for a in args])
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        return 99, f"{type(r.exception).__name__}: {r.exception}"  # escaped the CLI's error handling
     return r.exit_code, r.output
 
 
@@ -146,3 +149,246 @@ def test_a_sentinel_secret_appears_in_nothing_written_or_printed(tmp_path, monke
     assert len(written) > 4  # manifest, version record, shard, table, rejects
     for blob in written + [s.encode() for s in printed]:
         assert SENTINEL.encode() not in blob
+
+
+# --- item 7: one storage budget per command, botocore's timeouts inside it -----------------
+@pytest.fixture
+def stoppable_s3(monkeypatch):
+    """A moto S3 server in its own process (so ``kill -STOP`` can stall it) with a bucket."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    pytest.importorskip("moto.server")
+    boto3 = pytest.importorskip("boto3")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    endpoint = f"http://127.0.0.1:{port}"
+    for k, v in {"AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+                 "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        monkeypatch.setenv(k, v)
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                boto3.client("s3", endpoint_url=endpoint).create_bucket(Bucket="stall")
+                break
+            except Exception:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.2)
+        yield proc
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+BUDGET = 2.0
+
+
+def _timed(*args) -> tuple[int, str, float]:
+    import time
+
+    t0 = time.monotonic()
+    code, output = _run(*args)
+    return code, output, time.monotonic() - t0
+
+
+def test_a_stalled_store_fails_each_command_within_its_budget(stoppable_s3, tmp_path):
+    import signal
+
+    src = kitti_tree(tmp_path / "kitti", {f: [car(10, 10, 60, 50)] for f in ("000000", "000001")})
+    code, output = _run("convert", "kitti", src, "s3://stall/ds", "--workers", 1, "--quiet")
+    assert code == 0, output
+    import monobev_data.pipeline.format.stream  # noqa: F401 - imported before the clock runs (torch: seconds)
+
+    os.kill(stoppable_s3.pid, signal.SIGSTOP)  # the server accepts connections and never answers
+    for args in (["verify", "s3://stall/ds"], ["head", "s3://stall/ds", "-n", 1], ["log", "s3://stall/ds"],
+                 ["stats", "s3://stall/ds"], ["convert", "kitti", src, "s3://stall/other", "--workers", 1, "--quiet"]):
+        code, output, took = _timed(*args, "--io-timeout", BUDGET)
+        assert code == 1 and "Traceback" not in output, (args, output)
+        assert _last(output).startswith("error: s3://stall/") and f"gave up after {BUDGET:g} s" in _last(output), (args, output)
+        assert took < 3 * BUDGET + 4, (args, took)  # before: botocore's 60 s read timeout, per operation
+
+
+def test_a_refused_store_waits_one_budget_in_all(tmp_path, monkeypatch):
+    """Every operation of a command draws on one budget: ``head`` gave up after about 3x it."""
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")
+    for k, v in {"AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing", "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        monkeypatch.setenv(k, v)
+    import s3fs  # noqa: F401 - imported before the clock runs
+    import monobev_data.pipeline.format.stream  # noqa: F401
+
+    code, output, took = _timed("head", "s3://nowhere/ds", "--io-timeout", 1.5)
+    assert code == 1 and "gave up after 1.5 s" in _last(output), output
+    assert took < 2 * 1.5 + 1.5
+
+
+@pytest.mark.parametrize("command", ["verify", "head", "log", "stats", "show", "vacuum", "convert kitti", "convert sav",
+                                     "train backbone", "train stage1", "train stage2", "predict", "eval"])
+def test_every_storage_command_takes_io_timeout(command):
+    code, output = _run(*command.split(), "-h")
+    assert code == 0 and "--io-timeout" in output, output
+
+
+def test_the_lock_release_never_masks_the_first_error(monkeypatch):
+    from monobev_data.pipeline.format.lock import writer_lock
+    from monobev_data.pipeline.storage.store import Store
+
+    def release_fails(self, name):
+        raise RuntimeError("release failed")
+
+    out = Store("memory://lockmask/ds")
+    monkeypatch.setattr(Store, "rm", release_fails)
+    with pytest.raises(ValueError, match="^the block's own error$"):
+        with writer_lock(out):
+            raise ValueError("the block's own error")
+    with pytest.raises(RuntimeError, match="release failed"):  # after a success it is the error
+        with writer_lock(Store("memory://lockmask/other")):
+            pass
+
+
+# --- item 12: eval-kitti parses result files as a stream --------------------------------
+def test_result_files_are_parsed_as_a_stream_of_packed_rows(tmp_path):
+    import io
+
+    import numpy as np
+
+    from monobev_data.pipeline.eval.kitti_eval import Annos
+    from monobev_data.pipeline.sources.kitti import iter_label_file
+
+    line = b"Car -1 -1 0.10 10.00 20.00 90.00 70.00 1.50 1.60 3.90 1.00 1.60 20.00 -1.55 0.9\n"
+    a = Annos.from_objects(iter_label_file(io.BytesIO(line * 3 + b"\n" + line.replace(b"0.9\n", b"0.5\r")), "r.txt", result=True))
+    assert len(a) == 4 and a.bbox.shape == (4, 4) and a.location.shape == (4, 3)  # a generator, consumed once
+    assert np.allclose(a.score, [0.9, 0.9, 0.9, 0.5]) and list(a.name) == ["Car"] * 4
+    bad = line * 2 + b"Car 1 2\n"
+    with pytest.raises(Exception, match=r"^r\.txt:3: expected 16 fields, got 3$"):
+        Annos.from_objects(iter_label_file(io.BytesIO(bad), "r.txt", result=True))
+
+
+def test_eval_kitti_refuses_a_result_file_that_is_a_fifo(tmp_path):
+    gt, pred = tmp_path / "label_2", tmp_path / "pred"
+    gt.mkdir()
+    pred.mkdir()
+    (gt / "000000.txt").write_text(car(10, 10, 60, 50) + "\n")
+    os.mkfifo(pred / "000000.txt")
+    code, output = _run("eval-kitti", gt, pred, "--out", tmp_path / "res.json")
+    assert code == 1 and "Traceback" not in output
+    assert _last(output) == f"error: {pred}/000000.txt: not a regular file (a FIFO); only regular files are read"
+
+
+# --- item 11: Ctrl-C at start-up, SIGTERM ----------------------------------------------------
+_CTRL_C_DURING_IMPORTS = """
+import builtins
+real = builtins.__import__
+def hook(name, *a, **k):
+    if name == "typer" or name.startswith("typer."):
+        raise KeyboardInterrupt  # as if Ctrl-C landed while the command's modules load
+    return real(name, *a, **k)
+builtins.__import__ = hook
+from monobev_data.pipeline.cli import main
+main()
+"""
+
+
+def test_ctrl_c_during_start_up_is_one_line():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _CTRL_C_DURING_IMPORTS, "--help"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 130 and "Traceback" not in r.stderr, r.stderr
+    assert r.stderr.strip() == "interrupted while starting: nothing was done"
+
+
+def _children(pid: int) -> set[int]:
+    out = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        with contextlib.suppress(FileNotFoundError):
+            out |= {int(c) for c in (task / "children").read_text().split()}
+    return out
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except FileNotFoundError:
+        return b""
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state != "Z"
+
+
+def test_sigterm_stops_the_convert_workers_within_a_second(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from builders import sav_folder, sav_line
+
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(60) for v in range(3)]
+    src = sav_folder(tmp_path / "src", lines, size=(320, 180))
+    p = subprocess.Popen([sys.executable, "-m", "monobev_data", "convert", "sav", str(src), str(tmp_path / "out"),
+                          "--shard-size", "9", "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        workers: set[int] = set()
+        while len(workers) < 2 and p.poll() is None and time.monotonic() < deadline:
+            workers = {c for c in _children(p.pid) if b"resource_tracker" not in _cmdline(c)}
+            time.sleep(0.05)
+        assert p.poll() is None and len(workers) >= 2, "the run ended before its workers could be seen"
+        time.sleep(0.3)  # the workers are converting
+        p.send_signal(signal.SIGTERM)
+        t0 = time.monotonic()
+        while any(_alive(w) for w in workers) and time.monotonic() - t0 < 5:
+            time.sleep(0.02)
+        took = time.monotonic() - t0
+        _, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert took < 1.5, took  # before: the driver died and its workers ran on for seconds
+    assert p.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].rsplit("\r", 1)[-1].startswith("interrupted: ")
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EFBIG"])
+def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeypatch, code):
+    import errno
+
+    from monobev_data.pipeline.storage import files
+
+    real = files.HashingWriter.write
+
+    def write(self, b):
+        if self.size + len(b) > 4000:  # the disk fills up during the first shard
+            raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)))
+        return real(self, b)
+
+    monkeypatch.setattr(files.HashingWriter, "write", write)
+    src = kitti_tree(tmp_path / "kitti", {f: [car(10, 10, 60, 50)] for f in ("000000", "000001")})
+    out = tmp_path / "out"
+    code_, output = _run("convert", "kitti", src, out, "--workers", 1, "--quiet")
+    assert code_ == 1 and "Traceback" not in output
+    assert _last(output) == (f"error: [Errno {getattr(errno, code)}] {os.strerror(getattr(errno, code))}: "
+                             f"'{out}/_staging/shards/train-000000.tar'")
+    assert not (out / "manifest.json").exists()
+    assert [p.name for p in out.rglob("*.tmp-*")] == []  # the partial shard is not left taking the space
+
+
+def test_the_help_shows_the_storage_layers_default_budget():
+    from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S as shown
+    from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget
+
+    assert shown == DEFAULT_IO_TIMEOUT_S == IoBudget().seconds

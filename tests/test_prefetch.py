@@ -150,8 +150,7 @@ def test_a_stalled_fetch_fails_within_the_io_timeout(shards, monkeypatch):
         return real(shard, cache, progress)
 
     monkeypatch.setattr(fetch, "fetch_shard", stalled)
-    monkeypatch.setenv("MONOBEV_IO_TIMEOUT", "0.3")
-    ds = open_dataset(shards, transform=keep, prefetch_bytes=1 << 20)
+    ds = open_dataset(shards, transform=keep, prefetch_bytes=1 << 20, io_timeout=0.3)
     got = []
     with pytest.raises(OSError, match=rf"{name}: no data for 0.3 s \(a stalled fetch; --io-timeout sets it\)"):
         for x in ds:

@@ -69,7 +69,7 @@ class SampleTransform:
 
 def stream_options(cfg) -> dict:
     """The trainer config's storage settings, as :func:`open_dataset` takes them."""
-    kw = {"cache_dir": cfg.cache_dir, "prefetch_bytes": cfg.prefetch_bytes}
+    kw = {"cache_dir": cfg.cache_dir, "prefetch_bytes": cfg.prefetch_bytes, "io_timeout": cfg.io_timeout}
     if cfg.cache_limit is not None:
         kw["cache_limit"] = cfg.cache_limit
     return kw

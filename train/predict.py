@@ -36,6 +36,7 @@ from torch.utils.data import DataLoader
 
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import open_dataset
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
 from monobev_data.pipeline.geometry.fit import fit_translation
 from monobev_data.pipeline.geometry.iou import box2d_iou_pairs
@@ -92,7 +93,8 @@ def fitted_location(meta: dict, location, hwl, ry: float):
 
 
 def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
-            device: str = "auto", kitti_frames=None, version=None, position: str | None = None) -> dict:
+            device: str = "auto", kitti_frames=None, version=None, position: str | None = None,
+            io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> dict:
     """Run ``checkpoint`` over every sample of ``data_urls`` (``version``: None for the current
     version, an int, or one per URL); write the files the module docstring lists. Returns
     {objects, frames, stage, parquet, kitti_dir or None, datasets (URL, version, digest read)}.
@@ -113,7 +115,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     records = data_records(urls, version)
     check_frame(checkpoint, ck["config"].get("top_frame"), records, "predict")
     ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",),
-                      version=[r["version"] for r in records])
+                      version=[r["version"] for r in records], io_timeout=io_timeout)
     loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad(), progress.bar("predict", len(ds), "object") as bar:

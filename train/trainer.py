@@ -52,6 +52,7 @@ import torch
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import merge_states
 from monobev_data.pipeline.format.versions import public_url
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json
 from monobev_data.pipeline.viz.plots import loss_curves
 
@@ -138,6 +139,7 @@ class TrainConfig:
     save_every: int = 0  # also save last.pt every N steps (mid-epoch resume); 0: epoch ends only
     save_epochs: int = 0  # epochs between epoch-end saves of last.pt/best.pt (and the last epoch); 0: ~20 per run
     device: str = "auto"  # auto: cuda if available, else cpu
+    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # seconds a read may wait on storage without progress (--io-timeout)
     version: int | None = None  # the version of every --data dataset to read (None: the current one)
     val_version: int | None = None  # likewise for --val-data
     keep_checkpoints: int = 2  # 2: last.pt (full resume state) and best.pt (weights only); 1: the run's

@@ -16,7 +16,8 @@ import typer
 
 from ..defaults import DEFAULT_PROTOCOL
 from ..storage.files import atomic_write, pretty_json
-from .common import Quiet, default_loader_workers, fail, lazy, quiet
+from ..defaults import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, Quiet, default_loader_workers, fail, lazy, quiet
 
 kitti_eval = lazy("..eval.kitti_eval", __package__)
 top_view = lazy("..eval.top_view", __package__)
@@ -85,6 +86,7 @@ def eval_cmd(
     workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
     version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
     position: Annotated[Optional[str], typer.Option(help="Where a KITTI object's location comes from: br4 or fit2d (the 3D box fitted to the 2D box); default: the checkpoint's.")] = None,
+    io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
     quiet_: Quiet = False,
 ) -> None:
     """Predict with a checkpoint, then the paper's metrics: top-view hit rate and AP, KITTI AP, 3D errors."""
@@ -96,7 +98,7 @@ def eval_cmd(
     with fail(), quiet(quiet_):
         result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
                               workers=default_loader_workers() if workers is None else workers, version=version,
-                              position=position)
+                              position=position, io_timeout=io_timeout)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())

@@ -13,7 +13,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import Quiet, choices, default_loader_workers, fail, new_app, quiet
+from ..defaults import DEFAULT_IO_TIMEOUT_S
+from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app, quiet
 
 app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
@@ -99,7 +100,8 @@ def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
              resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
              max_steps: MaxSteps = 0, device: Device = "auto", version: Version = None, val_version: ValVersion = None,
              keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
-           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None, quiet_: Quiet = False):
+             cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
+             io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
     _run(0, locals())
 
@@ -117,7 +119,7 @@ def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbon
            init: Annotated[Optional[Path], typer.Option("--init", help="A stage-1 checkpoint to fine-tune (e.g. SAV's, into KITTI's top-view frame); its BR-1, architecture and image size win.")] = None,
            version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
            cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
-           quiet_: Quiet = False):
+           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
     _run(1, locals())
 
@@ -137,7 +139,7 @@ def stage2(data: Data, out: Out,
            version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
            cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
            position: Annotated[PositionChoice, typer.Option(help=POSITION_HELP + " Saved for predict/eval.")] = PositionChoice["br4"],
-           quiet_: Quiet = False):
+           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
     _run(2, locals())
 
@@ -148,7 +150,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
                 batch_size: BatchSize = 64, workers: Workers = None, split: Split = None,
                 version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
                 position: Annotated[Optional[PositionChoice], typer.Option(help=POSITION_HELP + " Default: the checkpoint's.")] = None,
-                quiet_: Quiet = False):
+                io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
     """Predict top boxes (and, for stage-2 checkpoints, 3D boxes) for every object in the shards."""
     from monobev_data.train.predict import predict
     from monobev_data.train.provenance import describe
@@ -156,7 +158,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
     with fail(), quiet(quiet_):
         summary = predict(checkpoint, data, out, batch_size=batch_size, split=split, version=version,
                           position=position.value if position else None,
-                          workers=default_loader_workers() if workers is None else workers)
+                          workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout)
     for line in describe(summary["datasets"]):
         typer.echo(line)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")

@@ -8,7 +8,7 @@ own, outside the budget: memory stays within the budget plus a shard). A large s
 in ``PART``-byte range reads, several at a time. The bytes are checked by the reader as
 the store's would be (:class:`.reader.Fetched`); a cache keeps only what matches the
 manifest's sha256. A fetch that makes no progress for the I/O budget
-(:func:`..storage.store.io_timeout`) fails the stream with an error naming the shard.
+(the shard's ``io_timeout``, :class:`..storage.store.IoBudget`) fails the stream with an error naming the shard.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 from ..storage.cache import FileCache
-from ..storage.store import Store, io_timeout
+from ..storage.store import Store
 from .reader import Fetched, Shard
 from .tables import read_listed_range
 
@@ -47,7 +47,7 @@ def download(store: Store, name: str, size: int, progress=lambda: None) -> bytes
 
 def fetch_shard(shard: Shard, cache: FileCache | None = None, progress=lambda: None) -> Fetched:
     """A shard's tar and table bytes (from ``cache`` where it holds them intact)."""
-    store = Store(shard.url)
+    store = shard.store()
 
     def get(name: str, size: int, sha256: str | None) -> bytes:
         if cache is None or sha256 is None:
@@ -102,14 +102,14 @@ class Prefetcher:
                 self._cv.notify_all()
 
     def get(self, k: int) -> Fetched:
-        limit = io_timeout()
+        limit = self.shards[k].io_timeout
         with self._cv:
             self._wanted = k
             self._cv.notify_all()
             while k not in self._ready:
                 self._cv.wait(0.05)
                 if k not in self._ready and self._fetching == k and time.monotonic() - self._progress > limit:
-                    where = Store(self.shards[k].url).display(self.shards[k].name)
+                    where = self.shards[k].store().display(self.shards[k].name)
                     raise OSError(f"{where}: no data for {limit:g} s (a stalled fetch; --io-timeout sets it)")
             got = self._ready.pop(k)
             if isinstance(got, Fetched):

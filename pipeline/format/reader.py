@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
-from ..storage.store import Store
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from .tar import BLOCK, header_checksum, member_digest, tar_end, tar_headers
 from .tables import checked_table, open_listed, read_listed_range, size_listed
 
@@ -42,15 +42,20 @@ class Shard:
     bytes: int
     table: dict | None  # version 2: the table record (name, bytes, sha256), for member checks
     sha256: str | None = None  # of the whole file (names it in a cache)
+    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # the storage budget of each read of it
+
+    def store(self) -> Store:
+        return Store(self.url, IoBudget(self.io_timeout))
 
     @property
     def id(self) -> str:
         return f"{self.url}|{self.name}"
 
 
-def shards_of(url: str, manifest: dict, split: str | None = None) -> list[Shard]:
+def shards_of(url: str, manifest: dict, split: str | None = None, io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> list[Shard]:
     """The shards a manifest lists (of one split), in manifest order."""
-    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None, s.get("sha256"))
+    return [Shard(url, s["name"], s["samples"], s["bytes"], s["table"] if manifest["version"] >= 2 else None, s.get("sha256"),
+                  io_timeout)
             for s in manifest["shards"] if split is None or s["split"] == split]
 
 
@@ -69,7 +74,7 @@ def expected_members(shard: Shard, table: bytes | None = None) -> dict[str, list
     ``table``: the table's bytes, fetched already."""
     if shard.table is None:
         return None
-    return checked_table(Store(shard.url), shard.table, ["key", "members", "member_bytes", "member_crc32"], table).to_pydict()
+    return checked_table(shard.store(), shard.table, ["key", "members", "member_bytes", "member_crc32"], table).to_pydict()
 
 
 class MalformedTar(ValueError):
@@ -203,7 +208,7 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
     keep = np.ones(shard.samples, bool) if keep is None else keep
     exp = expected_members(shard, fetched.table if fetched else None) if verify else None
     if exp is not None and len(exp["key"]) != shard.samples:
-        raise InputError(Store(shard.url).display(shard.name), None,
+        raise InputError(shard.store().display(shard.name), None,
                          f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
     plan = _plan(exp, shard.bytes) if exp is not None else None
     if plan is None:
@@ -238,7 +243,7 @@ def _open_checked(store: Store, shard: Shard, fetched: Fetched | None = None):
 def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan, fetched: Fetched | None):
     """:func:`read_shard` by the plan, window by window; from a window that differs from
     it, :func:`_read_members` (which re-reads the shard and yields only what is left)."""
-    store = Store(shard.url)
+    store = shard.store()
     wanted = [_wanted(ext, images) for exts in exp["members"] for ext in exts]
     crc = list(itertools.chain.from_iterable(exp["member_crc32"]))
     at, sizes, first, take = plan.at, plan.sizes.tolist(), plan.first, keep.tolist()
@@ -281,7 +286,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
 
 def _read_members(shard: Shard, keep: np.ndarray, images, exp: dict | None, fetched: Fetched | None = None):
     """The member-by-member reader: any tar :class:`TarStream` reads, every header parsed."""
-    store = Store(shard.url)
+    store = shard.store()
     where = store.display(shard.name)
     keep = keep.tolist()
     skip_exts = set()  # image members not wanted: known from the first sample's names
@@ -344,7 +349,7 @@ class Layout:
 
 def shard_layout(shard: Shard, verify: bool = True) -> Layout:
     """The :class:`Layout` of ``shard``, its size checked against the manifest's."""
-    store = Store(shard.url)
+    store = shard.store()
     size = size_listed(store, shard.name)
     if size != shard.bytes:
         raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
@@ -365,7 +370,7 @@ def read_sample(shard: Shard, layout: Layout, j: int, images: tuple[str, ...] | 
         keep = np.zeros(shard.samples, bool)
         keep[j] = True
         return next(iter(read_shard(shard, keep, images, verify=exp is not None)))
-    store = Store(shard.url)
+    store = shard.store()
     m0, m1 = plan.first[j], plan.first[j + 1]
     a, b = plan.at[m0], plan.at[m1] if m1 < len(plan.at) else plan.end
     data = read_listed_range(store, shard.name, a, b)

@@ -53,7 +53,7 @@ from torch.utils.data import IterableDataset, get_worker_info
 from ..sources.images import decode_crop, keep_freed_memory
 from ..storage.files import check_document
 from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
-from ..storage.store import Store, is_url
+from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store, is_url
 from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
 from .loader import StreamLoader
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
@@ -98,16 +98,17 @@ class ShardStream(IterableDataset):
     def __init__(self, urls: list[str], split: str | None = None, *, shuffle: bool = False, seed: int = 0,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
                  images: tuple[str, ...] | None = None, verify: bool = True, versions: list[int | None] | None = None,
-                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT):
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT,
+                 io_timeout: float = DEFAULT_IO_TIMEOUT_S):
         self.shards: list[Shard] = []
         self.manifests = []
         versions = [None] * len(urls) if versions is None else list(versions)
         if len(versions) != len(urls):
             raise ValueError(f"{len(versions)} versions for {len(urls)} datasets: give one version per URL")
         for url, version in zip(urls, versions):
-            m = read_version(Store(url), version)
+            m = read_version(Store(url, IoBudget(io_timeout)), version)
             self.manifests.append(m)
-            self.shards += shards_of(url, m, split)
+            self.shards += shards_of(url, m, split, io_timeout)
         self.urls = list(urls)
         if split is not None and not self.shards:
             have = sorted({s for m in self.manifests for s in m["splits"]})
@@ -395,7 +396,8 @@ def merge_states(states: list[dict]) -> dict:
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
                  buffer_size: int = 1000, transform: Callable | None = None, decode: bool = True,
                  images: tuple[str, ...] | None = None, verify: bool = True, version=None,
-                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT) -> ShardStream:
+                 prefetch_bytes: int | None = None, cache_dir=None, cache_limit: int | None = DEFAULT_CACHE_LIMIT,
+                 io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> ShardStream:
     """A torch IterableDataset over the samples the manifest(s) at ``url`` list.
 
     ``url``: a dataset folder or URL (``s3://bucket/prefix``), or a list of them.
@@ -408,9 +410,10 @@ def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int
     ``cache_dir``: keep verified shards and tables there, by sha256, for the next epoch,
     a resume and other workers of the node; ``cache_limit`` bytes (default 16 GiB, None: no
     limit), least recently used evicted (:mod:`..storage.cache`).
+    ``io_timeout``: seconds a read may wait on storage without progress (a stalled store fails it).
     """
     urls = [str(u) for u in url] if isinstance(url, (list, tuple)) else [str(url)]
     versions = version if isinstance(version, (list, tuple)) else [version] * len(urls)
     return ShardStream(urls, split, shuffle=shuffle, seed=seed, buffer_size=buffer_size, transform=transform,
                        decode=decode, images=images, verify=verify, versions=versions,
-                       prefetch_bytes=prefetch_bytes, cache_dir=cache_dir, cache_limit=cache_limit)
+                       prefetch_bytes=prefetch_bytes, cache_dir=cache_dir, cache_limit=cache_limit, io_timeout=io_timeout)

@@ -69,7 +69,9 @@ def open_regular(path: str | os.PathLike, where: str | None = None) -> BinaryIO:
             kind = next((k for test, k in _KINDS.items() if test(mode)), "not a plain file")
             raise RefusedFile(where, f"not a regular file ({kind}); only regular files are read")
         os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
+        f = os.fdopen(fd, "rb")
+        f.size = os.fstat(fd).st_size  # as fsspec's files have it
+        return f
     except BaseException:
         os.close(fd)
         raise
@@ -107,6 +109,18 @@ def bounded_lines(f: BinaryIO, where: str, limit: int = MAX_LINE_BYTES) -> Itera
 
 
 @contextlib.contextmanager
+def naming_errors(where: str) -> Iterator[None]:
+    """An OSError that names no file (a full disk: ENOSPC, EFBIG, EDQUOT from a write or a
+    flush) re-raised naming ``where``, so the user learns which file could not be written."""
+    try:
+        yield
+    except OSError as e:
+        if e.filename is not None or e.errno is None or where in str(e):
+            raise
+        raise type(e)(e.errno, e.strerror, where) from e
+
+
+@contextlib.contextmanager
 def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
     """``with atomic_open(p) as f: f.write(...)``: ``p`` is replaced only if the block succeeds.
 
@@ -116,7 +130,7 @@ def atomic_open(path: str | os.PathLike) -> Iterator[BinaryIO]:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.tmp-", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        with naming_errors(str(path)), os.fdopen(fd, "wb") as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
