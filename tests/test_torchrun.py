@@ -54,7 +54,7 @@ def test_torchrun_two_ranks(tmp_path):
                                                      "metrics.jsonl"]
     # both ranks extracted their share of the cache
     assert {p.name.split("-")[1] for p in (out / "features").glob("train-*.index.parquet")} == {"r000", "r001"}
-    assert r.stdout.count("stage 1 epoch") == 2  # logging on rank 0 only
+    assert r.stdout.count("stage 1 (SAV) epoch") == 2  # logging on rank 0 only
 
 
 def test_torchrun_backbone_two_ranks(tmp_path):
@@ -81,4 +81,4 @@ def test_torchrun_backbone_two_ranks(tmp_path):
     import torchvision
 
     torchvision.models.resnet18(num_classes=sd["fc.weight"].shape[0]).load_state_dict(sd, strict=True)
-    assert r.stdout.count("stage 0 epoch") == 2  # logging on rank 0 only
+    assert r.stdout.count("stage 0 (SAV) epoch") == 2  # logging on rank 0 only
