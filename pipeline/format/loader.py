@@ -1,6 +1,7 @@
 """The DataLoader of a stream: :class:`StreamLoader` counts what it delivers, whatever the
 collate, so a stream's ``state_dict()`` is exact (see :mod:`.stream`, "Consuming"). It
-knows the stream by its methods only: :mod:`.stream` imports this module."""
+knows the stream by its methods and its cursor (:class:`.order.Cursor`) only: :mod:`.stream`
+imports this module."""
 
 from __future__ import annotations
 
@@ -66,9 +67,9 @@ class StreamLoader(DataLoader):
     def __iter__(self):
         ds = self.dataset
         rank, world = self.dataset.rank_world()
-        ds._adopt((world, max(1, self.num_workers)))
+        ds.cursor.adopt((world, max(1, self.num_workers)))
         for (stream, n_streams, workers), count, batch in super().__iter__():
-            ds._record(stream, count, n_streams, workers)
+            ds.cursor.record(stream, count, n_streams, workers)
             yield batch
         ds.set_epoch(ds.epoch + 1)
 

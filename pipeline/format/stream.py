@@ -16,18 +16,13 @@ read against the size and CRC-32 in its table row, whose own sha256 the manifest
 nothing unchecked is returned (``verify=False`` reads no table and checks no member, about
 2% of read time, and keeps the rest; the tar is then parsed member by member).
 
-Order. Each epoch permutes the shards with ``seed`` and ``epoch``; the shards are dealt to
-``world_size * num_workers`` streams (one per rank and DataLoader worker), round-robin, in
-whole rounds; the shards of a last, partial round are shared, each stream keeping every
-n-th of their samples, so every sample is seen once per epoch and the streams are within
-a shard of each other (:meth:`ShardStream.stream_plan`). Within a stream, samples are
-shuffled in blocks of ``buffer_size``: the permutation of block ``b`` depends only on
-(seed, epoch, stream, b). The order is thus a pure function of the position, so a stream
-resumes exactly:
-``state_dict()`` records the samples consumed per stream, and ``load_state_dict()`` skips
-whole shards and blocks without decoding them. Resumed with another number of ranks or
-workers, the samples consumed so far are worked out from the old layout's positions and
-left out of the rest of the epoch: none is seen twice or skipped, in a new order.
+Order. Every sample once per epoch across ``world_size * num_workers`` streams (one per
+rank and DataLoader worker), shuffled by shard and in blocks of ``buffer_size`` as a pure
+function of (seed, epoch) and the position, so a stream resumes exactly: ``state_dict()``
+records the samples consumed per stream, and ``load_state_dict()`` skips whole shards and
+blocks without decoding them. Resumed with another number of ranks or workers, none is
+seen twice or skipped, in a new order. The order is :mod:`.order` (pure, torch-free); this
+module is the shell that finds its stream and reads and decodes what the order names.
 
 Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a
 ``torch.utils.data.DataLoader`` subclass (:class:`StreamLoader`: ``.dataset``,
@@ -38,7 +33,6 @@ must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoc
 
 from __future__ import annotations
 
-import base64
 import bisect
 import importlib
 import json
@@ -56,11 +50,9 @@ from ..storage.cache import DEFAULT_CACHE_LIMIT, FileCache
 from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store, is_url
 from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
 from .loader import StreamLoader
+from .order import META_FIELDS, STATE_VERSION, Cursor, Order, Share, merge_states  # noqa: F401 (re-exported)
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
 from .versions import read_version, shards_digest, version_of
-
-STATE_VERSION = 3
-META_FIELDS = ("__stream__", "__streams__", "__workers__")
 
 
 def register_webdataset_fsspec(schemes=("s3", "gs", "gcs", "az", "abfs", "r2", "memory")) -> None:
@@ -113,9 +105,8 @@ class ShardStream(IterableDataset):
         if split is not None and not self.shards:
             have = sorted({s for m in self.manifests for s in m["splits"]})
             raise ValueError(f"split {split!r} not in {', '.join(urls)} (splits: {', '.join(have)})")
-        if buffer_size < 1:
-            raise ValueError(f"buffer_size must be >= 1, got {buffer_size}")
-        self.shuffle, self.seed, self.buffer_size = shuffle, seed, buffer_size
+        self.order = Order(tuple(s.samples for s in self.shards), shuffle, seed, buffer_size)
+        self.cursor = Cursor(self.order)  # where this process is in the epoch; state_dict() encodes it
         self.transform, self.decode, self.verify = transform, decode, verify
         if prefetch_bytes is None:  # local files have the page cache; a copy in memory would only add to it
             prefetch_bytes = DEFAULT_PREFETCH_BYTES if any(is_url(u) and not u.startswith("file://") for u in urls) else 0
@@ -126,16 +117,6 @@ class ShardStream(IterableDataset):
         # Which image members to read ("front", "top"); the others are never extracted or decoded.
         self.images = None if images is None else tuple(images)
         self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
-        self.epoch = 0
-        self._start: dict[int, int] = {}  # stream -> samples consumed when this (re)start began
-        self._consumed: dict[int, int] = {}  # stream -> samples consumed since
-        self._layout: tuple[int, int] | None = None  # (world_size, num_workers) the positions refer to
-        # Samples of this epoch already consumed under an earlier layout: shard index -> mask.
-        self._excluded: dict[int, np.ndarray] = {}
-        # DataLoader serves workers round-robin from worker 0; on resume, worker 0 must be
-        # the stream whose batch was next, so the global batch order is unchanged.
-        self._rotation: dict[int, int] = {}  # rank -> local stream served by worker 0
-        self._next: dict[int, int] = {}
         self._tagged = False  # set by loader(): items travel as (position, item) pairs
         self._starts = np.cumsum([0] + [s.samples for s in self.shards]).tolist()  # for ds[i]
         self._layouts: OrderedDict[int, Layout] = OrderedDict()  # of the shards ds[i] read last
@@ -146,7 +127,12 @@ class ShardStream(IterableDataset):
         other content is refused."""
         return [{"url": u, "version": version_of(m), "digest": shards_digest(m)} for u, m in zip(self.urls, self.manifests)]
 
-    # --- bookkeeping ----------------------------------------------------------------
+    shuffle = property(lambda self: self.order.shuffle)
+    seed = property(lambda self: self.order.seed)
+    buffer_size = property(lambda self: self.order.buffer_size)
+    epoch = property(lambda self: self.cursor.epoch)
+
+    # --- bookkeeping (the cursor's) -------------------------------------------------
     def __len__(self) -> int:
         """Samples this rank delivers in the current epoch (all its DataLoader workers)."""
         rank, world = _dist()
@@ -159,134 +145,31 @@ class ShardStream(IterableDataset):
 
     def set_epoch(self, epoch: int) -> None:
         """Start ``epoch`` from its beginning (positions reset)."""
-        self.epoch, self._start, self._consumed = epoch, {}, {}
-        self._rotation, self._next, self._excluded = {}, {}, {}
-
-    def _record(self, stream: int, count: int, n_streams: int, workers: int) -> None:
-        self._adopt((n_streams // workers, workers))
-        self._consumed[stream] = self._consumed.get(stream, 0) + count
-        self._next[stream // workers] = (stream % workers + 1) % workers
+        self.cursor.set_epoch(epoch)
 
     def advance(self, batch) -> None:
         """Record that the consumer has used ``batch`` (a batch collated with the ``__``
         fields kept, e.g. by :func:`.tensors.collate`, or one item)."""
-        missing = [k for k in META_FIELDS if k not in batch]
-        if missing:
-            raise ValueError(f"advance() needs the batch's {', '.join(missing)} fields (the collate dropped them): "
-                             "iterate ds.loader(...) instead, which counts batches with any collate")
-        streams = batch["__stream__"]
-        streams = streams.tolist() if hasattr(streams, "tolist") else streams
-        streams = [streams] if isinstance(streams, int) else streams
-        nw = batch["__workers__"]
-        nw = int(nw[0] if hasattr(nw, "__len__") else nw)
-        n = batch["__streams__"]
-        n = int(n[0] if hasattr(n, "__len__") else n)
-        for s in streams:
-            self._record(s, 1, n, nw)
+        self.cursor.advance(batch)
 
     def state_dict(self) -> dict:
-        pos = {**self._start}
-        for s, n in self._consumed.items():
-            pos[s] = pos.get(s, 0) + n
-        excluded = {self.shards[i].id: base64.b64encode(np.packbits(m).tobytes()).decode()
-                    for i, m in sorted(self._excluded.items()) if m.any()}
-        return {"version": STATE_VERSION, "datasets": self.identity(), "epoch": self.epoch, "seed": self.seed, "shuffle": self.shuffle,
-                "buffer_size": self.buffer_size, "layout": list(self._layout) if self._layout else None,
-                "consumed": {str(k): v for k, v in sorted(pos.items())},
-                "next_worker": {str(k): v for k, v in sorted({**self._rotation, **self._next}.items())},
-                "excluded": excluded}
+        return self.cursor.encode([s.id for s in self.shards], self.identity())
 
     def load_state_dict(self, state: dict) -> None:
         check_document(state, "stream state", versions=(1, 2, STATE_VERSION))
-        if "datasets" in state and [d["digest"] for d in state["datasets"]] != [d["digest"] for d in self.identity()]:
-            was = ", ".join(f"{d['url']} version {d['version']}" for d in state["datasets"])
-            raise ValueError(f"stream state is of {was} (digests {', '.join(d['digest'][:12] for d in state['datasets'])}), "
-                             "this dataset's content differs: resume on the version the state was saved on")
-        for k in ("seed", "shuffle", "buffer_size"):
-            if state[k] != getattr(self, k):
-                raise ValueError(f"stream state has {k}={state[k]!r}, this dataset {getattr(self, k)!r}: resume with the same settings")
-        ids = {s.id: i for i, s in enumerate(self.shards)}
-        excluded = {}
-        for sid, bits in state.get("excluded", {}).items():
-            if sid not in ids:
-                raise ValueError(f"stream state names shard {sid!r}, which this dataset does not list")
-            i = ids[sid]
-            excluded[i] = np.unpackbits(np.frombuffer(base64.b64decode(bits), np.uint8))[: self.shards[i].samples].astype(bool)
-        self.epoch = state["epoch"]
-        self._layout = tuple(state["layout"]) if state["layout"] else None
-        self._start = {int(k): v for k, v in state["consumed"].items()}
-        self._rotation = {int(k): v for k, v in state.get("next_worker", {}).items()}
-        self._consumed, self._next, self._excluded = {}, {}, excluded
+        self.cursor.load(state, [s.id for s in self.shards], self.identity())
 
-    def _adopt(self, layout: tuple[int, int]) -> None:
-        """Continue under ``layout``: if positions refer to another one, what they consumed
-        becomes excluded for the rest of the epoch and the new layout starts at zero."""
-        if self._layout is not None and tuple(self._layout) != layout:
-            pos = {**self._start}
-            for s, n in self._consumed.items():
-                pos[s] = pos.get(s, 0) + n
-            n_old = self._layout[0] * self._layout[1]
-            for s, c in pos.items():
-                if c:
-                    shard, j = self._stream_ids(s, n_old)
-                    for i in np.unique(shard[:c]):
-                        mask = self._excluded.setdefault(int(i), np.zeros(self.shards[i].samples, bool))
-                        mask[j[:c][shard[:c] == i]] = True
-            self._start, self._consumed, self._rotation, self._next = {}, {}, {}, {}
-        self._layout = layout
-
-    # --- the order ------------------------------------------------------------------
-    def _shard_order(self) -> list[int]:
-        idx = list(range(len(self.shards)))
-        if self.shuffle:
-            np.random.default_rng([self.seed, self.epoch]).shuffle(idx)
-        return idx
-
-    def stream_plan(self, stream: int, n_streams: int) -> list[tuple[int, int, int, int]]:
-        """(shard index, every, phase, first raw index) of each shard one stream reads.
-
-        Whole rounds of shards are dealt round-robin (every = 1: the stream keeps all of a
-        shard); the shards of the last, partial round are shared: every stream reads them
-        and keeps the samples whose raw index over those shards is its own modulo the
-        number of streams. So every stream delivers within a shard's worth of the others.
-        """
-        order = self._shard_order()
-        full = len(order) // n_streams * n_streams
-        plan = [(i, 1, 0, 0) for i in order[:full][stream::n_streams]]
-        raw = 0
-        for i in order[full:]:
-            plan.append((i, n_streams, stream, raw))
-            raw += self.shards[i].samples
-        return plan
-
-    def _kept(self, plan):
-        """Per shard of a stream plan: the boolean mask of its samples the stream delivers."""
-        for i, every, phase, raw in plan:
-            n = self.shards[i].samples
-            keep = np.ones(n, bool) if every == 1 else (np.arange(raw, raw + n) % every) == phase
-            if i in self._excluded:
-                keep &= ~self._excluded[i]
-            yield i, keep
-
-    def _stream_ids(self, stream: int, n_streams: int) -> tuple[np.ndarray, np.ndarray]:
-        """(shard index, sample index) of each position of a stream, in delivery order."""
-        parts = [(np.full(int(k.sum()), i), np.flatnonzero(k)) for i, k in self._kept(self.stream_plan(stream, n_streams))]
-        shard = np.concatenate([p[0] for p in parts]) if parts else np.zeros(0, int)
-        j = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, int)
-        if self.shuffle:
-            B = self.buffer_size
-            order = np.concatenate([b * B + np.random.default_rng([self.seed, self.epoch, stream, b]).permutation(
-                min(B, len(shard) - b * B)) for b in range((len(shard) + B - 1) // B)] or [np.zeros(0, int)])
-            shard, j = shard[order], j[order]
-        return shard, j
+    # --- the order (:mod:`.order`) --------------------------------------------------
+    def stream_plan(self, stream: int, n_streams: int) -> list[Share]:
+        """The shards one stream reads this epoch (:meth:`.order.Order.plan`)."""
+        return self.order.plan(self.cursor.epoch, stream, n_streams)
 
     def stream_length(self, stream: int, n_streams: int) -> int:
-        return int(sum(k.sum() for _, k in self._kept(self.stream_plan(stream, n_streams))))
+        return self.cursor.length(stream, n_streams)
 
     def rank_length(self, rank: int, world_size: int, num_workers: int = 1) -> int:
         """Samples rank ``rank`` delivers per epoch (for equal step counts across ranks)."""
-        w = max(1, num_workers)
-        return sum(self.stream_length(rank * w + i, world_size * w) for i in range(w))
+        return self.cursor.rank_length(rank, world_size, num_workers)
 
     # --- random access ---------------------------------------------------------------
     LAYOUTS = 8  # shards whose checked tables ds[i] keeps (a few: memory must not grow with the dataset)
@@ -320,21 +203,11 @@ class ShardStream(IterableDataset):
         return self._starts[-1]
 
     # --- reading --------------------------------------------------------------------
-    def _items(self, plan, first: int):
+    def _items(self, plan: list[Share], first: int):
         """The stream's items (key, members) from item ``first`` on, in plan order; shards
         before it are skipped unopened and its samples before it unread. With a prefetch
         budget or a cache, whole shards are fetched ahead (:mod:`.fetch`), checked the same way."""
-        todo, skip = [], first
-        for i, keep in self._kept(plan):
-            n = int(keep.sum())
-            if skip >= n:
-                skip -= n
-                continue
-            if skip:
-                keep = keep.copy()
-                keep[np.flatnonzero(keep)[:skip]] = False
-                skip = 0
-            todo.append((i, keep))
+        todo = self.order.reads(plan, self.cursor.excluded, first)
         if not self.prefetch_bytes and self.cache is None:
             for i, keep in todo:
                 yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
@@ -348,20 +221,9 @@ class ShardStream(IterableDataset):
 
     def _stream(self, stream: int, n_streams: int, start: int) -> Iterator[tuple[int, str, dict]]:
         """(position, key, members) of one stream, from position ``start`` on."""
-        plan = self.stream_plan(stream, n_streams)
-        if not self.shuffle:
-            for pos, (key, members) in enumerate(self._items(plan, start), start=start):
-                yield pos, key, members
-            return
-        B = self.buffer_size
-        block = start // B
-        it = self._items(plan, block * B)
-        while items := [x for _, x in zip(range(B), it)]:
-            perm = np.random.default_rng([self.seed, self.epoch, stream, block]).permutation(len(items))
-            for j, p in enumerate(perm):
-                if block * B + j >= start:
-                    yield block * B + j, *items[p]
-            block += 1
+        items = self._items(self.stream_plan(stream, n_streams), self.order.first_read(start))
+        for pos, (key, members) in self.order.arrange(self.cursor.epoch, stream, items, start):
+            yield pos, key, members
 
     def __iter__(self):
         rank, world = _dist()
@@ -369,9 +231,9 @@ class ShardStream(IterableDataset):
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         if info is not None:  # a process that only loads. Not cv2.setNumThreads: a forked child may hang in it
             keep_freed_memory()
-        self._adopt((world, nw))
-        stream, n_streams = rank * nw + (wid + self._rotation.get(rank, 0)) % nw, world * nw
-        for pos, key, members in self._stream(stream, n_streams, self._start.get(stream, 0)):
+        self.cursor.adopt((world, nw))
+        stream, n_streams = self.cursor.stream_of(rank, wid, nw), world * nw
+        for pos, key, members in self._stream(stream, n_streams, self.cursor.start.get(stream, 0)):
             item = decode_sample(members) if self.decode else dict(members)
             item.update({"__key__": key, "__stream__": stream, "__streams__": n_streams, "__workers__": nw, "__pos__": pos})
             out = self.transform(item) if self.transform else item
@@ -382,15 +244,6 @@ class ShardStream(IterableDataset):
         """A ``torch.utils.data.DataLoader`` (a :class:`StreamLoader`) over this stream that
         tracks positions itself; ``kwargs`` go to the DataLoader (pin_memory, prefetch_factor, ...)."""
         return StreamLoader(self, batch_size, num_workers, collate_fn, drop_last, **kwargs)
-
-
-def merge_states(states: list[dict]) -> dict:
-    """One state from every rank's ``state_dict()`` (each rank knows only its own streams)."""
-    out = {**states[0], "consumed": {}, "next_worker": {}, "excluded": dict(states[0].get("excluded", {}))}
-    for st in states:
-        out["consumed"].update(st["consumed"])
-        out["next_worker"].update(st["next_worker"])
-    return out
 
 
 def open_dataset(url, split: str | None = None, shuffle: bool = False, seed: int = 0, *,
