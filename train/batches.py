@@ -11,7 +11,6 @@ import zlib
 
 import cv2
 import numpy as np
-from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import collate, sample_to_tensors
@@ -108,12 +107,10 @@ class StreamBatches:
         if stream_state is not None:
             self.ds.load_state_dict(stream_state)
         self.transform.epoch = epoch  # read by the workers, which fork when the loader iterates
-        loader = DataLoader(self.ds, batch_size=self.cfg.batch_size, num_workers=self.cfg.workers,
-                            collate_fn=collate, drop_last=self.train)
+        loader = self.ds.loader(self.cfg.batch_size, self.cfg.workers, collate, drop_last=self.train)
         for i, batch in enumerate(loader, start=start):
-            if self.train and i >= n:
+            if self.train and i >= n:  # every rank stops at the shortest rank's count (steps_per_epoch)
                 break
-            self.ds.advance(batch)
             yield batch
 
     def state(self) -> dict:

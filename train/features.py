@@ -35,7 +35,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from torch.utils.data import DataLoader
 
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate
@@ -225,7 +224,7 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     for view in range(views):
         # view 0 is the crop as stored; later views are augmented (seeded by view and key)
         tf.augment, tf.view, tf.epoch = cfg.augment and view > 0, view, 0
-        loader = DataLoader(ds, batch_size=cfg.batch_size, num_workers=cfg.workers, collate_fn=collate)
+        loader = ds.loader(cfg.batch_size, cfg.workers, collate)
         buf: dict[str, list] = {"keys": [], "feats": [], "anns": []}
         part = 0
 

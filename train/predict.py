@@ -32,7 +32,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
-from torch.utils.data import DataLoader
 
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import open_dataset
@@ -116,7 +115,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     check_frame(checkpoint, ck["config"].get("top_frame"), records, "predict")
     ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",),
                       version=[r["version"] for r in records], io_timeout=io_timeout)
-    loader = DataLoader(ds, batch_size=batch_size, num_workers=workers, collate_fn=collate)
+    loader = ds.loader(batch_size, workers, collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad(), progress.bar("predict", len(ds), "object") as bar:
         for b in loader:

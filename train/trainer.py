@@ -360,9 +360,8 @@ def build(cfg: TrainConfig, rank: int, world: int, device: torch.device, out: Pa
 
 def adamw(params: list, lr: float, weight_decay: float) -> torch.optim.AdamW:
     """AdamW, fused where this torch has the kernel for the parameters' device (CPU from torch
-    2.4): one pass over all parameters instead of a loop of small ops per tensor. A stage-1
-    step of the optimizer on the 1024-wide heads: 6.3 ms fused, 17.9 ms not, on this
-    project's CPU; the cached epoch 0.16-0.18 s instead of 0.25-0.27 s."""
+    2.4): one pass over all parameters instead of a loop of small ops per tensor, most of a
+    cached head step (docs/benchmarks.md, "Behind the code")."""
     try:
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, fused=True)
     except RuntimeError:  # no fused kernel for this device in this torch
@@ -379,7 +378,7 @@ def restore(run: Run, resume: bool) -> Progress:
         return Progress()
     ck = load_checkpoint(path)
     if "recipe" not in ck["config"]:  # its optimiser and schedule were SGD/step whatever the options said
-        raise ValueError(f"--resume: {path} was written before recipes existed (0.2.0 dev); start that run afresh")
+        raise ValueError(f"--resume: {path} has no recipe (its optimiser and schedule cannot be restored); start that run afresh")
     saved = TrainConfig(**ck["config"])
     changed = [k for k in RESUME_KEYS if getattr(saved, k) != getattr(run.cfg, k)]
     if changed:
@@ -531,8 +530,8 @@ def end_epoch(run: Run, prog: Progress, train_loss: float, val_loss: float | Non
     with open(run.out / "metrics.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
     last = prog.epoch == cfg.epochs or bool(cfg.max_steps and prog.step >= cfg.max_steps)
-    # A checkpoint of a stage-1 model is ~150 MB: saving every epoch of a 400-epoch head run
-    # cost more than training it. Save points: every_epochs (default ~20 per run) and the last
+    # A stage-1 checkpoint is large next to a cached head epoch: saving every epoch of a
+    # 400-epoch head run cost more than training it. Save points: every_epochs (default ~20 per run) and the last
     # epoch; a resume continues from the latest and replays the rest exactly.
     if last or prog.epoch % cfg.every_epochs == 0:
         save(run, prog, run.out / "last.pt")

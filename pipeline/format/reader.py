@@ -95,7 +95,7 @@ def _octal(field: bytes) -> int:
 class TarStream:
     """Sequential reads of a tar shard as the writer makes them: ustar headers (PAX ``x``
     records for long names), regular files only, every header's checksum checked.
-    Python's tarfile accepts far more and costs ~40% of a crop's decode per sample; this
+    Python's tarfile accepts far more and costs a large share of a crop's decode per sample; this
     reads only what the format writes and refuses the rest as :class:`MalformedTar`."""
 
     def __init__(self, f):
@@ -150,8 +150,8 @@ class TarStream:
                 n -= len(self._read(min(n, 1 << 20)))
 
 
-# Bytes the planned reader reads at a time: a few samples. SAV front crops, read alone: 14-15 us
-# a sample at 256 KB, with or without keep_freed_memory; with it, 1 MB took 19 us and 4 MB 20 us.
+# Bytes the planned reader reads at a time: a few samples (larger windows were no faster,
+# docs/benchmarks.md).
 WINDOW = 1 << 18
 HEADERS = 1024  # members whose expected headers are built at once (512 KB; a shard's could be 100s of MB)
 

@@ -27,7 +27,9 @@ module is the shell that finds its stream and reads and decodes what the order n
 Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a
 ``torch.utils.data.DataLoader`` subclass (:class:`StreamLoader`: ``.dataset``,
 ``.num_workers``, ``set_epoch``, ``state_dict``) that counts what it delivers (any
-collate), knows its exact length and moves to the next epoch after a full pass. With a plain DataLoader, call ``ds.advance(batch)`` per batch (the collate
+collate), knows its exact length and moves to the next epoch after a full pass; the trainer,
+the feature cache and ``predict`` consume the stream this way. With a plain DataLoader,
+call ``ds.advance(batch)`` per batch (the collate
 must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoch(e)``.
 """
 

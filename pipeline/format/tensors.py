@@ -46,7 +46,7 @@ def image_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
     """(H,W,3) uint8 RGB -> (3,H,W) float32, ImageNet mean/std normalised (BR-1's input);
     ``normalize=False``: (3,H,W) uint8, for :func:`normalize_images` on the device: a view
     of ``image``'s memory, channels-last strides (:func:`collate` keeps them, so each crop
-    is one contiguous copy into the batch; a CHW copy here costs 0.07 ms a crop).
+    is one contiguous copy into the batch, where a CHW copy here would be a second pass).
 
     Crops in the shards are 224x224; no resizing happens here.
     """
@@ -55,7 +55,7 @@ def image_tensor(image: np.ndarray, normalize: bool = True) -> torch.Tensor:
     if not normalize:
         return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)
     # Runs per sample in every loader: cv2's blob does the HWC -> CHW float conversion in one
-    # pass (3-4x faster than torch's permute + float), then one multiply-subtract in place.
+    # pass (several times torch's permute + float), then one multiply-subtract in place.
     x = cv2.dnn.blobFromImage(np.ascontiguousarray(image))[0]
     x *= _SCALE
     x -= _OFFSET
@@ -132,7 +132,7 @@ def stack(tensors: list[torch.Tensor]) -> torch.Tensor:
     torch.stack there is copied into shared memory again when the batch is sent), as torch's
     default_collate does. Items that are all one dense permuted layout (the channels-last
     views of ``image_tensor(..., normalize=False)``) keep it: one contiguous copy per item,
-    where a contiguous batch would copy them element by element (2x the time)."""
+    where a contiguous batch would copy them element by element."""
     e = tensors[0]
     if e.is_contiguous() or not _dense(e) or any(t.shape != e.shape or t.stride() != e.stride() for t in tensors):
         return default_collate(tensors)

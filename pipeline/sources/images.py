@@ -164,13 +164,11 @@ def keep_freed_memory() -> None:
 
     By default glibc hands a freed frame's pages back to the kernel (a frame above its mmap
     threshold is unmapped, a heap top above its trim threshold is trimmed), so the next
-    frame's decode faults every page in again and the kernel zeroes each. Measured on 200
-    SAV frames in one process: 519k page faults, and after this setting 44 (conversion
-    4.6-4.9 s -> 3.7-4.2 s). Allocations up to 32 MB (glibc's maximum; a 4K frame is 25 MB)
-    then come from the heap, which returns memory above 256 MB of free top. In a DataLoader
-    worker each sample's tensors are freed a batch later: 1650 samples, 2 workers, float32
-    images, 380k page faults before, 322k after (most of the rest was the shared memory
-    torch collates each batch into). Linux with glibc only; elsewhere nothing changes."""
+    frame's decode faults every page in again and the kernel zeroes each (the page faults and
+    times it saves: docs/benchmarks.md, "Behind the code"). Allocations up to 32 MB (glibc's
+    maximum; a 4K frame is 25 MB) then come from the heap, which returns memory above 256 MB
+    of free top. In a DataLoader worker each sample's tensors are freed a batch later, so it
+    helps less there. Linux with glibc only; elsewhere nothing changes."""
     if sys.platform.startswith("linux"):
         try:
             mallopt = ctypes.CDLL(None).mallopt

@@ -190,7 +190,7 @@ class Store:
     def read_bytes(self, name: str, limit: int = MAX_FILE_BYTES) -> bytes:
         """The whole file, at most ``limit`` bytes (locally: regular files only; see
         :func:`.files.read_regular`)."""
-        if self.local:  # the converter's hot path: fsspec's file object costs ~40% of a small read
+        if self.local:  # the converter's hot path: fsspec's file object is a large share of a small read (docs/benchmarks.md)
             return self._retry(read_regular, name, self.path(name), self.display(name), limit)
         return self._retry(self.fs.cat_file, name, self.path(name))
 
@@ -201,7 +201,7 @@ class Store:
         """Concurrent reads where the filesystem supports it; missing (or refused) files map to the error."""
         if not names:
             return {}
-        if self.local:  # fsspec's cat costs ~3x a plain read of a small file
+        if self.local:  # fsspec's cat costs several plain reads of a small file (docs/benchmarks.md)
             return {n: _read_local_or_error(self.path(n), limit) for n in names}
         got = self._retry(self.fs.cat, names[0], [self.path(n) for n in names], on_error="return")
         return {n: got.get(self.path(n), FileNotFoundError(self.path(n))) for n in names}
