@@ -14,3 +14,5 @@ DEFAULT_PROTOCOL = "devkit"  # KITTI evaluation: the official devkit's semantics
 # How long a command may wait on storage without progress (--io-timeout); the storage
 # layer, which imports nothing of the package, holds the same value (a test compares them).
 DEFAULT_IO_TIMEOUT_S = 10.0
+IO_TIMEOUT_HELP = ("Seconds the command may wait on storage without progress (retries of refused connections, "
+                   "timeouts, a stalled server), over all its operations, before it fails.")

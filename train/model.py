@@ -20,7 +20,6 @@ give, collated): ``front_box`` (B,4) float, ``top_box`` (B,4) float (zeros where
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import torch
 import torch.nn as nn
@@ -29,23 +28,8 @@ import torchvision
 from monobev_data.pipeline.format.tensors import model_input
 from monobev_data.pipeline.geometry.targets import NORMALIZATION
 
-# Feature width D of each supported BR-1 backbone (after global average pooling).
-BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048, "resnet152": 2048}
-
-# What BR-4 sees, by name. The paper only says BR-4 combines "the estimated bird's-eye view
-# map and the deep representation", so every reading is a named, switchable choice. Parts:
-#   feat: BR-1 feature (D)   enc: BR-2 front-box encoding (256)
-#   top:  BR-3 top-box estimate (4)   box: the raw normalised front box (4)
-BR3_INPUTS: dict[str, tuple[str, ...]] = {"feat+enc": ("feat", "enc"), "enc": ("enc",)}
-BR4_INPUTS: dict[str, tuple[str, ...]] = {
-    "feat+top": ("feat", "enc", "top"),  # default: BR-3's own input plus BR-3's estimate
-    "feat": ("feat",),  # appearance only: BR-4 ignores both box branches
-    "feat+enc": ("feat", "enc"),  # BR-3's input, without its bird's-eye estimate
-    "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
-}
-
-POSITIONS = ("br4", "fit2d")
-YAW_TARGETS = ("alpha", "rotation_y")
+# The config and its choices live in config.py (no torch there); imported from here too.
+from .config import BACKBONES, BR3_INPUTS, BR4_INPUTS, POSITIONS, YAW_TARGETS, ModelConfig  # noqa: F401
 
 RANDOM_INIT_WARNING = (
     "WARNING: BR-1 (the ResNet backbone) is RANDOMLY INITIALISED. No local ImageNet weights "
@@ -53,75 +37,6 @@ RANDOM_INIT_WARNING = (
     "ImageNet weights: pass a torchvision ResNet state dict saved with torch.save(model.state_dict(), path). "
     "Results of this run say nothing about the paper's method."
 )
-
-
-@dataclass
-class ModelConfig:
-    """Architecture and loss choices. Defaults follow the paper where it is specific."""
-
-    backbone: str = "resnet50"  # BR-1, a key of BACKBONES; resnet18 for CPU work and tests
-    box_hidden: int = 256  # BR-2 width: all 4 FC layers, so its encoding is 256-d (paper)
-    box_layers: int = 4  # BR-2 depth (paper: 4)
-    top_hidden: int = 1024  # BR-3 hidden width (paper: unstated; 512 halves the heads' size)
-    top_layers: int = 8  # BR-3 depth incl. the 4-d output layer (paper: 8)
-    target_hidden: int = 1024  # BR-4 hidden width (paper: unstated)
-    target_layers: int = 8  # BR-4 depth incl. the 8-d output layer (paper: 8)
-    dropout: float = 0.25  # after every FC layer but a head's output layer (paper)
-    # What BR-3 sees. "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding); "enc"
-    # (front box only) is an ablation: with a random BR-1 it was the only input that learned,
-    # a BR-1 pretrained by `train backbone` makes "feat+enc" learn (README, Training).
-    br3_input: str = "feat+enc"
-    br4_input: str = "feat+top"  # a key of BR4_INPUTS: what BR-4 sees
-    depth_loss_weight: float = 0.1  # weight of the depth-aware term in stage2_loss; 0 turns it off
-    # What BR-4's sin/cos regress. "rotation_y" is the paper's; "alpha" (the observation angle,
-    # what a crop shows) is converted back with BR-4's own position: ry = alpha + atan2(x, z).
-    # Measured on held-out frames (README, Training): rotation_y 3.07 deg median Car yaw error,
-    # alpha 3.23, AOS 99.26 vs 99.28; rotation_y stays the default, alpha is one switch away.
-    yaw: str = "rotation_y"
-    # Where predict takes a KITTI object's location from: "br4" (BR-4's X, Y, Z) or "fit2d" (the
-    # translation that makes the 3D box of BR-4's dimensions and yaw fit the 2D box, Deep3DBox's
-    # geometry, pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's). Not trained:
-    # predict/eval --position overrides it.
-    position: str = "br4"
-
-    @classmethod
-    def from_saved(cls, saved: dict) -> ModelConfig:
-        """The config of a checkpoint; one saved before ``yaw`` existed regressed rotation_y."""
-        return cls(**{"yaw": "rotation_y", **saved})
-
-    def __post_init__(self):
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"backbone {self.backbone!r} is not one of {sorted(BACKBONES)}")
-        if self.br3_input not in BR3_INPUTS:
-            raise ValueError(f"br3_input {self.br3_input!r} is not one of {list(BR3_INPUTS)}")
-        if self.br4_input not in BR4_INPUTS:
-            raise ValueError(f"br4_input {self.br4_input!r} is not one of {sorted(BR4_INPUTS)}")
-        if not 0.0 <= self.dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.yaw not in YAW_TARGETS:
-            raise ValueError(f"yaw {self.yaw!r} is not one of {list(YAW_TARGETS)}")
-        if self.position not in POSITIONS:
-            raise ValueError(f"position {self.position!r} is not one of {list(POSITIONS)}")
-        if self.depth_loss_weight < 0:
-            raise ValueError(f"depth_loss_weight must be >= 0, got {self.depth_loss_weight}")
-        if min(self.box_layers, self.top_layers, self.target_layers) < 1:
-            raise ValueError("every branch needs at least one FC layer")
-
-    @property
-    def feature_dim(self) -> int:
-        """D, the BR-1 feature width."""
-        return BACKBONES[self.backbone]
-
-    @property
-    def br3_in_dim(self) -> int:
-        """Width of BR-3's input vector for ``br3_input``."""
-        return sum({"feat": self.feature_dim, "enc": self.box_hidden}[p] for p in BR3_INPUTS[self.br3_input])
-
-    @property
-    def br4_in_dim(self) -> int:
-        """Width of BR-4's input vector for ``br4_input``."""
-        width = {"feat": self.feature_dim, "enc": self.box_hidden, "top": 4, "box": 4}
-        return sum(width[p] for p in BR4_INPUTS[self.br4_input])
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int, layers: int, dropout: float, tanh: bool) -> nn.Sequential:

@@ -9,8 +9,9 @@ One process (CPU or one GPU)::
 
 Stage 0 (``train backbone``, ``backbone.py``) trains BR-1 end to end on what a crop's
 appearance determines and writes ``RUN_DIR/backbone.pt``; stages 1 and 2 are the paper's,
-with BR-1 frozen. Every option left unset takes the value of the run's recipe (RECIPES:
-``learn``, what learns here, or ``paper``, the paper's exact recipe).
+with BR-1 frozen. The run's options are ``config.TrainConfig``; every option left unset
+whose default is the recipe's takes the value of the run's recipe (``recipes/learn.toml``,
+what learns here, the default; ``recipes/paper.toml``, the paper's exact recipe; or a file).
 
 Distributed data parallel (gloo on CPU, nccl on GPU; one node, RUN_DIR shared by all ranks)::
 
@@ -43,7 +44,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +53,6 @@ import torch
 from monobev_data.pipeline import progress
 from monobev_data.pipeline.format.stream import merge_states
 from monobev_data.pipeline.format.versions import public_url
-from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json
 from monobev_data.pipeline.viz.plots import loss_curves
 
@@ -62,145 +62,13 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .backbone import BackboneNet, backbone_loss, resnet_state
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
 from .provenance import check_frame, data_records, frame_of, label_of, versions_for
-from .model import (RANDOM_INIT_WARNING, ModelConfig, MonoBEVNet, backbone_of_file, load_backbone_weights, stage1_loss,
-                    stage2_loss)
+from .config import ModelConfig, TrainConfig
+from .model import RANDOM_INIT_WARNING, MonoBEVNet, load_backbone_weights, stage1_loss, stage2_loss
 
 RESUME_VERSION = 1
 # settings a --resume must share with the run it continues
 RESUME_KEYS = ("stage", "data", "split", "batch_size", "seed", "backbone", "cache_features", "views", "augment",
                "standardize_features", "image_size", "recipe", "optimizer", "schedule")
-
-# The paper's recipe: SGD lr 0.01 momentum 0.9, lr / 10 every 100 epochs, dropout 0.25 after
-# every FC layer, the five augmentations at p = 0.25, no clipping, BR-1 images every step.
-PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
-             dropout=0.25, cache_features=False, standardize_features=False)
-PAPER_EPOCHS = {0: 30, 1: 400, 2: 120}  # the paper: 400 epochs of stage 1, 120 of stage 2 (stage 0 is ours)
-# What learns here, from a BR-1 pretrained on synthetic crops (README, Training: the changes
-# are ablation rows of `make bench-learn`). Stages 1-2: AdamW with a cosine schedule, no
-# dropout (0.25 took the held-out SAV hit rate from 0.89 to 0.07), clipping at 1, features
-# cached once and used as they are (standardising them: 0.52), no augmentation (a frozen
-# BR-1 with one cached view per crop sees none anyway), fewer epochs (AdamW converges in
-# them; a 1024-wide 8-layer head is the CPU's cost). Stage 0: AdamW, cosine, the paper's
-# augmentation (flips teach alpha's left-right symmetry).
-LEARN_HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
-                   augment=False, dropout=0.0, cache_features=True, standardize_features=False)
-LEARN_BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
-                      augment=True, dropout=0.0, cache_features=False, standardize_features=False)
-LEARN_EPOCHS = {0: 30, 1: 60, 2: 40}
-RECIPES = {"learn": {0: {**LEARN_BACKBONE, "epochs": LEARN_EPOCHS[0]}, 1: {**LEARN_HEADS, "epochs": LEARN_EPOCHS[1]},
-                     2: {**LEARN_HEADS, "epochs": LEARN_EPOCHS[2]}},
-           "paper": {k: {**PAPER, "epochs": v} for k, v in PAPER_EPOCHS.items()}}
-OPTIMIZERS = ("sgd", "adamw")
-SCHEDULES = ("step", "cosine")
-
-
-@dataclass
-class TrainConfig:
-    """Everything a run depends on; saved as ``RUN_DIR/config.json`` and in every checkpoint."""
-
-    stage: int = 1  # 0: BR-1 pretraining (backbone.py); 1: BR-2 + BR-3 on top boxes; 2: BR-4 (needs init)
-    recipe: str = "learn"  # fills every option left None: "learn" (learns here) or "paper" (RECIPES)
-    data: list[str] = field(default_factory=list)  # shard dataset URLs (folders, file://, s3://)
-    split: str | None = None  # manifest split to train on (None: every split)
-    val_data: list[str] = field(default_factory=list)  # validation URLs; empty: best.pt by train loss
-    val_split: str | None = None
-    out: str = "runs/train"  # RUN_DIR
-    epochs: int | None = None  # None: the recipe's (paper: 400 stage 1, 120 stage 2; learn: 60, 40; stage 0: 30)
-    batch_size: int = 64  # per rank (paper: unstated; 64 is a common V100 choice)
-    optimizer: str | None = None  # sgd (paper) | adamw
-    lr: float | None = None  # paper: 0.01 (SGD)
-    schedule: str | None = None  # step: lr x lr_gamma every lr_step epochs (paper) | cosine: to 0 over the epochs
-    lr_step: int | None = None  # epochs between divisions of the lr by 10 (paper: 100)
-    lr_gamma: float = 0.1  # paper: divided by 10
-    momentum: float = 0.9  # SGD momentum (paper)
-    weight_decay: float | None = None  # paper: unstated (0)
-    grad_clip: float | None = None  # max global grad norm (0: off; paper: none). Deep tanh heads can blow up at lr 0.01
-    dropout: float | None = None  # after every FC layer of BR-2..BR-4 (paper: 0.25); overrides model.dropout
-    backbone: str | None = None  # BR-1; None: read from backbone_weights, else resnet18 (stage 0) / resnet50 (paper)
-    backbone_weights: str | None = None  # local torchvision state dict; None: random init (warned)
-    image_size: int = 224  # BR-1's input side (px); crops are stored at 224 and resized. Stage 2: from --init
-    init: str | None = None  # stage 2: the stage-1 checkpoint to start from
-    cache_features: bool | None = None  # compute BR-1 features once into RUN_DIR/features/, train heads on them
-    views: int = 1  # K cached views per crop: view 0 un-augmented, 1..K-1 augmented; epoch e uses view e % K
-    standardize_features: bool | None = None  # cache only: (f - mean) / std per dimension, stats from the
-    # training cache, saved in the checkpoint and applied at predict time. Off in both recipes:
-    # on a pretrained BR-1 it amplified the unused feature dimensions (README, Training).
-    augment: bool | None = None  # paper: flip, brightness, contrast, hue/saturation, noise
-    augment_p: float = 0.25  # probability of each augmentation (paper)
-    shuffle_buffer: int = 1000  # block size of the stream's shuffle
-    cache_dir: str | None = None  # keep verified shards of the data on local disk here, shared by the node's
-    # workers and ranks (open_dataset's cache_dir): epoch 2 and --resume read object storage no more
-    cache_limit: int | None = None  # bytes the cache may hold, least recently used evicted (None: 16 GiB)
-    prefetch_bytes: int | None = None  # per stream, shards fetched ahead (None: 64 MiB from object stores, 0 local)
-    workers: int = 0  # DataLoader workers per rank
-    seed: int = 0
-    resume: bool = False  # continue from RUN_DIR/last.pt at its epoch and step
-    max_steps: int = 0  # stop (and save last.pt) after this many steps in all; 0: no limit
-    save_every: int = 0  # also save last.pt every N steps (mid-epoch resume); 0: epoch ends only
-    save_epochs: int = 0  # epochs between epoch-end saves of last.pt/best.pt (and the last epoch); 0: ~20 per run
-    device: str = "auto"  # auto: cuda if available, else cpu
-    io_timeout: float = DEFAULT_IO_TIMEOUT_S  # seconds a read may wait on storage without progress (--io-timeout)
-    version: int | None = None  # the version of every --data dataset to read (None: the current one)
-    val_version: int | None = None  # likewise for --val-data
-    keep_checkpoints: int = 2  # 2: last.pt (full resume state) and best.pt (weights only); 1: the run's
-    # product only, once it finishes: best.pt (stage 0: backbone.pt), last.pt removed
-    log_epochs: int = 1  # print an epoch line every N epochs (and the last); metrics.jsonl has every epoch
-    # Filled by the trainer, not options: what the run read ({"train": [...], "val": [...]} of
-    # provenance.data_records) and the top-view frame BR-3 learned in (stage 2: its --init's)
-    datasets: dict = field(default_factory=dict)
-    top_frame: str | None = None
-    model: ModelConfig = field(default_factory=ModelConfig)
-
-    def __post_init__(self):
-        if isinstance(self.model, dict):
-            self.model = ModelConfig.from_saved(self.model)
-        self.data, self.val_data = [str(u) for u in self.data], [str(u) for u in self.val_data]
-        if self.stage not in (0, 1, 2):
-            raise ValueError(f"stage must be 0, 1 or 2, got {self.stage}")
-        if self.recipe not in RECIPES:
-            raise ValueError(f"recipe {self.recipe!r} is not one of {sorted(RECIPES)}")
-        filled = [k for k in RECIPES[self.recipe][self.stage] if getattr(self, k) is None]
-        for k in filled:
-            setattr(self, k, RECIPES[self.recipe][self.stage][k])
-        if "standardize_features" in filled and not self.cache_features:
-            self.standardize_features = False  # the recipe's choice needs the cache's statistics
-        if self.optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer {self.optimizer!r} is not one of {list(OPTIMIZERS)}")
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"schedule {self.schedule!r} is not one of {list(SCHEDULES)}")
-        if not 32 <= self.image_size <= 1024:
-            raise ValueError(f"image_size must be 32..1024 px, got {self.image_size}")
-        if self.stage == 0 and self.cache_features:
-            raise ValueError("stage 0 trains BR-1 itself: its features cannot be cached (cache_features=False)")
-        if self.backbone is None:
-            self.backbone = backbone_of_file(self.backbone_weights) if self.backbone_weights else \
-                ("resnet18" if self.stage == 0 else "resnet50")
-        if not self.data:
-            raise ValueError("no training data: give at least one --data URL")
-        if self.stage == 2 and not self.init:
-            raise ValueError("stage 2 needs --init CHECKPOINT (a stage-1 checkpoint)")
-        if self.stage == 0 and self.init:
-            raise ValueError("stage 0 takes no --init (continue BR-1 from a file with --backbone-weights)")
-        if self.keep_checkpoints not in (1, 2):
-            raise ValueError(f"keep_checkpoints must be 1 (best.pt) or 2 (best.pt and last.pt), got {self.keep_checkpoints}")
-        for name in ("epochs", "batch_size", "lr_step", "views", "log_epochs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or not 0 <= self.momentum < 1:
-            raise ValueError(f"need lr > 0 and momentum in [0, 1), got lr={self.lr} momentum={self.momentum}")
-        if self.save_epochs < 0:
-            raise ValueError(f"save_epochs must be >= 0, got {self.save_epochs}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if self.standardize_features and not self.cache_features:
-            raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
-        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout)
-
-    @property
-    def every_epochs(self) -> int:
-        """Epochs between epoch-end checkpoints (``save_epochs``, or ~20 per run)."""
-        return self.save_epochs or max(1, self.epochs // 20)
-
 
 @dataclass
 class Progress:

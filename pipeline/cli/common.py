@@ -24,6 +24,7 @@ from typing import Annotated, Optional, get_args
 import typer
 
 from .. import progress
+from ..defaults import IO_TIMEOUT_HELP
 
 EXIT_FAILED = 1
 HELP_WIDTH = 100  # help text wraps at the terminal's width, at most this
@@ -96,9 +97,7 @@ def default_loader_workers() -> int:
 
 
 Workers = Annotated[Optional[int], typer.Option(min=1, help="Worker processes (default: the CPU cores this process may use).")]
-IoTimeout = Annotated[float, typer.Option("--io-timeout", min=0.1, help=(
-    "Seconds the command may wait on storage without progress (retries of refused connections, timeouts, "
-    "a stalled server), over all its operations, before it fails."))]
+IoTimeout = Annotated[float, typer.Option("--io-timeout", min=0.1, help=IO_TIMEOUT_HELP)]
 Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output.")]
 
 

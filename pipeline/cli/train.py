@@ -2,7 +2,7 @@
 ``monobev_data.train.trainer.train`` and ``monobev_data.train.predict.predict``.
 
 Options left unset take the value of ``--recipe`` (``learn``: what learns here; ``paper``:
-the paper's recipe; ``train/trainer.py``, RECIPES). The trainer is imported inside each
+the paper's recipe; ``train/recipes/*.toml``; or a file). The trainer is imported inside each
 command (torch loads only when a command trains)."""
 
 from __future__ import annotations
@@ -13,13 +13,15 @@ from typing import Annotated, Optional
 
 import typer
 
+from monobev_data.train.config import TrainConfig
+from monobev_data.train.options import read_recipe
+
 from ..defaults import DEFAULT_IO_TIMEOUT_S
 from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app, quiet
 
 app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
 
-RecipeChoice = choices("RecipeChoice", "learn", "paper")
 BackboneChoice = choices("BackboneChoice", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
 OptimizerChoice = choices("OptimizerChoice", "sgd", "adamw")
 ScheduleChoice = choices("ScheduleChoice", "step", "cosine")
@@ -32,7 +34,19 @@ POSITION_HELP = "Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z
 
 Data = Annotated[list[str], typer.Option("--data", help="Shard dataset URL to train on (repeatable; folder, file://, s3://).")]
 Out = Annotated[Path, typer.Option("--out", help="RUN_DIR: checkpoints, metrics, loss curves, feature cache.")]
-Recipe = Annotated[RecipeChoice, typer.Option(help="Defaults of every option left unset: learn (learns here) or paper.")]
+
+
+def _recipe(value: str) -> str:
+    """--recipe read at once: a bad name or file is a usage error naming the file and key."""
+    try:
+        read_recipe(value, TrainConfig)
+    except (ValueError, OSError) as e:
+        raise typer.BadParameter(str(e)) from None
+    return value
+
+
+Recipe = Annotated[str, typer.Option(metavar="NAME|FILE", callback=_recipe, help=(
+    "Defaults of every option left unset: learn (learns here), paper, or a .toml file (docs/training.md, Recipes)."))]
 Epochs = Annotated[Optional[int], typer.Option(min=1, help="Epochs (default: the recipe's; learn: 30 backbone, 60 stage 1, 40 stage 2; paper: 400 stage 1, 120 stage 2).")]
 BatchSize = Annotated[int, typer.Option(min=1, help="Batch size per rank.")]
 Optimizer = Annotated[Optional[OptimizerChoice], typer.Option(help="Optimiser (default: the recipe's; paper: sgd).")]
@@ -91,7 +105,7 @@ def _run(stage: int, options: dict) -> None:
 
 
 @app.command("backbone")
-def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
+def backbone(data: Data, out: Out, recipe: Recipe = "learn",
              backbone: Annotated[BackboneChoice, typer.Option(help="BR-1 to pretrain.")] = BackboneChoice["resnet18"],
              backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
              batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
@@ -107,7 +121,7 @@ def backbone(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"],
 
 
 @app.command("stage1")
-def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbone: Backbone = None,
+def stage1(data: Data, out: Out, recipe: Recipe = "learn", backbone: Backbone = None,
            backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
            batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
            lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
@@ -127,7 +141,7 @@ def stage1(data: Data, out: Out, recipe: Recipe = RecipeChoice["learn"], backbon
 @app.command("stage2")
 def stage2(data: Data, out: Out,
            init: Annotated[Path, typer.Option("--init", help="The stage-1 checkpoint to start from.")],
-           recipe: Recipe = RecipeChoice["learn"], epochs: Epochs = None, batch_size: BatchSize = 64,
+           recipe: Recipe = "learn", epochs: Epochs = None, batch_size: BatchSize = 64,
            optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None, lr_step: LrStep = None,
            momentum: Momentum = 0.9, weight_decay: WeightDecay = None, grad_clip: GradClip = None,
            dropout: Dropout = None, val_data: ValData = None, cache_features: Cache = None, views: Views = 1,

@@ -121,7 +121,8 @@ def main(argv=None) -> int:
     from monobev_data.pipeline.convert import Options, convert_kitti, convert_sav
     from monobev_data.pipeline.synth.writers import write_kitti, write_sav
     from monobev_data.train.evaluate import evaluate_run
-    from monobev_data.train.trainer import LEARN_EPOCHS, TrainConfig, train
+    from monobev_data.train.options import read_recipe
+    from monobev_data.train.trainer import TrainConfig, train
 
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -207,8 +208,9 @@ def main(argv=None) -> int:
         # the paper's recipe at the learn recipe's epoch counts (its 400 + 120 epochs would take
         # this run's whole budget; the lr step at epoch 100 then never comes)
         paper = {"recipe": "paper", "cache_features": True}
-        rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or LEARN_EPOCHS[1]},
-                            {**paper, "epochs": a.stage2_epochs or LEARN_EPOCHS[2]}))
+        learn = read_recipe("learn", TrainConfig)
+        rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
+                            {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
     for r in rows:
         r.pop("_kitti_s1", None)
         for m in METRICS + EXTRA:

@@ -1,0 +1,113 @@
+"""Recipes as data (train/recipes/*.toml, --recipe NAME|FILE) and the options they fill."""
+
+from __future__ import annotations
+
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from conftest import ROOT
+from monobev_data.pipeline.cli import app
+from monobev_data.train.config import TrainConfig
+from monobev_data.train.options import read_recipe, recipe_keys, recipe_names
+
+# The recipes as train/trainer.py's RECIPES held them before they became files (and as
+# docs/training-results.md describes them): a run's values must not change.
+_PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
+              dropout=0.25, cache_features=False, standardize_features=False)
+_HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
+              augment=False, dropout=0.0, cache_features=True, standardize_features=False)
+_BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
+                 augment=True, dropout=0.0, cache_features=False, standardize_features=False)
+BEFORE = {"learn": {0: {**_BACKBONE, "epochs": 30}, 1: {**_HEADS, "epochs": 60}, 2: {**_HEADS, "epochs": 40}},
+          "paper": {0: {**_PAPER, "epochs": 30}, 1: {**_PAPER, "epochs": 400}, 2: {**_PAPER, "epochs": 120}}}
+
+runner = CliRunner()
+
+
+def test_packaged_recipes_are_the_values_runs_had():
+    assert recipe_names() == ["learn", "paper"]
+    for name, stages in BEFORE.items():
+        got = read_recipe(name, TrainConfig)
+        assert got == stages, name
+        for stage, values in stages.items():
+            assert {k: type(v) for k, v in got[stage].items()} == {k: type(v) for k, v in values.items()}
+            init = {"init": "ck.pt"} if stage == 2 else {}
+            cfg = TrainConfig(stage=stage, data=["x"], recipe=name, **init)
+            assert {k: getattr(cfg, k) for k in values} == values, (name, stage)
+
+
+def test_recipes_are_package_data():
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    assert "recipes/*.toml" in data["monobev_data.train"]
+    assert sorted(p.name for p in (ROOT / "train" / "recipes").iterdir()) == ["learn.toml", "paper.toml"]
+
+
+def test_a_recipe_file_with_a_base_and_a_stage_table(tmp_path):
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "learn"\nlr = 5e-4\n[stage1]\nepochs = 3\ngrad_clip = 2\n')
+    got = read_recipe(str(f), TrainConfig)
+    assert got[1] == {**BEFORE["learn"][1], "lr": 5e-4, "epochs": 3, "grad_clip": 2.0}
+    assert got[0] == {**BEFORE["learn"][0], "lr": 5e-4} and got[2] == {**BEFORE["learn"][2], "lr": 5e-4}
+    cfg = TrainConfig(stage=1, data=["x"], recipe=str(f), epochs=7)
+    assert (cfg.epochs, cfg.lr, cfg.grad_clip, cfg.recipe) == (7, 5e-4, 2.0, str(f))  # a given option wins
+    whole = tmp_path / "whole.toml"
+    whole.write_text("\n".join(f"{k} = {str(v).lower() if isinstance(v, bool) else repr(v)}"
+                               for k, v in _PAPER.items()) + "\nepochs = 5\n")
+    assert read_recipe(str(whole), TrainConfig) == {s: {**_PAPER, "epochs": 5} for s in (0, 1, 2)}
+
+
+@pytest.mark.parametrize("text, match", [
+    ('base = "learn"\nepoch = 3\n', r"mine\.toml: unknown key 'epoch'; a recipe sets epochs, optimizer, .*\[stage0\]"),
+    ('base = "learn"\n[stage1]\nbatch_size = 3\n', r"mine\.toml: \[stage1\] unknown key 'batch_size'; a recipe sets"),
+    ('base = "learn"\nepochs = "60"\n', r"mine\.toml: epochs takes an integer, got '60'"),
+    ('base = "learn"\nepochs = true\n', r"mine\.toml: epochs takes an integer, got True"),
+    ('base = "learn"\n[stage2]\nlr = "fast"\n', r"mine\.toml: \[stage2\] lr takes a number, got 'fast'"),
+    ('base = "learn"\ncache_features = 1\n', r"mine\.toml: cache_features takes true or false, got 1"),
+    ('base = "learn"\noptimizer = "adam"\n', r"mine\.toml: optimizer 'adam' is not one of \['sgd', 'adamw'\]"),
+    ('base = "learn"\nepochs = 0\n', r"mine\.toml: epochs must be >= 1, got 0"),
+    ('base = "learn"\ndropout = 0.99\n', r"mine\.toml: dropout must be 0.0..0.95, got 0.99"),
+    ('base = "fast"\n', r"mine\.toml: base 'fast' is not one of \['learn', 'paper'\]"),
+    ("lr = 0.1\n", r"mine\.toml: \[stage0\] sets no epochs, optimizer, schedule, .* \(a recipe sets every one of"),
+    ("lr = = 1\n", r"mine\.toml: not TOML"),
+])
+def test_bad_recipe_files_are_one_line(tmp_path, text, match):
+    (tmp_path / "mine.toml").write_text(text)
+    with pytest.raises(ValueError, match=match) as e:
+        read_recipe(str(tmp_path / "mine.toml"), TrainConfig)
+    assert "\n" not in str(e.value)
+
+
+def test_unknown_recipe_names_and_missing_files(tmp_path):
+    with pytest.raises(ValueError, match=r"recipe 'fast' is not one of \['learn', 'paper'\] \(or a \.toml file\)"):
+        read_recipe("fast", TrainConfig)
+    with pytest.raises(FileNotFoundError, match="recipe file not found: .*none.toml"):
+        read_recipe(str(tmp_path / "none.toml"), TrainConfig)
+    # a resolved config (every recipe key given) reads no file, but a name must still be one
+    given = {k: v for k, v in BEFORE["learn"][1].items()}
+    assert TrainConfig(stage=1, data=["x"], recipe=str(tmp_path / "gone.toml"), **given).lr == 1e-3
+    with pytest.raises(ValueError, match="recipe 'fast' is not one of"):
+        TrainConfig(stage=1, data=["x"], recipe="fast", **given)
+    assert set(recipe_keys(TrainConfig)) == set(BEFORE["learn"][1])
+
+
+def test_cli_recipe_file_and_refusals(tmp_path, monkeypatch):
+    from monobev_data.train import trainer
+
+    seen = []
+    monkeypatch.setattr(trainer, "train", lambda cfg: seen.append(cfg))
+    f = tmp_path / "mine.toml"
+    f.write_text('base = "paper"\n[stage1]\nepochs = 2\n')
+    base = ["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--backbone", "resnet18"]
+    r = runner.invoke(app, [*base, "--recipe", str(f), "--lr", "0.5"])
+    assert r.exit_code == 0, r.output
+    assert (seen[-1].recipe, seen[-1].epochs, seen[-1].optimizer, seen[-1].lr) == (str(f), 2, "sgd", 0.5)
+    r = runner.invoke(app, [*base, "--recipe", "paper"])
+    assert r.exit_code == 0 and seen[-1].epochs == 400 and seen[-1].dropout == 0.25
+    f.write_text('base = "paper"\n[stage1]\nepochs = "two"\n')
+    r = runner.invoke(app, [*base, "--recipe", str(f)])
+    assert r.exit_code == 2 and "mine.toml: [stage1] epochs takes an integer, got 'two'" in r.output, r.output
+    r = runner.invoke(app, [*base, "--recipe", "fast"])
+    assert r.exit_code == 2 and "recipe 'fast' is not one of ['learn', 'paper']" in r.output
+    assert "Traceback" not in r.output and len(seen) == 2
