@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S, IO_TIMEOUT_HELP
 
-from .options import check_fields, option, read_recipe, recipe_keys, recipe_path
+from .options import ALL_STAGES, check_fields, option, read_recipe, recipe_keys, recipe_path
 
 # Feature width D of each supported BR-1 backbone (after global average pooling).
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048, "resnet152": 2048}
@@ -42,32 +42,34 @@ class ModelConfig:
     """Architecture and loss choices. Defaults follow the paper where it is specific."""
 
     # BR-1; resnet18 for CPU work and tests. TrainConfig.backbone sets it for a run.
-    backbone: str = option("resnet50", "BR-1.", choices=BACKBONES, settable=False)
-    box_hidden: int = option(256, "BR-2 width: all its FC layers, so its encoding (paper: 256).", min=1)
-    box_layers: int = option(4, "BR-2 depth (paper: 4).", min=1)
+    backbone: str = option("resnet50", "BR-1.", choices=BACKBONES, stages=(), settable=False)
+    box_hidden: int = option(256, "BR-2 width: all its FC layers, so its encoding (paper: 256).", min=1, stages=())
+    box_layers: int = option(4, "BR-2 depth (paper: 4).", min=1, stages=())
     # paper: unstated; 512 halves the heads' size
-    top_hidden: int = option(1024, "BR-3 hidden width.", min=1)
-    top_layers: int = option(8, "BR-3 depth incl. the 4-d output layer (paper: 8).", min=1)
-    target_hidden: int = option(1024, "BR-4 hidden width.", min=1)
-    target_layers: int = option(8, "BR-4 depth incl. the 8-d output layer (paper: 8).", min=1)
+    top_hidden: int = option(1024, "BR-3 hidden width.", min=1, stages=())
+    top_layers: int = option(8, "BR-3 depth incl. the 4-d output layer (paper: 8).", min=1, stages=())
+    target_hidden: int = option(1024, "BR-4 hidden width.", min=1, stages=())
+    target_layers: int = option(8, "BR-4 depth incl. the 8-d output layer (paper: 8).", min=1, stages=())
     # after every FC layer but a head's output layer (paper: 0.25); TrainConfig.dropout sets it for a run
-    dropout: float = option(0.25, "Dropout.", settable=False)
+    dropout: float = option(0.25, "Dropout.", stages=(), settable=False)
     # "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding); "enc" (front box only) is
     # an ablation: with a random BR-1 it was the only input that learned, a BR-1 pretrained
     # by `train backbone` makes "feat+enc" learn (docs/training-results.md).
     br3_input: str = option("feat+enc", "What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).",
-                            choices=BR3_INPUTS)
-    br4_input: str = option("feat+top", "What BR-4 sees (train/config.py, BR4_INPUTS).", choices=BR4_INPUTS)
-    depth_loss_weight: float = option(0.1, "Weight of the depth-aware term of the stage-2 loss (0: off).", min=0.0)
+                            choices=BR3_INPUTS, stages=(1,))
+    br4_input: str = option("feat+top", "What BR-4 sees (train/config.py, BR4_INPUTS).", choices=BR4_INPUTS,
+                            stages=(2,))
+    depth_loss_weight: float = option(0.1, "Weight of the depth-aware term of the stage-2 loss (0: off).", min=0.0,
+                                      stages=(2,))
     # "rotation_y" is the paper's; "alpha" (the observation angle, what a crop shows) is
     # converted back with BR-4's own position: ry = alpha + atan2(x, z). The two are within a
     # fraction of a degree (docs/training-results.md); rotation_y stays the default.
     yaw: str = option("rotation_y", "What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with "
-                      "BR-4's own position).", choices=YAW_TARGETS)
+                      "BR-4's own position).", choices=YAW_TARGETS, stages=(2,))
     # fit2d is the translation that makes the 3D box of BR-4's dimensions and yaw fit the 2D
     # box (pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's). Not trained:
     # predict/eval --position overrides it.
-    position: str = option("br4", POSITION_HELP + " Saved for predict/eval.", choices=POSITIONS)
+    position: str = option("br4", POSITION_HELP + " Saved for predict/eval.", choices=POSITIONS, stages=(2,))
 
     @classmethod
     def from_saved(cls, saved: dict) -> ModelConfig:
@@ -104,17 +106,17 @@ class TrainConfig:
     (``recipes/<recipe>.toml``, or a .toml file)."""
 
     stage: int = 1  # 0: BR-1 pretraining (backbone.py); 1: BR-2 + BR-3 on top boxes; 2: BR-4 (needs init)
-    recipe: str = option("learn", "The values of every option marked 'the recipe's' left unset: a packaged "
-                         "recipe (learn: what learns here; paper: the paper's) or a .toml file "
-                         "(docs/training.md, Recipes).", settable=False)
+    recipe: str = option("learn", "Where every option whose default is the recipe's takes it from when left "
+                         "unset: learn (what learns here), paper (the paper's) or a .toml file (docs/training.md, "
+                         "Recipes).", settable=False)
     data: list[str] = option(factory=list, help="Shard dataset URL to train on (repeatable; folder, file://, s3://).",
-                             required=True)
+                             required=ALL_STAGES)
     split: str | None = option(None, "Manifest split to use (default: all).")
     # empty: best.pt by train loss
     val_data: list[str] = option(factory=list, help="Validation shard dataset URL (repeatable).")
     val_split: str | None = option(None, "Manifest split of --val-data (default: all).")
     out: str = option("runs/train", "RUN_DIR: checkpoints, metrics, loss curves, feature cache.", path="dir",
-                      required=True)
+                      required=ALL_STAGES)
     epochs: int | None = option(None, "Epochs.", min=1, recipe=True)
     # paper: unstated; 64 is a common V100 choice
     batch_size: int = option(64, "Batch size per rank.", min=1)
@@ -123,36 +125,41 @@ class TrainConfig:
     schedule: str | None = option(None, "lr schedule: step (x lr_gamma every --lr-step epochs) or cosine (to 0 over "
                                   "the epochs).", choices=SCHEDULES, recipe=True)
     lr_step: int | None = option(None, "Epochs between steps of the step schedule.", min=1, recipe=True)
-    lr_gamma: float = option(0.1, "Factor of the lr at each step of the step schedule (paper: 0.1).", min=0.0)
+    lr_gamma: float = option(0.1, "Factor of the lr at each step of the step schedule (paper: 0.1).", min=0.0,
+                              stages=())
     momentum: float = option(0.9, "SGD momentum (paper: 0.9).", min=0.0, max=0.999)
     weight_decay: float | None = option(None, "Weight decay.", min=0.0, recipe=True)
     # deep tanh heads can blow up at lr 0.01
     grad_clip: float | None = option(None, "Max global gradient norm (0: off).", min=0.0, recipe=True)
     # overrides model.dropout
     dropout: float | None = option(None, "Dropout after every FC layer of BR-2..BR-4.", min=0.0, max=0.95,
-                                   recipe=True)
+                                   recipe=True, stages=(1, 2))
     backbone: str | None = option(None, "BR-1 (default: read from --backbone-weights, else resnet18 in train "
-                                  "backbone, resnet50 in stage 1).", choices=BACKBONES)
+                                  "backbone, resnet50 in stage 1).", choices=BACKBONES, stages=(0, 1))
     backbone_weights: str | None = option(None, "Local torchvision ResNet state dict: ImageNet's, or a `train "
-                                          "backbone` RUN_DIR/backbone.pt (none: random init, warned).", path="file")
+                                          "backbone` RUN_DIR/backbone.pt (none: random init, warned).", path="file",
+                                          stages=(0, 1))
     # crops are stored at 224 and resized; stage 2 takes --init's
     image_size: int = option(224, "BR-1 input side in px (crops are 224; smaller is faster on CPU). Use the "
-                             "backbone's.", min=32, max=1024)
-    init: str | None = option(None, "A stage-1 checkpoint to start from: stage 2's BR-1..BR-3, or a stage 1 to "
-                              "fine-tune (e.g. SAV's, into KITTI's top-view frame); its BR-1, architecture and "
-                              "image size win.", path="file")
+                             "backbone's.", min=32, max=1024, stages=(0, 1))
+    init: str | None = option(None, "A stage-1 checkpoint: stage 2 starts from its BR-1..BR-3, stage 1 fine-tunes "
+                              "it (e.g. SAV's, into KITTI's top-view frame). Its BR-1, architecture and image "
+                              "size win.", path="file", stages=(1, 2),
+                              required=(2,))
     cache_features: bool | None = option(None, "Cache BR-1 features once under RUN_DIR/features and train the heads "
-                                         "on them.", recipe=True)
-    views: int = option(1, "Cached views per crop (view 0 un-augmented; epoch e uses view e % N).", min=1)
+                                         "on them.", recipe=True, stages=(1, 2))
+    views: int = option(1, "Cached views per crop (view 0 un-augmented; epoch e uses view e % N).", min=1,
+                        stages=(1, 2))
     # the statistics come from the training cache, are saved in the checkpoint and applied at
     # predict time. Off in both recipes: on a pretrained BR-1 it amplified the unused feature
     # dimensions (docs/training-results.md).
     standardize_features: bool | None = option(None, "With the feature cache: standardise features per "
-                                               "dimension.", recipe=True)
+                                               "dimension.", recipe=True, stages=(1,))
     augment: bool | None = option(None, "The paper's augmentation: flip, brightness, contrast, hue/saturation, "
                                   "noise, each with probability augment_p.", recipe=True)
-    augment_p: float = option(0.25, "Probability of each augmentation (paper: 0.25).", min=0.0, max=1.0)
-    shuffle_buffer: int = option(1000, "Block size of the stream's shuffle.", min=1)
+    augment_p: float = option(0.25, "Probability of each augmentation (paper: 0.25).", min=0.0, max=1.0,
+                              stages=())
+    shuffle_buffer: int = option(1000, "Block size of the stream's shuffle.", min=1, stages=())
     # shared by the node's workers and ranks (open_dataset's cache_dir)
     cache_dir: str | None = option(None, "Keep verified shards of --data/--val-data on local disk here (shared by "
                                    "the node's workers and ranks): epoch 2 and --resume read no object storage.",
@@ -168,8 +175,9 @@ class TrainConfig:
     resume: bool = option(False, "Continue from RUN_DIR/last.pt (at its epoch and step).", flag=True)
     max_steps: int = option(0, "Stop (and save last.pt) after this many steps in all (0: no limit).", min=0)
     save_every: int = option(0, "Also save last.pt every N steps, for a mid-epoch resume (0: epoch ends only).",
-                             min=0)
-    save_epochs: int = option(0, "Epochs between epoch-end saves of last.pt/best.pt (0: about 20 per run).", min=0)
+                             min=0, stages=())
+    save_epochs: int = option(0, "Epochs between epoch-end saves of last.pt/best.pt (0: about 20 per run).", min=0,
+                             stages=())
     device: str = option("auto", "auto|cpu|cuda (auto: cuda if available).")
     io_timeout: float = option(DEFAULT_IO_TIMEOUT_S, IO_TIMEOUT_HELP, min=0.1)
     version: int | None = option(None, "Dataset version of every --data to read (default: the current one; "
@@ -179,7 +187,7 @@ class TrainConfig:
     keep_checkpoints: int = option(2, "2: best.pt (weights) and last.pt (resume state); 1: best.pt only (last.pt "
                                    "removed when the run ends; stage 0: backbone.pt).", min=1, max=2)
     log_epochs: int = option(1, "Print an epoch line every N epochs (and the last); metrics.jsonl has every epoch.",
-                             min=1)
+                             min=1, stages=())
     # Filled by the trainer, not options: what the run read ({"train": [...], "val": [...]} of
     # provenance.data_records) and the top-view frame BR-3 learned in (stage 2: its --init's)
     datasets: dict = field(default_factory=dict)

@@ -30,16 +30,22 @@ STAGE_TABLES = {0: "stage0", 1: "stage1", 2: "stage2"}
 _WORDS = {int: "an integer", float: "a number", bool: "true or false", str: "text"}
 
 
+ALL_STAGES = (0, 1, 2)
+
+
 def option(default=None, help: str = "", *, factory=None, min=None, max=None, choices=None, recipe: bool = False,
-           path: str | None = None, required: bool = False, settable: bool = True, flag: bool = False):
+           stages: tuple[int, ...] = ALL_STAGES, required: tuple[int, ...] = (), path: str | None = None,
+           settable: bool = True, flag: bool = False):
     """A dataclass field that is a training option.
 
-    ``help``: its one sentence for ``--help``; ``min``/``max``: inclusive bounds; ``choices``:
-    the values allowed; ``recipe``: left None, the run's recipe fills it; ``path``: "file" or
-    "dir" (the CLI takes a path); ``required``: the commands require it; ``settable``: False
-    for what ``--set`` may not change; ``flag``: a bare ``--name`` switch (no ``--no-name``)."""
+    ``help``: its sentence for ``--help``; ``min``/``max``: inclusive bounds; ``choices``: the
+    values allowed; ``recipe``: left None, the run's recipe fills it; ``stages``: the
+    ``train`` commands (0 backbone, 1 stage1, 2 stage2) with a flag for it (every other
+    reaches it with ``--set``); ``required``: the stages whose command requires it; ``path``:
+    "file" or "dir" (the flag takes a path); ``settable``: False for what ``--set`` may not
+    change; ``flag``: a bare ``--name`` switch (no ``--no-name``)."""
     meta = {"help": help, "min": min, "max": max, "choices": tuple(choices) if choices else None, "recipe": recipe,
-            "path": path, "required": required, "settable": settable, "flag": flag, "option": True}
+            "stages": stages, "required": required, "path": path, "settable": settable, "flag": flag, "option": True}
     if factory is not None:
         return dataclasses.field(default_factory=factory, metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
@@ -126,6 +132,34 @@ def parse_value(cls, name: str, text: str):
         except (KeyError, ValueError):
             raise ValueError(f"{name} takes {_WORDS.get(base, base.__name__)}, got {p!r}") from None
     return check_value(cls, name, values if is_list else values[0])
+
+
+def settable(*classes) -> dict[str, type]:
+    """What ``--set`` may change: every settable option field of ``classes`` by name, the
+    first class that has the name owning it (TrainConfig's backbone and dropout set the model's)."""
+    owners: dict[str, type | None] = {}
+    for cls in classes:
+        for name, f in options(cls).items():
+            owners.setdefault(name, cls if f.metadata["settable"] else None)
+    return {n: c for n, c in owners.items() if c is not None}
+
+
+def parse_sets(items: list[str], *classes) -> dict[str, object]:
+    """``--set key=value`` items as ``{key: value}``, each parsed by its field's type
+    (:func:`parse_value`); ValueError of one line for a malformed item, an unknown key,
+    a bad value or a key set twice."""
+    owners, out = settable(*classes), {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"{item!r} is not key=value")
+        if key not in owners:
+            raise ValueError(f"{key!r} is not an option --set can change; one of {', '.join(owners)}")
+        if key in out:
+            raise ValueError(f"{key} is set twice")
+        out[key] = parse_value(owners[key], key, text)
+    return out
 
 
 # --- recipes ---------------------------------------------------------------------------------
