@@ -12,6 +12,7 @@ Nothing here imports torch or NumPy: ``monobev-data train stage1 --help`` reads 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from pathlib import Path
@@ -61,6 +62,7 @@ def recipe_keys(cls) -> tuple[str, ...]:
     return tuple(n for n, f in options(cls).items() if f.metadata["recipe"])
 
 
+@functools.cache
 def kind(cls, name: str) -> tuple[type, bool, bool]:
     """(base type, None allowed, a list) of field ``name``: ``int | None`` is (int, True, False)."""
     tp = typing.get_type_hints(cls)[name]

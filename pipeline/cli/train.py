@@ -1,42 +1,58 @@
 """``monobev-data train backbone|stage1|stage2`` and ``monobev-data predict``: thin wrappers over
 ``monobev_data.train.trainer.train`` and ``monobev_data.train.predict.predict``.
 
-Options left unset take the value of ``--recipe`` (``learn``: what learns here; ``paper``:
-the paper's recipe; ``train/recipes/*.toml``; or a file). The trainer is imported inside each
-command (torch loads only when a command trains)."""
+The train commands' options are not written here: each is a field of ``TrainConfig`` or
+``ModelConfig`` (``train/config.py``), whose help text, bounds, choices and stages build the
+flag (:func:`param`). Options left unset whose default is the recipe's take the value of
+``--recipe`` (``train/recipes/*.toml``, or a file); ``--set key=value`` changes any field,
+those without a flag too. The trainer is imported inside each command (torch loads only when
+a command trains)."""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-from monobev_data.train.config import TrainConfig
-from monobev_data.train.options import read_recipe
+from monobev_data.train.config import POSITION_HELP, POSITIONS, ModelConfig, TrainConfig
+from monobev_data.train.options import kind, options, parse_sets, read_recipe, recipe_names
 
 from ..defaults import DEFAULT_IO_TIMEOUT_S
 from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app, quiet
 
 app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
-
-BackboneChoice = choices("BackboneChoice", "resnet18", "resnet34", "resnet50", "resnet101", "resnet152")
-OptimizerChoice = choices("OptimizerChoice", "sgd", "adamw")
-ScheduleChoice = choices("ScheduleChoice", "step", "cosine")
-Br3Choice = choices("Br3Choice", "feat+enc", "enc")
-Br4Choice = choices("Br4Choice", "feat+top", "feat", "feat+enc", "feat+top+box")
-YawChoice = choices("YawChoice", "alpha", "rotation_y")
-PositionChoice = choices("PositionChoice", "br4", "fit2d")
-POSITION_HELP = "Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z) or fit2d (the 3D box of BR-4's size and yaw fitted to the 2D box, Deep3DBox)."
-
-
-Data = Annotated[list[str], typer.Option("--data", help="Shard dataset URL to train on (repeatable; folder, file://, s3://).")]
-Out = Annotated[Path, typer.Option("--out", help="RUN_DIR: checkpoints, metrics, loss curves, feature cache.")]
+STAGES = {0: ("backbone", "Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."),
+          1: ("stage1", "Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."),
+          2: ("stage2", "Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image "
+                        "size come from --init.")}
+# A field whose flag's default the command works out when it runs, not the dataclass's.
+LATE_DEFAULTS = {"workers": default_loader_workers}
+# ModelConfig's fields that TrainConfig does not shadow (its backbone and dropout set the model's).
+MODEL_FIELDS = tuple(n for n in options(ModelConfig) if n not in options(TrainConfig))
 
 
-def _recipe(value: str) -> str:
+def _shown(v) -> str:
+    return ("on" if v else "off") if isinstance(v, bool) else str(v)
+
+
+@functools.cache
+def _packaged(recipe: str) -> dict[int, dict]:
+    return read_recipe(recipe, TrainConfig)
+
+
+def _recipe_defaults(name: str, stage: int) -> str:
+    """`` Default: the recipe's (learn: 60; paper: 400).`` for a recipe field's help."""
+    values = "; ".join(f"{r}: {_shown(_packaged(r)[stage][name])}" for r in recipe_names())
+    return f" Default: the recipe's ({values})."
+
+
+def _check_recipe(value: str) -> str:
     """--recipe read at once: a bad name or file is a usage error naming the file and key."""
     try:
         read_recipe(value, TrainConfig)
@@ -45,57 +61,84 @@ def _recipe(value: str) -> str:
     return value
 
 
-Recipe = Annotated[str, typer.Option(metavar="NAME|FILE", callback=_recipe, help=(
-    "Defaults of every option left unset: learn (learns here), paper, or a .toml file (docs/training.md, Recipes)."))]
-Epochs = Annotated[Optional[int], typer.Option(min=1, help="Epochs (default: the recipe's; learn: 30 backbone, 60 stage 1, 40 stage 2; paper: 400 stage 1, 120 stage 2).")]
-BatchSize = Annotated[int, typer.Option(min=1, help="Batch size per rank.")]
-Optimizer = Annotated[Optional[OptimizerChoice], typer.Option(help="Optimiser (default: the recipe's; paper: sgd).")]
-Lr = Annotated[Optional[float], typer.Option(min=1e-12, help="Learning rate (default: the recipe's; paper: 0.01).")]
-Schedule = Annotated[Optional[ScheduleChoice], typer.Option(help="lr schedule: step (/10 every --lr-step epochs) or cosine.")]
-LrStep = Annotated[Optional[int], typer.Option(min=1, help="Epochs between divisions of the lr by 10 (paper: 100).")]
-Momentum = Annotated[float, typer.Option(min=0.0, max=0.999, help="SGD momentum.")]
-WeightDecay = Annotated[Optional[float], typer.Option(min=0.0, help="Weight decay (default: the recipe's).")]
-GradClip = Annotated[Optional[float], typer.Option(min=0.0, help="Max global gradient norm, 0 off (default: the recipe's).")]
-Dropout = Annotated[Optional[float], typer.Option(min=0.0, max=0.95, help="Dropout after each FC layer (paper: 0.25).")]
-Backbone = Annotated[Optional[BackboneChoice], typer.Option(help="BR-1 (default: read from --backbone-weights, else resnet50).")]
-Weights = Annotated[Optional[Path], typer.Option(help="Local torchvision ResNet state dict: ImageNet's, or a `train backbone` RUN_DIR/backbone.pt (none: random init).")]
-ImageSize = Annotated[int, typer.Option(min=32, max=1024, help="BR-1 input side in px (crops are 224; smaller is faster on CPU). Use the backbone's.")]
-ValData = Annotated[Optional[list[str]], typer.Option("--val-data", help="Validation shard dataset URL (repeatable).")]
-Cache = Annotated[Optional[bool], typer.Option(help="Cache BR-1 features once under RUN_DIR/features and train the heads on them (default: the recipe's).")]
-Views = Annotated[int, typer.Option(min=1, help="Cached views per crop (view 0 un-augmented).")]
-Standardize = Annotated[Optional[bool], typer.Option(help="With the feature cache: standardise features per dimension (default: the recipe's).")]
-Augment = Annotated[Optional[bool], typer.Option(help="The paper's augmentation: flip, brightness, contrast, hue/saturation, noise, each p = 0.25 (default: the recipe's).")]
-Workers = Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes per rank (default: the CPU cores, shared among torchrun's ranks; 0: load in the training process).")]
-Resume = Annotated[bool, typer.Option("--resume", help="Continue from RUN_DIR/last.pt.")]
-Seed = Annotated[int, typer.Option(help="Seed of every random choice.")]
-Split = Annotated[Optional[str], typer.Option(help="Manifest split to use (default: all).")]
-ValSplit = Annotated[Optional[str], typer.Option(help="Manifest split of --val-data (default: all).")]
-MaxSteps = Annotated[int, typer.Option(min=0, help="Stop after this many steps (0: no limit).")]
-Device = Annotated[str, typer.Option(help="auto|cpu|cuda.")]
-Version = Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version of every --data to read (default: the current one; --resume: the one it started on).")]
-ValVersion = Annotated[Optional[int], typer.Option("--val-version", min=0, help="Dataset version of every --val-data to read (default: as --version).")]
-CacheDir = Annotated[Optional[Path], typer.Option(file_okay=False, help="Keep verified shards of --data/--val-data on local disk here (shared by the node's workers and ranks): epoch 2 and --resume read no object storage.")]
-CacheLimit = Annotated[Optional[int], typer.Option(min=1, help="Bytes --cache-dir may hold, least recently used evicted (default: 16 GiB).")]
-PrefetchBytes = Annotated[Optional[int], typer.Option(min=0, help="Per stream, bytes of shards fetched ahead (default: 64 MiB from object stores, 0 from local folders).")]
-Keep = Annotated[int, typer.Option("--keep-checkpoints", min=1, max=2, help="2: best.pt (weights) and last.pt (resume state); 1: best.pt only (last.pt removed when the run ends).")]
+def _check_sets(items: list[str] | None) -> list[str] | None:
+    try:
+        parse_sets(items or [], TrainConfig, ModelConfig)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
+    return items
 
 
-# What the commands pass to the model's config; every other option is a TrainConfig field of
-# the same name (train/trainer.py), so a command's signature is the one place it is spelled.
-MODEL_FIELDS = ("br3_input", "br4_input", "yaw", "depth_loss_weight", "position")
+def param(cls, name: str, stage: int | None = None) -> inspect.Parameter:
+    """The Typer option of field ``name`` of ``cls`` for the ``train`` command of ``stage``
+    (None: another command's option of the same meaning): its type, bounds, choices, help and
+    default from the field."""
+    f = options(cls)[name]
+    m = f.metadata
+    base, _, is_list = kind(cls, name)
+    if m["choices"]:
+        base = choices(f"{name}_choice", *m["choices"])
+    elif m["path"]:
+        base = Path
+    late = is_list or name in LATE_DEFAULTS  # the dataclass's list, or a value the command works out
+    default = None if late or f.default is dataclasses.MISSING else f.default
+    help_text = m["help"]
+    if m["recipe"] and stage is not None:
+        help_text += _recipe_defaults(name, stage)
+    kw = {"help": help_text}
+    kw.update({k: m[k] for k in ("min", "max") if m[k] is not None})
+    if m["path"] == "dir":
+        kw["file_okay"] = False
+    if name == "recipe":
+        kw.update(metavar="NAME|FILE", callback=_check_recipe)
+    decls = (f"--{name.replace('_', '-')}",) if m["flag"] else ()
+    tp = list[base] if is_list else base
+    if default is None:
+        tp = Optional[tp]
+    elif isinstance(base, type) and issubclass(base, Enum):
+        default = base(default)
+    required = stage in m["required"]
+    return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=Annotated[tp, typer.Option(*decls, **kw)],
+                             default=inspect.Parameter.empty if required else default)
 
 
-def _run(stage: int, options: dict) -> None:
-    """Train with a command's options (its ``locals()``): paths as strings, choices as their
-    values, the model's fields into ModelConfig, the rest into TrainConfig."""
+HEAD = ("data", "out", "recipe")  # what every command line names first
+SET_HELP = ("Set any field of TrainConfig or ModelConfig (train/config.py), those without a flag too, "
+            "e.g. --set lr_gamma=0.5 --set top_hidden=512 (repeatable; a flag given too is refused).")
+
+
+def command_params(stage: int) -> list[inspect.Parameter]:
+    """The options of the ``train`` command of ``stage``: --data, --out, --recipe, then the
+    fields' order (TrainConfig's, ModelConfig's), then --set and -q."""
+    fields = [(TrainConfig, n) for n in HEAD]
+    fields += [(TrainConfig, n) for n, f in options(TrainConfig).items() if stage in f.metadata["stages"] and n not in HEAD]
+    fields += [(ModelConfig, n) for n in MODEL_FIELDS if stage in options(ModelConfig)[n].metadata["stages"]]
+    extra = [inspect.Parameter("set_", inspect.Parameter.KEYWORD_ONLY, default=None, annotation=Annotated[
+                 Optional[list[str]], typer.Option("--set", metavar="KEY=VALUE", callback=_check_sets, help=SET_HELP)]),
+             inspect.Parameter("quiet_", inspect.Parameter.KEYWORD_ONLY, default=False, annotation=Quiet)]
+    return [param(cls, n, stage) for cls, n in fields] + extra
+
+
+def _run(stage: int, ctx: typer.Context, options_: dict) -> None:
+    """Train with a command's options: paths as strings, choices as their values, ``--set``
+    over the defaults, the model's fields into ModelConfig, the rest into TrainConfig."""
     from monobev_data.train import distributed, trainer
-    from monobev_data.train.model import ModelConfig
 
-    kw = {k: (v.value if isinstance(v, Enum) else str(v) if isinstance(v, Path) else v) for k, v in options.items()}
+    kw = {k: (v.value if isinstance(v, Enum) else str(v) if isinstance(v, Path) else v) for k, v in options_.items()}
     q = kw.pop("quiet_")
+    sets = parse_sets(kw.pop("set_") or [], TrainConfig, ModelConfig)
+    for k in sets:
+        source = ctx.get_parameter_source(k) if k in kw else None
+        if source is not None and source.name in ("COMMANDLINE", "ENVIRONMENT"):
+            raise typer.BadParameter(f"{k} is given twice: --{k.replace('_', '-')} and --set {k}=...",
+                                     param_hint="'--set'")
+    kw.update(sets)
+    for k, v in kw.items():
+        if v is None and k in LATE_DEFAULTS:
+            kw[k] = LATE_DEFAULTS[k]()
+        elif v is None and k in options(TrainConfig) and kind(TrainConfig, k)[2]:
+            kw[k] = []
     model = {k: kw.pop(k) for k in MODEL_FIELDS if k in kw}
-    kw["val_data"] = kw["val_data"] or []
-    kw["workers"] = default_loader_workers() if kw["workers"] is None else kw["workers"]
     with fail(), quiet(q):
         cfg = trainer.TrainConfig(stage=stage, model=ModelConfig(**model), **kw)
         try:
@@ -104,58 +147,26 @@ def _run(stage: int, options: dict) -> None:
             distributed.shutdown()
 
 
-@app.command("backbone")
-def backbone(data: Data, out: Out, recipe: Recipe = "learn",
-             backbone: Annotated[BackboneChoice, typer.Option(help="BR-1 to pretrain.")] = BackboneChoice["resnet18"],
-             backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
-             batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
-             lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
-             grad_clip: GradClip = None, val_data: ValData = None, augment: Augment = None, workers: Workers = None,
-             resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
-             max_steps: MaxSteps = 0, device: Device = "auto", version: Version = None, val_version: ValVersion = None,
-             keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
-             cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
-             io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
-    """Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."""
-    _run(0, locals())
+def _command(stage: int):
+    name, doc = STAGES[stage]
+
+    def command(ctx: typer.Context, **kw):
+        _run(stage, ctx, kw)
+
+    command.__name__, command.__doc__ = name, doc
+    ctx = inspect.Parameter("ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context)
+    command.__signature__ = inspect.Signature([ctx, *command_params(stage)])
+    return command
 
 
-@app.command("stage1")
-def stage1(data: Data, out: Out, recipe: Recipe = "learn", backbone: Backbone = None,
-           backbone_weights: Weights = None, image_size: ImageSize = 224, epochs: Epochs = None,
-           batch_size: BatchSize = 64, optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None,
-           lr_step: LrStep = None, momentum: Momentum = 0.9, weight_decay: WeightDecay = None,
-           grad_clip: GradClip = None, dropout: Dropout = None, val_data: ValData = None, cache_features: Cache = None,
-           views: Views = 1, standardize_features: Standardize = None, augment: Augment = None, workers: Workers = None,
-           resume: Resume = False, seed: Seed = 0, split: Split = None, val_split: ValSplit = None,
-           max_steps: MaxSteps = 0, device: Device = "auto",
-           br3_input: Annotated[Br3Choice, typer.Option(help="What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).")] = Br3Choice["feat+enc"],
-           init: Annotated[Optional[Path], typer.Option("--init", help="A stage-1 checkpoint to fine-tune (e.g. SAV's, into KITTI's top-view frame); its BR-1, architecture and image size win.")] = None,
-           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
-           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
-           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
-    """Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."""
-    _run(1, locals())
+for _stage, (_name, _) in STAGES.items():
+    app.command(_name)(_command(_stage))
 
 
-@app.command("stage2")
-def stage2(data: Data, out: Out,
-           init: Annotated[Path, typer.Option("--init", help="The stage-1 checkpoint to start from.")],
-           recipe: Recipe = "learn", epochs: Epochs = None, batch_size: BatchSize = 64,
-           optimizer: Optimizer = None, lr: Lr = None, schedule: Schedule = None, lr_step: LrStep = None,
-           momentum: Momentum = 0.9, weight_decay: WeightDecay = None, grad_clip: GradClip = None,
-           dropout: Dropout = None, val_data: ValData = None, cache_features: Cache = None, views: Views = 1,
-           augment: Augment = None, workers: Workers = None, resume: Resume = False, seed: Seed = 0, split: Split = None,
-           val_split: ValSplit = None, max_steps: MaxSteps = 0, device: Device = "auto",
-           br4_input: Annotated[Br4Choice, typer.Option(help="What BR-4 sees (train/model.py, BR4_INPUTS).")] = Br4Choice["feat+top"],
-           yaw: Annotated[YawChoice, typer.Option(help="What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with BR-4's own position).")] = YawChoice["rotation_y"],
-           depth_loss_weight: Annotated[float, typer.Option(min=0.0, help="Weight of the depth-aware term (0: off).")] = 0.1,
-           version: Version = None, val_version: ValVersion = None, keep_checkpoints: Keep = 2, cache_dir: CacheDir = None,
-           cache_limit: CacheLimit = None, prefetch_bytes: PrefetchBytes = None,
-           position: Annotated[PositionChoice, typer.Option(help=POSITION_HELP + " Saved for predict/eval.")] = PositionChoice["br4"],
-           io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S, quiet_: Quiet = False):
-    """Stage 2: BR-1..BR-3 frozen (from --init); BR-4 learns the 8 targets. BR-1 and the image size come from --init."""
-    _run(2, locals())
+BatchSize = param(TrainConfig, "batch_size").annotation
+Workers = param(TrainConfig, "workers").annotation
+Split = param(TrainConfig, "split").annotation
+PositionChoice = choices("PositionChoice", *POSITIONS)
 
 
 def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A stage-1 or stage-2 checkpoint (last.pt/best.pt).")],
