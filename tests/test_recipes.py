@@ -40,8 +40,8 @@ def test_packaged_recipes_are_the_values_runs_had():
 
 def test_recipes_are_package_data():
     data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
-    assert "recipes/*.toml" in data["monobev_data.train"]
-    assert sorted(p.name for p in (ROOT / "train" / "recipes").iterdir()) == ["learn.toml", "paper.toml"]
+    assert "*.toml" in data["monobev_data.train.recipes"]
+    assert sorted(p.name for p in (ROOT / "train" / "recipes").glob("*.toml")) == ["learn.toml", "paper.toml"]
 
 
 def test_a_recipe_file_with_a_base_and_a_stage_table(tmp_path):
