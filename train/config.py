@@ -106,9 +106,9 @@ class TrainConfig:
     (``recipes/<recipe>.toml``, or a .toml file)."""
 
     stage: int = 1  # 0: BR-1 pretraining (backbone.py); 1: BR-2 + BR-3 on top boxes; 2: BR-4 (needs init)
-    recipe: str = option("learn", "Where every option whose default is the recipe's takes it from when left "
-                         "unset: learn (what learns here), paper (the paper's) or a .toml file (docs/training.md, "
-                         "Recipes).", settable=False)
+    recipe: str = option("learn", "The values of the options left unset whose default is the recipe's: learn "
+                         "(what learns here), paper (the paper's) or a .toml file (docs/training.md, Recipes).",
+                         settable=False)
     data: list[str] = option(factory=list, help="Shard dataset URL to train on (repeatable; folder, file://, s3://).",
                              required=ALL_STAGES)
     split: str | None = option(None, "Manifest split to use (default: all).")
@@ -122,11 +122,11 @@ class TrainConfig:
     batch_size: int = option(64, "Batch size per rank.", min=1)
     optimizer: str | None = option(None, "Optimiser.", choices=OPTIMIZERS, recipe=True)
     lr: float | None = option(None, "Learning rate.", min=1e-12, recipe=True)
-    schedule: str | None = option(None, "lr schedule: step (x lr_gamma every --lr-step epochs) or cosine (to 0 over "
-                                  "the epochs).", choices=SCHEDULES, recipe=True)
+    schedule: str | None = option(None, "lr schedule: step (the lr times lr_gamma every --lr-step epochs) or cosine "
+                                  "(to 0 over the epochs).", choices=SCHEDULES, recipe=True)
     lr_step: int | None = option(None, "Epochs between steps of the step schedule.", min=1, recipe=True)
     lr_gamma: float = option(0.1, "Factor of the lr at each step of the step schedule (paper: 0.1).", min=0.0,
-                              stages=())
+                               stages=())
     momentum: float = option(0.9, "SGD momentum (paper: 0.9).", min=0.0, max=0.999)
     weight_decay: float | None = option(None, "Weight decay.", min=0.0, recipe=True)
     # deep tanh heads can blow up at lr 0.01
@@ -144,8 +144,7 @@ class TrainConfig:
                              "backbone's.", min=32, max=1024, stages=(0, 1))
     init: str | None = option(None, "A stage-1 checkpoint: stage 2 starts from its BR-1..BR-3, stage 1 fine-tunes "
                               "it (e.g. SAV's, into KITTI's top-view frame). Its BR-1, architecture and image "
-                              "size win.", path="file", stages=(1, 2),
-                              required=(2,))
+                              "size win.", path="file", stages=(1, 2), required=(2,))
     cache_features: bool | None = option(None, "Cache BR-1 features once under RUN_DIR/features and train the heads "
                                          "on them.", recipe=True, stages=(1, 2))
     views: int = option(1, "Cached views per crop (view 0 un-augmented; epoch e uses view e % N).", min=1,
@@ -160,7 +159,7 @@ class TrainConfig:
     augment_p: float = option(0.25, "Probability of each augmentation (paper: 0.25).", min=0.0, max=1.0,
                               stages=())
     shuffle_buffer: int = option(1000, "Block size of the stream's shuffle.", min=1, stages=())
-    # shared by the node's workers and ranks (open_dataset's cache_dir)
+    # open_dataset's cache_dir, cache_limit and prefetch_bytes
     cache_dir: str | None = option(None, "Keep verified shards of --data/--val-data on local disk here (shared by "
                                    "the node's workers and ranks): epoch 2 and --resume read no object storage.",
                                    path="dir")
