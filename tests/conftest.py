@@ -72,5 +72,5 @@ def s3_bucket():
 # (`pytestmark` or `@pytest.mark.slow`); what uses the S3 server is marked from its fixture.
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if "s3_bucket" in getattr(item, "fixturenames", ()):
+        if {"s3_bucket", "stoppable_s3"} & set(getattr(item, "fixturenames", ())):  # a moto server behind them
             item.add_marker(pytest.mark.s3)

@@ -58,6 +58,7 @@ def _relabel(src: Path) -> None:
     label.write_text("\n".join(lines) + "\n")
 
 
+@pytest.mark.slow  # trains three runs
 def test_reconverted_data_rebuilds_the_cache_and_resume_keeps_its_version(shards, tmp_path, capsys):
     src, data = tmp_path / "kitti", tmp_path / "kitti_sh"
     shutil.copytree(Path(shards["root"]) / "kitti", src)
@@ -108,6 +109,7 @@ def test_stage2_and_predict_refuse_a_stage1_of_another_frame(sav_stage1, shards,
     assert "train stage1 --init" in r.output
 
 
+@pytest.mark.slow  # trains stage 1 and stage 2
 def test_stage1_init_fine_tunes_into_the_data_frame_then_stage2_runs(sav_stage1, shards, tmp_path):
     init = sav_stage1 / "best.pt"
     ft = tmp_path / "ft"
