@@ -55,6 +55,17 @@ def sav_folder(root: Path, lines: list[str], size=(192, 108), name="annotations.
     return root
 
 
+def sav_shards(root: Path, frames: int, shard_size: int, vehicles: int = 3, size=(96, 54)) -> str:
+    """A converted SAV folder at ``root/out`` (``frames`` pairs of ``vehicles`` each, one
+    worker), from sources written to ``root/src``; returns its path."""
+    from monobev_data.pipeline import convert as C
+
+    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(frames) for v in range(vehicles)]
+    sav_folder(Path(root) / "src", lines, size=size)
+    C.convert_sav(Path(root) / "src", Path(root) / "out", C.Options("sav", shard_size=shard_size), workers=1, progress=False)
+    return str(Path(root) / "out")
+
+
 def rows(out) -> list[dict]:
     """Every table row of a shard folder, read the stock way: the tables folder is plain Parquet."""
     import pyarrow.parquet as pq

@@ -7,8 +7,7 @@ import threading
 
 import pytest
 
-from builders import sav_folder, sav_line
-from monobev_data.pipeline import convert as C
+from builders import sav_shards
 from monobev_data.pipeline.format import fetch
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.storage.cache import FileCache
@@ -24,11 +23,7 @@ def _keys(items):
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    d = tmp_path_factory.mktemp("prefetch")
-    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(12) for v in range(3)]
-    sav_folder(d / "src", lines, size=(96, 54))
-    C.convert_sav(d / "src", d / "out", C.Options("sav", shard_size=6), workers=1, progress=False)
-    return str(d / "out")
+    return sav_shards(tmp_path_factory.mktemp("prefetch"), frames=12, shard_size=6)
 
 
 def _epoch(ds, workers=0, stop=None):

@@ -6,8 +6,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from builders import sav_folder, sav_line
-from monobev_data.pipeline import convert as C
+from builders import sav_shards
 from monobev_data.pipeline.format.stream import merge_states, open_dataset
 
 FIELDS = ("__stream__", "__streams__", "__workers__")
@@ -19,11 +18,7 @@ def keep(x):
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    d = tmp_path_factory.mktemp("stream")
-    lines = [sav_line(f"{i:06d}.jpg", f"{i:06d}_b.jpg", vid=v) for i in range(30) for v in range(3)]
-    sav_folder(d / "src", lines, size=(96, 54))
-    C.convert_sav(d / "src", d / "out", C.Options("sav", shard_size=8), workers=1, progress=False)
-    return str(d / "out")
+    return sav_shards(tmp_path_factory.mktemp("stream"), frames=30, shard_size=8)
 
 
 def consume(ds, loader, n=None):
