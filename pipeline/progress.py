@@ -1,9 +1,10 @@
 """Progress on stderr that behaves: a tqdm bar on a terminal, one plain line per interval
 when stderr is a file or a pipe (no carriage-return frames in logs; runs shorter than one
-interval print nothing), nothing when quiet.
+interval print nothing), nothing when disabled.
 
-Library code opens ``with bar("convert kitti", total, "object") as b: b.update(n)``; the CLI's
-``--quiet`` sets :data:`QUIET` for the whole command.
+Library code opens ``with bar("convert kitti", total, "object", enabled=progress) as b:
+b.update(n)``; whoever calls it says whether to show progress (the CLI's ``--quiet`` passes
+``progress=False`` down to the function that opens the bar).
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ from __future__ import annotations
 import sys
 import time
 
-QUIET = False
 _PLURAL: dict[str, str] = {}  # irregular plurals of the units in use (none yet)
 INTERVAL_S = 10.0  # between plain lines on a non-terminal
 
@@ -28,7 +28,7 @@ class Bar:
 
     def __init__(self, desc: str, total: int | None = None, unit: str = "it", enabled: bool = True, initial: int = 0):
         self.desc, self.total, self.unit, self.n = desc, total, unit, initial
-        self.enabled = enabled and not QUIET
+        self.enabled = enabled
         self._tqdm = None
         self._t0 = self._last = time.monotonic()
         self._n0 = initial

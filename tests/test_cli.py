@@ -81,8 +81,7 @@ def test_progress_is_plain_lines_off_a_terminal(capsys, monkeypatch):
             b.update(1)
     err = capsys.readouterr().err
     assert "\r" not in err and err.splitlines()[-1].startswith("convert kitti: 4 of 4 objects (100%)")
-    monkeypatch.setattr(P, "QUIET", True)
-    with P.bar("x", 2) as b:
+    with P.bar("x", 2, enabled=False) as b:
         b.update(2)
     assert capsys.readouterr().err == ""
 

@@ -185,6 +185,8 @@ class TrainConfig:
                                      min=0)
     keep_checkpoints: int = option(2, "2: best.pt (weights) and last.pt (resume state); 1: best.pt only (last.pt "
                                    "removed when the run ends; stage 0: backbone.pt).", min=1, max=2)
+    progress: bool = option(True, "Step progress on stderr (a bar on a terminal, a line every 10 s in a log); "
+                            "-q turns it off.", stages=())
     log_epochs: int = option(1, "Print an epoch line every N epochs (and the last); metrics.jsonl has every epoch.",
                              min=1, stages=())
     # Filled by the trainer, not options: what the run read ({"train": [...], "val": [...]} of

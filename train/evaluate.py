@@ -21,7 +21,7 @@ from .predict import predict
 
 def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, ious=top_view.TOP_IOUS, batch_size: int = 64,
                  workers: int = 0, split: str | None = None, version=None, position: str | None = None,
-                 io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> dict:
+                 io_timeout: float = DEFAULT_IO_TIMEOUT_S, progress: bool = True) -> dict:
     """Predict with ``checkpoint`` over ``data_urls`` into ``out_dir``, then measure.
 
     Returns ``{"rows", "errors", "stage", "objects", "datasets"}`` (datasets: the URL, version
@@ -30,7 +30,7 @@ def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, io
     """
     out = Path(out_dir)
     info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split, version=version,
-                   position=position, io_timeout=io_timeout)
+                   position=position, io_timeout=io_timeout, progress_=progress)
     preds = {r["key"]: r for r in pq.read_table(out / "predictions.parquet").to_pylist()}
     samples = [r for u, d in zip(data_urls, info["datasets"])
                for r in tables.read_table(str(u), split, version=d["version"]).to_pylist() if r["key"] in preds]

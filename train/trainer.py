@@ -334,7 +334,7 @@ def train_epoch(run: Run, data, prog: Progress, n_steps: int) -> bool:
     cfg = run.cfg
     run.net.train()
     # steps inside an epoch: a bar on a terminal, a line every 10 s in a log (stage 0 epochs take minutes on CPU)
-    with progress.bar(f"{stage_label(cfg)} epoch {prog.epoch + 1}/{cfg.epochs}", n_steps, "step", enabled=run.master,
+    with progress.bar(f"{stage_label(cfg)} epoch {prog.epoch + 1}/{cfg.epochs}", n_steps, "step", enabled=run.master and cfg.progress,
                       initial=prog.epoch_step) as bar:
         return _train_steps(run, data, prog, n_steps, bar)
 

@@ -102,16 +102,6 @@ Quiet = Annotated[bool, typer.Option("--quiet", "-q", help="No progress output."
 
 
 @contextlib.contextmanager
-def quiet(on: bool):
-    """Silence every progress bar of the command while on."""
-    old, progress.QUIET = progress.QUIET, on or progress.QUIET
-    try:
-        yield
-    finally:
-        progress.QUIET = old
-
-
-@contextlib.contextmanager
 def terminate_as_interrupt():
     """SIGTERM (``kill PID``, a scheduler's stop) handled as Ctrl-C is: the worker processes
     get SIGINT (Ctrl-C reaches them through the process group, SIGTERM does not), and this

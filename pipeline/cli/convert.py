@@ -7,7 +7,7 @@ from typing import Annotated, Optional
 import typer
 
 from ..defaults import DEFAULT_IO_TIMEOUT_S, DEFAULT_MAX_PIXELS, DEFAULT_SHARD_SIZE, DEFAULT_SPLIT
-from .common import (IoTimeout, Quiet, Workers, choices, default_workers, fail, lazy, new_app, quiet, report,
+from .common import (IoTimeout, Quiet, Workers, choices, default_workers, fail, lazy, new_app, report,
                      terminate_as_interrupt)
 
 C = lazy("..convert", __package__)
@@ -53,8 +53,8 @@ def _classes(text: Optional[str]):
     return names
 
 
-def _convert(fn, src, out, opts: dict, run: dict, io_timeout, quiet_flag) -> None:
-    with quiet(quiet_flag), fail(), terminate_as_interrupt():
+def _convert(fn, src, out, opts: dict, run: dict, io_timeout) -> None:
+    with fail(), terminate_as_interrupt():
         try:
             rep = fn(src, out, C.Options(**opts), **run, io_timeout=io_timeout)
         except R.Interrupted as e:
@@ -112,7 +112,7 @@ def kitti_cmd(
                   image_format=image_format.value, quality=quality, max_pixels=max_pixels),
              _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict,
                   ray_forward_credentials),
-             io_timeout, quiet_flag)
+             io_timeout)
 
 
 @app.command("sav")
@@ -143,4 +143,4 @@ def sav_cmd(
                   quality=quality, max_pixels=max_pixels),
              _run(workers, executor, ray_address, resume, break_lock, quiet_flag, append, on_duplicate, retry_on_conflict,
                   ray_forward_credentials),
-             io_timeout, quiet_flag)
+             io_timeout)

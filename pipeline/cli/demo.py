@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from ..storage.files import atomic_write, pretty_json
-from .common import fail, lazy, quiet
+from .common import fail, lazy
 from .viz import kitti_dontcare, read_predictions
 
 np = lazy("numpy")
@@ -119,12 +119,13 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
         m = versions.read_version(stores.Store(data))
         return max(1, min(16, m["splits"][split]["samples"] if split else m["samples"]))
 
-    quiet_runs = dict(keep_checkpoints=1)  # and each run saves once, at its end (save_epochs below)
+    # each run keeps only its product and saves once, at its end (save_epochs below); no step
+    # progress: the trainer still prints its first and last epoch
+    quiet_runs = dict(keep_checkpoints=1, progress=False)
     echo(f"stage 0 (KITTI+SAV): pretraining BR-1 (resnet18, {DEMO_IMAGE_SIZE} px, {backbone_epochs} epochs) on the training crops ...")
-    with quiet(True):  # the steps' progress lines; the trainer still prints first and last epoch
-        train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
-                          out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16,
-                          log_epochs=backbone_epochs, save_epochs=backbone_epochs, **quiet_runs))
+    train(TrainConfig(stage=0, data=[str(out / "shards_kitti"), str(out / "shards_sav")], split="train",
+                      out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16,
+                      log_epochs=backbone_epochs, save_epochs=backbone_epochs, **quiet_runs))
     weights = str(runs / "backbone" / "backbone.pt")
     heads = ModelConfig(top_hidden=DEMO_HEAD_WIDTH, target_hidden=DEMO_HEAD_WIDTH)
     jobs = [
@@ -138,14 +139,12 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
     ]
     for name, label, kw in jobs:
         echo(f"{label}: training {name} ({epochs} epochs) ...")
-        with quiet(True):
-            train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")),
-                              log_epochs=epochs, save_epochs=epochs, **quiet_runs, **kw))
+        train(TrainConfig(out=str(runs / name), epochs=epochs, batch_size=batch(kw["data"][0], kw.get("split")),
+                          log_epochs=epochs, save_epochs=epochs, **quiet_runs, **kw))
         atomic_write(pic / f"loss_{name}.png", (runs / name / "loss.png").read_bytes())
     atomic_write(pic / "loss_backbone.png", (runs / "backbone" / "loss.png").read_bytes())
     for name, ck, data, split in (("sav", "sav_stage1", out / "shards_sav_val", None), ("kitti", "kitti_stage2", out / "shards_kitti", "val")):
-        with quiet(True):
-            res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split)
+        res = evaluate_run(runs / ck / "best.pt", [str(data)], out / "eval" / name, split=split, progress=False)
         atomic_write(out / "eval" / name / "results.json", pretty_json(res))
         atomic_write(out / "eval" / name / "results.md", top_view.markdown(res).encode())
         results[name] = res

@@ -17,7 +17,7 @@ import typer
 from ..defaults import DEFAULT_PROTOCOL
 from ..storage.files import atomic_write, pretty_json
 from ..defaults import DEFAULT_IO_TIMEOUT_S
-from .common import IoTimeout, Quiet, default_loader_workers, fail, lazy, quiet
+from .common import IoTimeout, Quiet, default_loader_workers, fail, lazy
 
 kitti_eval = lazy("..eval.kitti_eval", __package__)
 top_view = lazy("..eval.top_view", __package__)
@@ -95,10 +95,10 @@ def eval_cmd(
 
     ious = _list(iou, "--iou", float)
     _checked(["Car"], ious, "--iou")
-    with fail(), quiet(quiet_):
+    with fail():
         result = evaluate_run(checkpoint, data, out, kitti_gt=kitti_gt, ious=ious, batch_size=batch_size, split=split,
                               workers=default_loader_workers() if workers is None else workers, version=version,
-                              position=position, io_timeout=io_timeout)
+                              position=position, io_timeout=io_timeout, progress=not quiet_)
         text = top_view.markdown(result)
         atomic_write(out / "results.json", pretty_json(result))
         atomic_write(out / "results.md", text.encode())

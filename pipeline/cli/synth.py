@@ -8,7 +8,7 @@ from typing import Annotated, Optional
 
 import typer
 
-from .common import Quiet, Workers, default_workers, fail, lazy, new_app, quiet
+from .common import Quiet, Workers, default_workers, fail, lazy, new_app
 
 scenes = lazy("..synth.scenes", __package__)
 writers = lazy("..synth.writers", __package__)
@@ -34,8 +34,8 @@ def _size(text: str | None, default: tuple[int, int]) -> tuple[int, int]:
 
 
 def _run(writer, out: Path, frames: int, seed: int, size, workers: int | None, quiet_flag: bool) -> None:
-    with quiet(quiet_flag), fail():
-        s = writer(out, frames, seed, size=size, workers=workers or default_workers(), progress=True)
+    with fail():
+        s = writer(out, frames, seed, size=size, workers=workers or default_workers(), progress=not quiet_flag)
     counts = s.get("objects") or {"vehicles": s.get("vehicles", 0)}
     typer.echo(f"{s['dataset']}: {s['frames']} frames {s['size'][0]}x{s['size'][1]} -> {out} "
                f"({', '.join(f'{k} {v}' for k, v in counts.items())}; {s['frames_per_second']} frames/s)")

@@ -23,7 +23,7 @@ from monobev_data.train.config import POSITION_HELP, POSITIONS, ModelConfig, Tra
 from monobev_data.train.options import kind, options, parse_sets, read_recipe, recipe_names
 
 from ..defaults import DEFAULT_IO_TIMEOUT_S
-from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app, quiet
+from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app
 
 app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
 
@@ -139,8 +139,8 @@ def _run(stage: int, ctx: typer.Context, options_: dict) -> None:
         elif v is None and k in options(TrainConfig) and kind(TrainConfig, k)[2]:
             kw[k] = []
     model = {k: kw.pop(k) for k in MODEL_FIELDS if k in kw}
-    with fail(), quiet(q):
-        cfg = trainer.TrainConfig(stage=stage, model=ModelConfig(**model), **kw)
+    with fail():
+        cfg = trainer.TrainConfig(stage=stage, model=ModelConfig(**model), **{"progress": not q, **kw})
         try:
             trainer.train(cfg)
         finally:
@@ -180,10 +180,11 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
     from monobev_data.train.predict import predict
     from monobev_data.train.provenance import describe
 
-    with fail(), quiet(quiet_):
+    with fail():
         summary = predict(checkpoint, data, out, batch_size=batch_size, split=split, version=version,
                           position=position.value if position else None,
-                          workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout)
+                          workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout,
+                          progress_=not quiet_)
     for line in describe(summary["datasets"]):
         typer.echo(line)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")
