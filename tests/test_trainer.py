@@ -194,7 +194,7 @@ def test_progress_lines_in_predict_and_training_epochs(stage1_run, shards, tmp_p
     assert "\r" not in err
     assert any(ln.startswith("predict: ") and " obj" in ln for ln in err.splitlines()), err
     assert any(ln.startswith("stage 1 (SAV) epoch 1/1: ") and " step" in ln for ln in err.splitlines()), err
-    predict(stage1_run / "best.pt", shards["sav"], tmp_path / "q", batch_size=4, progress_=False)
+    predict(stage1_run / "best.pt", shards["sav"], tmp_path / "q", batch_size=4, progress=False)
     _copy_cache(stage1_run, tmp_path / "r2")
     train(cfg(data=[shards["sav"]], out=str(tmp_path / "r2"), cache_features=True, standardize_features=True, epochs=1,
               progress=False))

@@ -30,7 +30,7 @@ def evaluate_run(checkpoint, data_urls: list[str], out_dir, *, kitti_gt=None, io
     """
     out = Path(out_dir)
     info = predict(checkpoint, data_urls, out, batch_size=batch_size, workers=workers, split=split, version=version,
-                   position=position, io_timeout=io_timeout, progress_=progress)
+                   position=position, io_timeout=io_timeout, progress=progress)
     preds = {r["key"]: r for r in pq.read_table(out / "predictions.parquet").to_pylist()}
     samples = [r for u, d in zip(data_urls, info["datasets"])
                for r in tables.read_table(str(u), split, version=d["version"]).to_pylist() if r["key"] in preds]

@@ -33,7 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
-from monobev_data.pipeline import progress
+from monobev_data.pipeline import progress as P
 from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate, image_tensor
@@ -93,7 +93,7 @@ def fitted_location(meta: dict, location, hwl, ry: float):
 
 def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int = 0, split: str | None = None,
             device: str = "auto", kitti_frames=None, version=None, position: str | None = None,
-            io_timeout: float = DEFAULT_IO_TIMEOUT_S, progress_: bool = True) -> dict:
+            io_timeout: float = DEFAULT_IO_TIMEOUT_S, progress: bool = True) -> dict:
     """Run ``checkpoint`` over every sample of ``data_urls`` (``version``: None for the current
     version, an int, or one per URL); write the files the module docstring lists. Returns
     {objects, frames, stage, parquet, kitti_dir or None, datasets (URL, version, digest read)}.
@@ -117,7 +117,7 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
                       version=[r["version"] for r in records], io_timeout=io_timeout)
     loader = ds.loader(batch_size, workers, collate)
     meta, gt, top, target = [], [], [], []
-    with torch.no_grad(), progress.bar("predict", len(ds), "object", enabled=progress_) as bar:
+    with torch.no_grad(), P.bar("predict", len(ds), "object", enabled=progress) as bar:
         for b in loader:
             bar.update(len(b["meta"]))
             feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)

@@ -184,7 +184,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
         summary = predict(checkpoint, data, out, batch_size=batch_size, split=split, version=version,
                           position=position.value if position else None,
                           workers=default_loader_workers() if workers is None else workers, io_timeout=io_timeout,
-                          progress_=not quiet_)
+                          progress=not quiet_)
     for line in describe(summary["datasets"]):
         typer.echo(line)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")
