@@ -338,3 +338,18 @@ def test_cli_writes_and_rejects_bad_options(tmp_path):
         # a usage error is Typer's: exit 2, the option named, no traceback
         assert "Traceback" not in r.output and args[2] in r.output, r.output
     assert not (tmp_path / "x").exists() or not list((tmp_path / "x").rglob("*.png"))
+
+
+@pytest.mark.slow  # spawns interpreters
+def test_a_script_without_a_main_guard_fails_instead_of_hanging(tmp_path):
+    """Spawned workers re-import the calling script; without the guard each dies while
+    starting. mp.Pool replaced them forever; the run must stop with a line that says why."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "noguard.py"
+    script.write_text("from monobev_data.pipeline.synth import writers\n"
+                      f"writers.write_kitti({str(tmp_path / 'src')!r}, 6, 0, workers=2)\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180)
+    assert r.returncode != 0
+    assert "if __name__ == \"__main__\":" in r.stderr.splitlines()[-1], r.stderr[-2000:]

@@ -31,6 +31,8 @@ import math
 import multiprocessing as mp
 import time
 from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import cv2
@@ -127,8 +129,17 @@ def _run_chunks(fn, chunks: list, workers: int):
         yield from map(fn, chunks)
         return
     # spawn, not fork: the caller may hold threads (torch, cv2) that fork would copy mid-lock.
-    with mp.get_context("spawn").Pool(min(workers, len(chunks)), initializer=_worker_init) as pool:
-        yield from pool.imap(fn, chunks)
+    # An executor, not mp.Pool: a worker that dies while starting (a script without an
+    # ``if __name__ == "__main__":`` guard re-runs itself in it) breaks the run instead of
+    # being replaced by another that dies the same way, forever.
+    try:
+        with ProcessPoolExecutor(min(workers, len(chunks)), mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            yield from pool.map(fn, chunks)
+    except BrokenProcessPool:
+        raise RuntimeError("a synth worker process died before finishing its frames; from a script, call the "
+                           "writers under `if __name__ == \"__main__\":` (the workers are spawned and import the "
+                           "script), or pass workers=1") from None
 
 
 def _chunks(frames: int, workers: int, part: int | None = None) -> list[tuple[int, int]]:
