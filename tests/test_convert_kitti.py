@@ -328,6 +328,18 @@ def test_the_last_shards_run_as_parts_after_the_whole_ones(tmp_path, in_process_
     assert names == ["task_and_sidecar"] * 2 + ["part_job"] * 4 + ["shutdown"]
 
 
+def test_planned_without_parts_every_shard_runs_whole_with_the_same_bytes(tmp_path, in_process_pool):
+    """``tail_parts=False`` (what tools/bench/parts_speed.py times the parts against): no
+    task is cut, every one runs whole in the pool, and the bytes are the same."""
+    src = _eight_frames(tmp_path)
+    for name, tail_parts in (("parts", True), ("whole", False)):
+        C.convert_kitti(str(src), str(tmp_path / name), C.Options("kitti", shard_size=4), workers=2, progress=False,
+                        tail_parts=tail_parts)
+    names = [name for name, _ in in_process_pool]
+    assert names == ["task_and_sidecar"] * 2 + ["part_job"] * 4 + ["shutdown"] + ["task_and_sidecar"] * 4
+    assert tree_bytes(tmp_path / "parts", records=False) == tree_bytes(tmp_path / "whole", records=False)
+
+
 @pytest.mark.parametrize("frame", ["000000", "000007"])
 def test_bad_input_in_a_whole_or_a_parted_shard_fails_the_run(tmp_path, frame):
     """Real worker processes: a bad label in a shard that runs whole (the first) or in parts
@@ -341,10 +353,11 @@ def test_bad_input_in_a_whole_or_a_parted_shard_fails_the_run(tmp_path, frame):
 
 
 def test_parts_partition_a_task_in_the_weights_proportions():
-    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, Planned, _cut
+    from monobev_data.pipeline.convert.parts import PART_WEIGHTS, cut
+    from monobev_data.pipeline.convert.plan import Planned, _cut
 
     units = [Planned(unit=f"{i:06d}", objects=1 + i % 3, digest=b"", read=None) for i in range(400)]
-    (task,) = _cut(units, "train", 10_000)
+    (task,) = _cut(units, "train", 10_000, parts=cut)
     flat = [u for part in task.parts for u in part]
     assert tuple(flat) == task.units and len(task.parts) == len(PART_WEIGHTS)
     sizes = [sum(1 + int(u) % 3 for u in part) for part in task.parts]
@@ -356,8 +369,11 @@ def test_parts_partition_a_task_in_the_weights_proportions():
 
 
 def test_a_task_of_few_units_has_a_part_per_unit():
-    from monobev_data.pipeline.convert.plan import PART_WEIGHTS, Planned, _cut
+    from monobev_data.pipeline.convert.parts import PART_WEIGHTS, cut
+    from monobev_data.pipeline.convert.plan import Planned, _cut
 
     units = [Planned(unit=f"{i:06d}", objects=2, digest=b"", read=None) for i in range(len(PART_WEIGHTS) - 1)]
-    (task,) = _cut(units, "train", 10_000)
+    (task,) = _cut(units, "train", 10_000, parts=cut)
     assert task.parts == tuple((u.unit,) for u in units)
+    (plain,) = _cut(units, "train", 10_000)  # planned without a cut: the task runs whole
+    assert plain.parts == () and plain.units == task.units

@@ -1,7 +1,7 @@
 """Conversion of a native dataset into shards: a deterministic plan of shard tasks
 (:mod:`.plan`), each task reading, cropping and writing one shard (:mod:`.tasks`, with the
-sample dicts of :mod:`.samples`), run on a local pool or Ray (:mod:`.executors`) and
-committed by the manifest (:mod:`.run`).
+sample dicts of :mod:`.samples`; the local pool's last shards from parts, :mod:`.parts`),
+run on a local pool or Ray (:mod:`.executors`) and committed by the manifest (:mod:`.run`).
 
 The library entry points::
 

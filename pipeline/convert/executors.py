@@ -27,7 +27,8 @@ from ..sources.images import opencv_fork_safe, worker_setup
 from ..storage.files import canonical_json
 from ..storage.store import IoBudget, Store
 from .plan import Options, Task
-from .tasks import PartResult, TaskResult, assemble, run_part, run_task
+from .parts import PartResult, assemble, run_part
+from .tasks import TaskResult, run_task
 
 EXECUTORS = ("local", "ray")
 # Settings a Ray job's runtime_env carries to its workers. A runtime_env is kept with the
@@ -144,11 +145,11 @@ def _result(fut, whole: dict, done):
 
 def run_local(src: Store, out: Store, todo: list[Task], opts: Options, workers: int, done, progress):
     """Tasks in a pool of ``workers`` processes. The last ``workers`` tasks run as their
-    parts (``Task.parts``), queued after the whole tasks, and the driver writes each of those
-    shards from its parts, in order (the same bytes). Whole shards alone would leave workers
-    idle at the end while the last ones finish (10 shards on 8 workers: 6 idle for a whole
-    shard); the parts fill the pool until the end, and a dataset of fewer shards than
-    workers uses them all."""
+    parts (``Task.parts``; the module .parts), queued after the whole tasks, and the driver
+    writes each of those shards from its parts, in order (the same bytes). Whole shards
+    alone would leave workers idle at the end while the last ones finish (10 shards on 8
+    workers: 6 idle for a whole shard); the parts fill the pool until the end, and a dataset
+    of fewer shards than workers uses them all. Tasks planned without parts run whole."""
     if workers <= 1 or not todo:
         for t in todo:
             done(t, leave_sidecar(out, t, opts, run_task(src.url, out.url, t, opts, progress, out.budget)))

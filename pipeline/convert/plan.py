@@ -14,7 +14,6 @@ covers the digest, so ``--resume`` redoes every shard whose inputs changed since
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import os
 from collections import OrderedDict
@@ -116,8 +115,8 @@ class Task:
     units: tuple
     planned: int  # candidate objects, for progress and balancing
     inputs: str = ""  # sha256 of what the task reads (see the module docstring)
-    # The units cut into consecutive runs with objects in the proportions of PART_WEIGHTS,
-    # so that the last shards of a run keep every worker busy (see executors.run_local).
+    # The units cut into consecutive runs (:func:`.parts.cut`), so that the last shards of a
+    # run keep every worker busy (see the module .parts); () where planning was given no cut.
     # They partition ``units`` and do not change the output, so the fingerprint ignores them.
     parts: tuple = ()
     # Where planning staged the label/annotation bytes it read for this task, so the task
@@ -129,31 +128,6 @@ class Task:
         text = json.dumps({"split": self.split, "index": self.index, "units": self.units, "inputs": self.inputs,
                            "options": opts.to_json(), "tool_version": __version__}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
-
-
-# A task's parts by their share of its objects: equal ones, then halving, so that the last
-# parts a pool runs are small and its workers finish together. The run ends when the
-# slowest worker does, and equal parts leave one idle at the end (docs/benchmarks.md, "Behind the code"). The first part is
-# 1/15.5 of the task, so up to 15 workers still share a single task evenly.
-PART_WEIGHTS = (1.0,) * 12 + (0.5,) * 4 + (0.25,) * 4 + (0.125,) * 4
-
-
-def _parts(units: list, counts: list[int], merge) -> tuple:
-    """Consecutive runs of ``units`` whose objects (``counts``) are in the proportions of
-    PART_WEIGHTS; with fewer units than weights, one unit each."""
-    if len(units) < len(PART_WEIGHTS):
-        return tuple(merge((u,)) for u in units) or (merge(()),)
-    total, bounds = sum(counts), list(itertools.accumulate(PART_WEIGHTS))
-    parts, cur, acc = [], [], 0
-    for unit, c in zip(units, counts):
-        cur.append(unit)
-        acc += c
-        if len(parts) < len(bounds) - 1 and acc * bounds[-1] >= total * bounds[len(parts)]:
-            parts.append(merge(tuple(cur)))
-            cur = []
-    if cur:
-        parts.append(merge(tuple(cur)))
-    return tuple(parts)
 
 
 def _staged_bytes(read: list[Read]) -> tuple[bytes, tuple[Span, ...]]:
@@ -171,11 +145,13 @@ def _staged_bytes(read: list[Read]) -> tuple[bytes, tuple[Span, ...]]:
     return bytes(blob), tuple(spans)
 
 
-def _cut(units, split: str, shard_size: int, merge=tuple, stage=None, start: int = 0) -> list[Task]:
+def _cut(units, split: str, shard_size: int, merge=tuple, stage=None, start: int = 0, parts=None) -> list[Task]:
     """:class:`Planned` units in order -> tasks, numbered from ``start`` (an append
     continues its split's numbering).
     ``merge``: how a run of units is stored (SAV: adjacent byte ranges joined).
-    ``stage(split, index, blob) -> name``: keeps a task's read bytes for it (see Task.cache)."""
+    ``stage(split, index, blob) -> name``: keeps a task's read bytes for it (see Task.cache).
+    ``parts(units, counts, merge) -> runs``: cuts a task's units into its ``Task.parts``
+    (:func:`.parts.cut`, which the committed run passes in); None: none."""
     tasks, cur, counts, read, n, h = [], [], [], [], 0, hashlib.sha256()
 
     def close():
@@ -184,7 +160,7 @@ def _cut(units, split: str, shard_size: int, merge=tuple, stage=None, start: int
             blob, spans = _staged_bytes(read)
             cache = Staged(name=stage(split, index, blob), spans=spans)
         tasks.append(Task(split=split, index=index, units=merge(tuple(cur)), planned=n, inputs=h.hexdigest(),
-                          parts=_parts(cur, counts, merge), cache=cache))
+                          parts=parts(cur, counts, merge) if parts else (), cache=cache))
 
     for p in units:
         cur.append(p.unit)
@@ -240,8 +216,9 @@ def _count_candidates(data, allowed: set[str]) -> int:
 
 
 def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: int = 512, stage=None,
-               first: dict[str, int] | None = None) -> list[Task]:
-    """Tasks of every split's frames, in split order; ``first``: split -> its first shard index."""
+               first: dict[str, int] | None = None, parts=None) -> list[Task]:
+    """Tasks of every split's frames, in split order; ``first``: split -> its first shard index;
+    ``stage``, ``parts``: see :func:`_cut`."""
     allowed = set(opts.classes or kitti.LABELED_CLASSES)
     stats = InputStats(src)
     tasks = []
@@ -261,7 +238,7 @@ def plan_kitti(src: Store, splits: dict[str, list[str]], opts: Options, batch: i
                                   digest=digest + stats(names["image"]) + stats(names["calib"]),
                                   read=Read(rel=names["label"], start=0, data=label, whole=True) if ok else None)
 
-        tasks += _cut(units(), split, opts.shard_size, stage=stage, start=(first or {}).get(split, 0))
+        tasks += _cut(units(), split, opts.shard_size, stage=stage, start=(first or {}).get(split, 0), parts=parts)
     return tasks
 
 
@@ -318,11 +295,11 @@ def _merge_ranges(units: tuple[SavRange, ...]) -> tuple[SavRange, ...]:
 
 
 def plan_sav(src: Store, files: list[str], split: str, opts: Options, stage=None, first: int = 0,
-             keep=None) -> list[Task]:
+             keep=None, parts=None) -> list[Task]:
     """Tasks of the annotation files' frame groups, numbered from ``first``; ``keep(group)``
-    (an append's duplicate check) may leave groups out."""
+    (an append's duplicate check) may leave groups out; ``stage``, ``parts``: see :func:`_cut`."""
     stats = InputStats(src)
     groups = (g for rel in files for g in sav_frame_groups(src, rel, stats))
     if keep is not None:
         groups = filter(keep, groups)
-    return _cut(groups, split, opts.shard_size, _merge_ranges, stage, start=first)
+    return _cut(groups, split, opts.shard_size, _merge_ranges, stage, start=first, parts=parts)

@@ -38,6 +38,7 @@ from ..storage.files import MAX_DOCUMENT_BYTES, canonical_json, read_document, s
 from ..storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 from .executors import EXECUTORS, run_local, run_ray
 from ..format.lock import writer_lock
+from .parts import cut as cut_parts
 from .plan import Options, Planned, Task, plan_kitti, plan_sav
 from .samples import escape_key_part
 from .tasks import TaskResult
@@ -69,6 +70,10 @@ class Run:
     on_duplicate: str = "fail"  # an append's committed keys: "fail" (refuse) or "skip" (leave those frames out)
     retry_on_conflict: bool = False  # another writer holds OUT or commits first: wait, then commit on top of it
     io_timeout: float = DEFAULT_IO_TIMEOUT_S  # the command's storage budget (IoBudget), workers included
+    # Plan with parts (the module .parts), which the local pool runs its last shards as;
+    # False: every task whole, the same bytes. For tools/bench/parts_speed.py, which times
+    # one against the other; no CLI flag.
+    tail_parts: bool = True
 
     def __post_init__(self):
         if self.executor not in EXECUTORS:
@@ -410,7 +415,7 @@ def convert_kitti(src, out, opts: Options, *, splits=None, split_files=None, **r
 
     def plan(stage, first, dup):
         picked = {s: [f for f in frames if dup is None or dup.keep_frame(f)] for s, frames in chosen.items()}
-        return plan_kitti(src_s, picked, opts, stage=stage, first=first)
+        return plan_kitti(src_s, picked, opts, stage=stage, first=first, parts=cut_parts if run.tail_parts else None)
 
     return convert("kitti", src_s, src_s.at(out), plan, opts, run,
                    _command("convert kitti", src, opts, run, splits=sorted(chosen)))
@@ -425,7 +430,7 @@ def convert_sav(src, out, opts: Options, *, split: str = DEFAULT_SPLIT, **run) -
 
     def plan(stage, first, dup):
         return plan_sav(root, files, split, opts, stage, first=first.get(split, 0),
-                        keep=None if dup is None else dup.keep_group)
+                        keep=None if dup is None else dup.keep_group, parts=cut_parts if run.tail_parts else None)
 
     return convert("sav", root, root.at(out), plan, opts, run,
                    _command("convert sav", src, opts, run, splits=[split]))

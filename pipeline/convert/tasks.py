@@ -1,4 +1,5 @@
 """One shard task: read its frames, decode each once, crop every object, write the shard.
+(The run's last shards may instead be written from parts: :mod:`.parts`.)
 
 I/O goes through :class:`~monobev_data.pipeline.storage.Store` (local folder or fsspec URL),
 so the same function runs in a local process pool and as a Ray task.
@@ -11,7 +12,7 @@ from dataclasses import asdict, dataclass, field
 
 from ..errors import InputError
 from ..format.layout import shard_stem
-from ..format.shards import ShardWriter, encode_sample
+from ..format.shards import ShardWriter
 from ..sources import crops, discover, fields, images, kitti, sav
 from ..storage.store import IoBudget, Store
 from .plan import Options, Staged, Task
@@ -30,7 +31,7 @@ class TaskResult:
         return asdict(self)
 
 
-class _Rejects:
+class Rejects:
     """Collects rejects (``--on-error skip``) or raises the first one (``fail``)."""
 
     def __init__(self, on_error: str, stem: str):
@@ -170,26 +171,7 @@ def _sav_groups(src: Inputs, units: tuple, reject):
             yield rel, group
 
 
-@dataclass
-class PartResult:
-    """What one part of a task converted, ready to append: its samples as
-    :func:`~..format.shards.encode_sample` made them, (key, tar blocks) and their table rows,
-    in order, with the rejects, out-of-range tally and DontCare count it met. Encoding here,
-    in the worker, leaves the driver only the appending."""
-
-    members: list = field(default_factory=list)
-    rows: list = field(default_factory=list)
-    rejects: list[dict] = field(default_factory=list)
-    out_of_range: dict = field(default_factory=dict)
-    dontcare: int = 0
-
-    def add(self, sample: dict, files: dict[str, bytes]) -> None:  # a sink, like ShardWriter
-        key, chunk, row = encode_sample(sample, files, validate=not self.members)
-        self.members.append((key, chunk))
-        self.rows.append(row)
-
-
-def _convert(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
+def convert_units(src: Inputs, units: tuple, split: str, opts: Options, reject, sink, oor: Counter, report) -> int:
     """Convert ``units`` (frames or annotation ranges) into ``sink.add(sample, files)``,
     in order; returns the DontCare count."""
     dontcare = 0
@@ -218,45 +200,12 @@ def run_task(src_url: str, out_url: str, task: Task, opts: Options, report=None,
     report = report or (lambda n: None)
     budget = IoBudget() if budget is None else budget
     src, out = Inputs(Store(src_url, budget), out_url, task.cache), Store(out_url, budget)
-    reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
+    reject = Rejects(opts.on_error, shard_stem(task.split, task.index))
     oor: Counter = Counter()
     writer = ShardWriter(out, task.split, task.index)
     try:
-        dontcare = _convert(src, task.units, task.split, opts, reject, writer, oor, report)
+        dontcare = convert_units(src, task.units, task.split, opts, reject, writer, oor, report)
     except BaseException:
         writer.abort()
         raise
     return TaskResult(writer.close(), reject.items, dict(oor), dontcare, writer.etag)
-
-
-def run_part(src_url: str, out_url: str, task: Task, part: int, opts: Options, report=None,
-             budget: IoBudget | None = None) -> PartResult:
-    """Convert part ``part`` of a task (its ``parts[part]`` units) into memory; the driver
-    writes the parts of a shard in order (:func:`assemble`), so the bytes equal
-    :func:`run_task`'s."""
-    report = report or (lambda n: None)
-    result = PartResult()
-    reject = _Rejects(opts.on_error, shard_stem(task.split, task.index))
-    oor: Counter = Counter()
-    result.dontcare = _convert(Inputs(Store(src_url, budget), out_url, task.cache), task.parts[part], task.split, opts, reject,
-                               result, oor, report)
-    result.rejects, result.out_of_range = reject.items, dict(oor)
-    return result
-
-
-def assemble(out_url: str, task: Task, parts, budget: IoBudget | None = None) -> TaskResult:
-    """The shard of a task from its parts' results (any iterable, consumed in part order as
-    they arrive, so the driver appends while later parts still run)."""
-    writer = ShardWriter(Store(out_url, budget), task.split, task.index)
-    oor: Counter = Counter()
-    rejects, dontcare = [], 0
-    try:
-        for p in parts:
-            writer.add_part(p.members, p.rows)
-            oor.update(p.out_of_range)
-            rejects += p.rejects
-            dontcare += p.dontcare
-    except BaseException:
-        writer.abort()
-        raise
-    return TaskResult(writer.close(), rejects, dict(oor), dontcare, writer.etag)
