@@ -35,7 +35,7 @@ def bench(tmp_path_factory):
 def test_bench_json_written(bench):
     result, out = bench
     data = json.loads((out / "bench.json").read_text())
-    assert set(data["results"]) == {"convert", "stream", "train", "memory", "append", "remote", "eval_memory"}
+    assert set(data["results"]) == {"convert", "parts", "stream", "train", "memory", "append", "remote", "eval_memory"}
     for k in ("platform", "cpu_count", "python", "torch"):
         assert k in data["machine"]
     assert data["table"] and all({"benchmark", "measured", "goal", "met"} <= set(r) for r in data["table"])
@@ -76,6 +76,22 @@ def test_convert_rows(bench):
         for peer in ("litdata", "mds"):  # optional packages (.[bench]): a ratio or the reason
             v = r[f"{peer}_vs_ours"]
             assert _positive(v) or (isinstance(v, str) and v.startswith("unavailable: ")), (peer, v)
+
+
+def test_parts_rows(tmp_path):
+    """The parts benchmark at its quick size (alone, so `-k parts` runs only it): one paired
+    ratio per round in each layout, the same bytes both ways, and its rows in the table."""
+    import shlex
+
+    run_all = _load("run_all")
+    r = _load("parts_speed").main(shlex.split(run_all.QUICK["parts"]) + ["--json", str(tmp_path / "p.json")])
+    rows = r["rows"]
+    assert [x["shards"] for x in rows] == [1, 3] and all(x["same_bytes"] and x["workers"] == 2 for x in rows)
+    for x in rows:
+        assert len(x["ratio_rounds"]) == x["rounds"] == 1 and _positive(x["ratio"])
+        assert all(map(_positive, x["parts_s"] + x["whole_s"] + [x["parts_cpu_median_s"], x["whole_cpu_median_s"]]))
+    table = [t for t in run_all.summarize({"parts": r}) if t["benchmark"] == "convert parts"]
+    assert [t["goal"] for t in table] == ["> 1.0", "(info)"] and table[0]["met"] == (rows[0]["ratio"] > 1.0)
 
 
 def test_stream_rows(bench):

@@ -1,6 +1,6 @@
 """Every benchmark in one run: one table of ratios next to their goals + bench.json.
 
-    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,stream,train,memory,append,remote]
+    python tools/bench/run_all.py --out bench_out [--quick] [--only convert,parts,stream,train,memory,append,remote]
 
 Sizes are each benchmark's flags; pass them through with e.g. ``--convert "--frames 400"``.
 Every ratio is measured against baselines measured in the same run, on this machine.
@@ -26,6 +26,7 @@ from common import print_table, spread  # noqa: E402
 ROOT = HERE.parent.parent
 QUICK = {  # minimal sizes (the smoke test)
     "convert": "--frames 6 --repeats 1 --naive-objects 8 --shard-size 8 --workers 1",
+    "parts": "--frames 6 --rounds 1 --workers 2",
     "stream": "--frames 4 --repeat 2 --shard-size 16 --naive-samples 16 --workers 1 --repeats 1",
     "train": "--samples 32 --cache-epochs 1 --workers 0",
     "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
@@ -88,6 +89,13 @@ def summarize(results: dict) -> list[dict]:
                          "measured": r["less_fixed"], "goal": f"<= {r['goal_less_fixed']}", "met": r["met_less_fixed"]})
         rows.append({"benchmark": f"convert {r['dataset']}", "ratio_is": "ours obj/s / naive obj/s",
                      "measured": r["naive_vs_ours"], "goal": "(info)", "met": ""})
+    for r in results.get("parts", {}).get("rows", []):
+        one = r["shards"] < r["workers"]  # the common case for a small split: the parts must pay there
+        rows.append({"benchmark": "convert parts",
+                     "ratio_is": f"time every task whole / with parts, {r['shards']} shard{'s' * (r['shards'] != 1)}, "
+                                 f"{r['workers']} workers (median of {r['rounds']})",
+                     "measured": r["ratio"], "goal": "> 1.0" if one else "(info)", "met": r["ratio"] > 1.0 if one else "",
+                     "per_round": spread(r["ratio_rounds"])})
     for r in results.get("stream", {}).get("raw_rows", []):
         rows.append({"benchmark": "stream raw", "ratio_is": r["ratio_is"], "measured": r["ratio"], "goal": r["goal"], "met": r["met"]})
     for r in results.get("stream", {}).get("rows", []):
@@ -120,14 +128,15 @@ def summarize(results: dict) -> list[dict]:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("bench_out"))
-    ap.add_argument("--only", default="convert,stream,train,memory,append,remote,eval_memory")
+    # parts right after convert: both time pools, which fork only before torch is loaded (train)
+    ap.add_argument("--only", default="convert,parts,stream,train,memory,append,remote,eval_memory")
     ap.add_argument("--quick", action="store_true", help="minimal sizes (smoke run; ratios mean little)")
     for name in QUICK:
         ap.add_argument(f"--{name}", default="", help=f"extra flags for the {name} benchmark (quoted)")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    mods = {"convert": "convert_speed.py", "stream": "stream_speed.py", "memory": "memory.py", "append": "append_speed.py",
-            "remote": "remote_speed.py", "eval_memory": "eval_memory.py"}
+    mods = {"convert": "convert_speed.py", "parts": "parts_speed.py", "stream": "stream_speed.py", "memory": "memory.py",
+            "append": "append_speed.py", "remote": "remote_speed.py", "eval_memory": "eval_memory.py"}
     results, seconds = {}, {}
     info = machine()
     for name in a.only.split(","):
