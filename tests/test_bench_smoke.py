@@ -88,7 +88,7 @@ def test_parts_rows(tmp_path):
     rows = r["rows"]
     assert [x["shards"] for x in rows] == [1, 3] and all(x["same_bytes"] and x["workers"] == 2 for x in rows)
     for x in rows:
-        assert len(x["ratio_rounds"]) == x["rounds"] == 1 and _positive(x["ratio"])
+        assert len(x["ratio_rounds"]) == len(x["others_cpu_s"]) == x["rounds"] == 1 and _positive(x["ratio"])
         assert all(map(_positive, x["parts_s"] + x["whole_s"] + [x["parts_cpu_median_s"], x["whole_cpu_median_s"]]))
     table = [t for t in run_all.summarize({"parts": r}) if t["benchmark"] == "convert parts"]
     assert [t["goal"] for t in table] == ["> 1.0", "(info)"] and table[0]["met"] == (rows[0]["ratio"] > 1.0)

@@ -12,8 +12,9 @@ got). Each round runs (a) and
 (b) back to back, their order alternating from round to round; the ratio is
 time(whole) / time(parts) of each round (> 1: the parts pay), reported as the median and
 the range over ``--rounds``, with each way's median CPU seconds (driver and workers: what
-the parts cost) and the 1-minute load average before and after (on a shared machine, the
-parts' wall-time gain shrinks as other work takes the second core). Both must write the
+the parts cost) and, per round, the CPU seconds other processes took meanwhile
+(``others_cpu_s``, from /proc/stat; on a shared machine the parts' gain shrinks as other
+work takes the second core). Both must write the
 same bytes: every round's shard and table sha256s are compared with the first's.
 """
 
@@ -43,14 +44,26 @@ def _cpu() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
-def _convert(src: Path, out: Path, shard_size: int, workers: int, tail_parts: bool) -> tuple[float, float, dict]:
-    """(wall seconds, CPU seconds of this process and its workers, the manifest)."""
+def _machine_busy() -> float | None:
+    """CPU seconds every process on this machine has used so far (Linux: /proc/stat), or None."""
+    try:
+        with open("/proc/stat") as f:
+            user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in f.readline().split()[1:9])
+    except (OSError, ValueError):
+        return None
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
+def _convert(src: Path, out: Path, shard_size: int, workers: int, tail_parts: bool) -> tuple[float, float, float | None, dict]:
+    """(wall seconds, CPU seconds of this process and its workers, CPU seconds other
+    processes took meanwhile (None: not known), the manifest)."""
     from monobev_data.pipeline.convert import Options, convert_kitti
 
-    t, c = time.perf_counter(), _cpu()
+    t, c, m = time.perf_counter(), _cpu(), _machine_busy()
     manifest = convert_kitti(str(src), str(out), Options("kitti", shard_size=shard_size), workers=workers,
                              progress=False, tail_parts=tail_parts).manifest
-    return time.perf_counter() - t, _cpu() - c, manifest
+    wall, used, busy = time.perf_counter() - t, _cpu() - c, _machine_busy()
+    return wall, used, None if m is None or busy is None else max(0.0, busy - m - used), manifest
 
 
 def _written(manifest: dict) -> list[tuple]:
@@ -59,16 +72,17 @@ def _written(manifest: dict) -> list[tuple]:
 
 
 def bench_layout(src: Path, tmp: Path, shard_size: int, workers: int, rounds: int) -> dict:
-    times, cpu = {"parts": [], "whole": []}, {"parts": [], "whole": []}
+    times, cpu, others = {"parts": [], "whole": []}, {"parts": [], "whole": []}, []
     ratios, first, manifest = [], None, None
     load = os.getloadavg()[0]
     for r in range(rounds):
         order = ("parts", "whole") if r % 2 == 0 else ("whole", "parts")
-        got = {}
+        got, other = {}, 0.0
         for way in order:
             out = tmp / f"out-{shard_size}-{way}-{r}"
-            got[way], used, manifest = _convert(src, out, shard_size, workers, way == "parts")
+            got[way], used, busy, manifest = _convert(src, out, shard_size, workers, way == "parts")
             cpu[way].append(round(used, 3))
+            other = None if busy is None or other is None else other + busy
             written = _written(manifest)
             if first is None:
                 first = written
@@ -78,12 +92,13 @@ def bench_layout(src: Path, tmp: Path, shard_size: int, workers: int, rounds: in
         for way in times:
             times[way].append(round(got[way], 3))
         ratios.append(round(got["whole"] / got["parts"], 3))
+        others.append(None if other is None else round(other, 2))
     return {"shards": len(manifest["shards"]), "shard_size": shard_size, "objects": manifest["samples"],
             "workers": workers, "rounds": rounds, "parts_s": times["parts"], "whole_s": times["whole"],
             "parts_median_s": round(_median(times["parts"]), 3), "whole_median_s": round(_median(times["whole"]), 3),
             "parts_cpu_median_s": round(_median(cpu["parts"]), 3), "whole_cpu_median_s": round(_median(cpu["whole"]), 3),
             "ratio": round(_median(ratios), 3), "ratio_rounds": ratios, "same_bytes": True,
-            "load_1min": [round(load, 2), round(os.getloadavg()[0], 2)]}
+            "others_cpu_s": others, "load_1min": [round(load, 2), round(os.getloadavg()[0], 2)]}
 
 
 def main(argv=None) -> dict:
@@ -113,7 +128,7 @@ def main(argv=None) -> dict:
     for r in rows:
         r["per_round"] = spread(r["ratio_rounds"])
     print_table(rows, ["frames", "shards", "objects", "workers", "rounds", "parts_median_s", "whole_median_s", "ratio",
-                       "per_round", "parts_cpu_median_s", "whole_cpu_median_s", "load_1min", "same_bytes"])
+                       "per_round", "parts_cpu_median_s", "whole_cpu_median_s", "others_cpu_s", "same_bytes"])
     result = {"benchmark": "parts", "rows": rows}
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
