@@ -79,7 +79,7 @@ def decode_sample(members: dict[str, bytes]) -> dict:
     out: dict = {}
     for name, data in members.items():
         ext = name.split(".", 1)[1]
-        if ext == "json":  # UTF-8, as the writer writes it; str parses 0.8 of 7.6 us faster than bytes
+        if ext == "json":  # UTF-8, as the writer writes it; json parses a str faster than bytes
             out["json"] = json.loads(data.decode())
         elif ext.endswith(("jpg", "png")):
             out[ext.split(".")[0]] = decode_crop(data, name)

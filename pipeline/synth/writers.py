@@ -49,7 +49,7 @@ SAV_PART_SIZE = 5000  # frames per SAV part folder; runs of fewer frames stay fl
 SAV_ANNOTATIONS = "annotations.txt"
 JPEG_QUALITY = 92
 MIN_SIZE = 32  # px, each side
-# PNG: zlib level 1, Huffman only, the SUB filter: about 2x faster than cv2's default on
+# PNG: zlib level 1, Huffman only, the SUB filter: much faster than cv2's default on
 # grainy frames at a similar size (pixels are lossless whatever the settings).
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY,
               cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB]
