@@ -90,6 +90,7 @@ def test_stats_range_report_and_histograms(shards, tmp_path):
     assert img is not None and img.shape[1] > 800
 
 
+@pytest.mark.slow  # renders and reads back full-size figures
 def test_stats_histograms_one_colour_per_class(shards, tmp_path):
     _, out = shards
     assert run("stats", out, "--plots", tmp_path).exit_code == 0
@@ -149,6 +150,7 @@ def test_stats_sav_panels_show_what_sav_has(sav_set, tmp_path):
     _assert_titles_inside(fig)
 
 
+@pytest.mark.slow  # renders and reads back full-size figures
 def test_stats_real_samples(kitti_root, sav_root, tmp_path):
     assert run("convert", "kitti", kitti_root, tmp_path / "k", "--workers", 1).exit_code == 0
     assert run("convert", "sav", sav_root, tmp_path / "s", "--workers", 1).exit_code == 0
@@ -415,6 +417,7 @@ def test_frames_with_boxes_titles_tags_and_hatched_dontcare(tmp_path):
     _assert_hatched(changed)
 
 
+@pytest.mark.slow  # renders and reads back full-size figures
 def test_show_draws_dontcare_hatched_and_titles_dataset_and_frame(shards, sav_set, tmp_path):
     src, out = shards  # frame 000001's first label line is DontCare 200 10 220 30
     sf = frame_rows_from_source(str(src), "000001")
