@@ -57,6 +57,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import peers  # noqa: E402
 from common import print_table, profile_rows  # noqa: E402
 
 BATCH = 64
@@ -168,33 +169,9 @@ def _rate(dataset, workers: int, limit: int | None = None, normalize: bool = Fal
 
 # --- peers ---------------------------------------------------------------------------
 
-def _mds_dataset(local: Path, items):
-    from streaming import MDSWriter, StreamingDataset
+class PeerItem:
+    """A peer's stored sample (front JPEG bytes, JSON text) -> the same item as ours."""
 
-    with MDSWriter(out=str(local), columns={"front": "bytes", "top": "bytes", "json": "str"}, compression=None,
-                   size_limit=1 << 26) as w:
-        for front, top, js in items():
-            w.write({"front": front, "top": top, "json": js})
-    try:
-        from streaming.base.util import clean_stale_shared_memory
-
-        clean_stale_shared_memory()
-    except Exception:
-        pass
-
-    class MDSCrops(StreamingDataset):
-        def __init__(self, **kw):
-            super().__init__(**kw)
-            self.t = Tensors()
-
-        def __getitem__(self, i):
-            s = super().__getitem__(i)
-            return self.t(_rgb(s["front"]), json.loads(s["json"]))
-
-    return MDSCrops(local=str(local), shuffle=False, batch_size=BATCH)
-
-
-class _LitTransform:
     def __init__(self):
         self.t = Tensors()
 
@@ -202,16 +179,15 @@ class _LitTransform:
         return self.t(_rgb(s["front"]), json.loads(s["json"]))
 
 
-def _litdata_dataset(local: Path, items):
-    import litdata
-    from litdata.streaming.writer import BinaryWriter
+def _mds_dataset(local: Path, items):
+    peers.write_mds(local, items())
+    peers.clean_mds_shared_memory()
+    return peers.mds_dataset(PeerItem(), local=str(local), shuffle=False, batch_size=BATCH)
 
-    w = BinaryWriter(str(local), chunk_bytes=1 << 26)
-    for i, (front, top, js) in enumerate(items()):
-        w.add_item(i, {"front": front, "top": top, "json": js})
-    w.done()
-    w.merge()
-    return litdata.StreamingDataset(str(local), shuffle=False, transform=_LitTransform())
+
+def _litdata_dataset(local: Path, items):
+    peers.write_litdata(local, items())
+    return peers.litdata_dataset(str(local), PeerItem(), shuffle=False)
 
 
 # --- the benchmark ---------------------------------------------------------------------
@@ -298,10 +274,7 @@ def main(argv=None) -> dict:
         manifest = convert_sav(str(src), str(shards), Options("sav", shard_size=a.shard_size), workers=a.workers, progress=False).manifest
         url = str(shards)
 
-        def raw_items():
-            for it in open_dataset(url, decode=False):
-                get = lambda suffix: next(v for k, v in it.items() if k.endswith(suffix))  # noqa: E731
-                yield get(".front.jpg"), get(".top.jpg"), get(".json").decode()
+        raw_items = lambda: peers.shard_items(url)  # noqa: E731
 
         floor_items = [(f, json.loads(j)) for f, _, j in raw_items()]
         loaders = {
