@@ -198,3 +198,9 @@ def test_remote_rows(bench):
     cached2 = [x for x in r["runs"] if x["loader"] == "s3 cached" and x["epoch"] == 2]
     assert cached2 and cached2[0]["requests_per_shard"] == 0  # epoch 2 from the cache: nothing downloaded
     assert all(_positive(x["samples_per_s"]) for x in r["runs"]) and all(x["samples"] == r["runs"][0]["samples"] for x in r["runs"])
+    # the peers (optional packages, .[bench]): rows for those installed, a note for each missing one
+    assert set(r["peers"]) | {k for k in r["notes"] if "not installed" in r["notes"][k]} == {"litdata", "mds"}
+    assert {(x["peer"], x["epoch"]) for x in r["peer_rows"]} == {(p, e) for p in r["peers"] for e in (1, 2)}
+    assert all(_positive(x["ours/peer samples/s"]) and _positive(x["first batch ours/peer"]) for x in r["peer_rows"])
+    for p in r["peers"]:  # their caches too: epoch 2 downloads nothing
+        assert [x["requests_per_shard"] for x in r["runs"] if x["loader"] == p and x["epoch"] == 2] == [0]

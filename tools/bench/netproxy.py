@@ -177,6 +177,8 @@ class NetProxy:
                     break
         except (ConnectionError, asyncio.IncompleteReadError):
             pass
+        except asyncio.CancelledError:  # stop() with a client's keep-alive connection still open: not an error
+            pass
         finally:
             cw.close()
 

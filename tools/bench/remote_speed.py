@@ -1,6 +1,7 @@
-"""Streaming from object storage against local disk, through a network model.
+"""Streaming from object storage against local disk and against the peers, through a network model.
 
     python tools/bench/remote_speed.py [--frames 120] [--shard-size 64] [--workers 2] [--latency-ms 0,30,100] [--mbps 50]
+                                       [--rounds 3] [--peers litdata,mds]
 
 One dataset (``--frames`` synthetic SAV pairs at 1920x1080, converted to ``--shard-size``
 sample shards) is read from a local folder and from the moto S3 server on loopback behind
@@ -11,11 +12,25 @@ the front crop), batches of 64, ``--workers`` DataLoader workers, shuffled, two 
 * local:        ``open_dataset(folder)`` (no prefetch: the page cache serves it);
 * s3 plain:     ``open_dataset(s3://..., prefetch_bytes=0)``, the reader before prefetch;
 * s3 prefetch:  the default (64 MiB prefetch per stream), no cache;
-* s3 cached:    the default plus ``cache_dir`` (a fresh one per latency): epoch 2 from disk.
+* s3 cached:    the default plus ``cache_dir`` (a fresh one per latency and round): epoch 2 from disk;
+* litdata:      the same samples written by LitData's writer (``chunk_size`` = ``--shard-size``),
+                ``litdata.StreamingDataset("s3://...", cache_dir=<fresh>, shuffle=True,
+                storage_options={"endpoint_url": <proxy>})`` through ``StreamingDataLoader``;
+* mds:          the same samples in MDS shards of about ``--shard-size`` samples,
+                ``streaming.StreamingDataset(remote="s3://...", local=<fresh>, shuffle=True,
+                batch_size=64)`` through ``StreamingDataLoader``, its endpoint from ``S3_ENDPOINT_URL``.
 
-Per loader and epoch: samples/s after the first batch, time to the first batch, requests
-and bytes per shard seen by the proxy, peak RSS of the workers. Ratios (s3 / local in the
-same run) are printed per latency; nothing here asserts a timing.
+The peers' folders are uploaded to moto directly (not through the proxy) and read through
+the proxy; each stored sample goes through the same decode + transform as ours
+(``stream_speed.PeerItem``), so the readers alone differ. A peer not installed is left
+out with a line saying so (``--peers ""`` leaves both out).
+
+Per loader and epoch: samples/s after the first batch, time to the first batch (from
+``iter``; building the dataset is ``open_s``), requests and bytes per shard seen by the
+proxy, peak RSS of the workers. Every loader runs ``--rounds`` times round-robin (a fresh
+cache each round); a ratio is of the best rates (or first batches) over the rounds, with
+each round's ratio beside it. Ratios: s3 / local, and ours (s3 cached) / each peer, per
+epoch; nothing here asserts a timing.
 """
 
 from __future__ import annotations
@@ -36,6 +51,9 @@ from common import print_table  # noqa: E402
 from netproxy import NetProxy  # noqa: E402
 
 BATCH = 64
+OURS = ("local", "s3 plain", "s3 prefetch", "s3 cached")
+PEER_GOAL = 1.1  # ours (s3 cached) / peer samples/s >= goal, each epoch
+FIRST_GOAL = 1.0  # ours / peer time to the first batch <= goal
 
 
 def _children_rss_mb(pid: int) -> float:
@@ -102,7 +120,12 @@ def build(tmp: Path, frames: int, shard_size: int, workers: int) -> Path:
 
 def start_moto():
     """(the running moto server, its host:port)."""
+    import logging
+
     from moto.server import ThreadedMotoServer
+
+    # a peer's import may configure the root logger; then werkzeug prints a line per request
+    logging.getLogger("werkzeug").setLevel(logging.WARNING)
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -112,6 +135,86 @@ def start_moto():
     return server, f"127.0.0.1:{port}"
 
 
+class Env:
+    """Set environment variables for a block and put back what was there."""
+
+    def __init__(self, **values: str):
+        self.values = values
+
+    def __enter__(self):
+        self.saved = {k: os.environ.get(k) for k in self.values}
+        os.environ.update(self.values)
+        return self
+
+    def set(self, key: str, value: str) -> None:
+        self.saved.setdefault(key, os.environ.get(key))
+        os.environ[key] = value
+
+    def __exit__(self, *exc):
+        for k, v in self.saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def loaders(cache: Path, local: str, peer_names: list[str], workers: int, endpoint: str) -> dict:
+    """name -> a function building its loader; the caches (ours, the peers') are fresh folders under ``cache``."""
+    import peers as P
+    from monobev_data.pipeline.format.stream import open_dataset
+    from monobev_data.pipeline.format.tensors import collate
+    from stream_speed import OursItem, PeerItem
+
+    remote = "s3://bench/ds"
+    common = dict(shuffle=True, seed=0, buffer_size=128, transform=OursItem(), images=("front",))
+
+    def ours(url, **opts):
+        return lambda: open_dataset(url, **common, **opts).loader(BATCH, num_workers=workers, collate_fn=collate)
+
+    def litdata():
+        from litdata import StreamingDataLoader
+
+        P.litdata_allow_http()
+        ds = P.litdata_dataset("s3://bench/litdata", PeerItem(), cache_dir=str(cache / "litdata"), shuffle=True,
+                               storage_options={"endpoint_url": endpoint})
+        return StreamingDataLoader(ds, batch_size=BATCH, num_workers=workers, collate_fn=collate)
+
+    def mds():
+        from streaming import StreamingDataLoader
+
+        P.clean_mds_shared_memory()
+        ds = P.mds_dataset(PeerItem(), remote="s3://bench/mds", local=str(cache / "mds"), shuffle=True, batch_size=BATCH)
+        return StreamingDataLoader(ds, batch_size=BATCH, num_workers=workers, collate_fn=collate,
+                                   worker_init_fn=P.mds_fresh_client)
+
+    out = {"local": ours(local), "s3 plain": ours(remote, prefetch_bytes=0), "s3 prefetch": ours(remote),
+           "s3 cached": ours(remote, cache_dir=cache / "ours")}
+    out.update({p: {"litdata": litdata, "mds": mds}[p] for p in peer_names})
+    return out
+
+
+def write_peers(tmp: Path, local: Path, names: list[str], shard_size: int) -> dict[str, Path]:
+    """Each peer's format of our samples, about ``shard_size`` samples a shard or chunk, as ours."""
+    import peers
+
+    items = list(peers.shard_items(str(local)))
+    out = {}
+    if "litdata" in names:
+        out["litdata"] = peers.write_litdata(tmp / "litdata", items, chunk_size=shard_size)
+    if "mds" in names:
+        # MDS closes a shard by bytes: the mean sample's stored size times the samples wanted
+        per_sample = sum(len(f) + len(t) + len(j) for f, t, j in items) / len(items)
+        out["mds"] = peers.write_mds(tmp / "mds", items, size_limit=int(per_sample * shard_size * 1.02))
+    return out
+
+
+def _ratios(got: dict, rounds: int, num: str, den: str, e: int, key: str, higher: bool) -> tuple[float, list[float]]:
+    """num / den of the best ``key`` over the rounds (max if ``higher`` else min), and each round's."""
+    pick = max if higher else min
+    best = pick(got[(num, e, i)][key] for i in range(rounds)) / pick(got[(den, e, i)][key] for i in range(rounds))
+    return round(best, 2), [round(got[(num, e, i)][key] / got[(den, e, i)][key], 2) for i in range(rounds)]
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=120)
@@ -119,81 +222,114 @@ def main(argv=None) -> dict:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--latency-ms", default="0,30,100", help="comma-separated first-byte delays to sweep")
     ap.add_argument("--mbps", type=float, default=50.0, help="bandwidth per connection, MB/s")
+    ap.add_argument("--rounds", type=int, default=3, help="round-robin runs of every loader per latency")
+    ap.add_argument("--peers", default="litdata,mds", help="comma-separated peers to read (those installed)")
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
 
     import fsspec
     import s3fs
 
-    from monobev_data.pipeline.format.stream import open_dataset
-    from monobev_data.pipeline.format.tensors import collate
-    from stream_speed import OursItem
+    import peers as P
+
+    wanted = [p for p in a.peers.split(",") if p]
+    unknown = set(wanted) - set(P.MODULES)
+    if unknown:
+        raise ValueError(f"--peers {a.peers!r}: unknown {sorted(unknown)}; allowed: {sorted(P.MODULES)}")
+    installed = P.available()
+    notes = {p: f"{p}: not installed ({P.MODULES[p]} not importable; pip install -e '.[bench]')" for p in wanted if p not in installed}
+    names = [p for p in wanted if p in installed]
+    if "litdata" in names:
+        notes["litdata"] = P.LITDATA_HTTP_NOTE
+    if "mds" in names:
+        notes["mds"] = P.MDS_FORK_NOTE
+    rounds = max(1, a.rounds)
 
     tmp = Path(tempfile.mkdtemp(prefix="remote_speed-"))
     local = build(tmp, a.frames, a.shard_size, a.workers)
     manifest = json.loads((local / "manifest.json").read_text())
-    n_shards = len(manifest["shards"])
-    listed = sum(s["bytes"] + s["table"]["bytes"] for s in manifest["shards"])
+    # what an epoch downloads per loader: (shards, their bytes); ours: tar + table per shard
+    listed = {"ours": (len(manifest["shards"]), sum(s["bytes"] + s["table"]["bytes"] for s in manifest["shards"]))}
+    peer_dirs = write_peers(tmp, local, names, a.shard_size)
+    listed.update({p: P.data_files(d) for p, d in peer_dirs.items()})
     moto, upstream = start_moto()
-    saved = {k: os.environ.get(k) for k in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION", "AWS_ENDPOINT_URL")}
-    os.environ.update({"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1"})
+    env = Env(AWS_ACCESS_KEY_ID="bench", AWS_SECRET_ACCESS_KEY="bench", AWS_DEFAULT_REGION="us-east-1",
+              AWS_ENDPOINT_URL=f"http://{upstream}").__enter__()
     proxy = NetProxy(upstream, 0.0, a.mbps * 1e6).start()
-    os.environ["AWS_ENDPOINT_URL"] = f"http://{upstream}"
-    s3fs.S3FileSystem.clear_instance_cache()
-    fs = fsspec.filesystem("s3")
-    fs.mkdir("bench")
-    fs.put(str(local) + "/", "bench/ds/", recursive=True)
-    s3fs.S3FileSystem.clear_instance_cache()
-    os.environ["AWS_ENDPOINT_URL"] = proxy.url
-    remote = "s3://bench/ds"
-
-    def loaders(cache: Path):
-        common = dict(shuffle=True, seed=0, buffer_size=128, transform=OursItem(), images=("front",))
-        return {"local": (str(local), {}), "s3 plain": (remote, {"prefetch_bytes": 0}),
-                "s3 prefetch": (remote, {}), "s3 cached": (remote, {"cache_dir": cache})}, common
-
-    runs, rows = [], []
-    for ms in [float(x) for x in a.latency_ms.split(",")]:
-        proxy.latency = ms / 1000
-        specs, common = loaders(tmp / f"cache-{ms:g}")
-        got = {}
-        for name, (url, opts) in specs.items():
-            ds = open_dataset(url, **common, **opts)
-            loader = ds.loader(BATCH, num_workers=a.workers, collate_fn=collate)
-            for e in (1, 2):
-                proxy.reset()
-                r = epoch(loader)
-                st = proxy.stats()
-                r.update({"loader": name, "latency_ms": ms, "epoch": e,
-                          "requests_per_shard": round(st["requests"] / n_shards, 2) if name != "local" else None,
-                          "downloaded_per_listed": round(st["bytes_down"] / listed, 3) if name != "local" else None,
-                          "max_concurrency": st["max_concurrency"] if name != "local" else None,
-                          "connections": st["connections"] if name != "local" else None})
-                got[(name, e)] = r
-                runs.append(r)
+    try:
+        s3fs.S3FileSystem.clear_instance_cache()
+        fs = fsspec.filesystem("s3")  # moto directly: the uploads are not measured
+        fs.mkdir("bench")
+        fs.put(str(local) + "/", "bench/ds/", recursive=True)
+        for p, d in peer_dirs.items():
+            fs.put(str(d) + "/", f"bench/{p}/", recursive=True)
+        s3fs.S3FileSystem.clear_instance_cache()
+        env.set("AWS_ENDPOINT_URL", proxy.url)
+        env.set("S3_ENDPOINT_URL", proxy.url)  # MDS's S3 client reads its endpoint from here (and nowhere else)
+        runs, got = [], {}
+        ms_list = [float(x) for x in a.latency_ms.split(",")]
+        for ms in ms_list:
+            proxy.latency = ms / 1000
+            for i in range(rounds):
+                for name, make in loaders(tmp / f"r{ms:g}-{i}", str(local), names, a.workers, proxy.url).items():
+                    t = time.perf_counter()
+                    loader = make()
+                    open_s = round(time.perf_counter() - t, 3)
+                    n_shards, size = listed["ours" if name in OURS else name]
+                    for e in (1, 2):
+                        proxy.reset()
+                        r = epoch(loader)
+                        st = proxy.stats()
+                        remote = name != "local"
+                        r.update({"loader": name, "latency_ms": ms, "epoch": e, "round": i + 1, "open_s": open_s,
+                                  "requests_per_shard": round(st["requests"] / n_shards, 2) if remote else None,
+                                  "downloaded_per_listed": round(st["bytes_down"] / size, 3) if remote else None,
+                                  "max_concurrency": st["max_concurrency"] if remote else None,
+                                  "connections": st["connections"] if remote else None})
+                        got[(name, ms, e, i)] = r
+                        runs.append(r)
+                    del loader
+    finally:
+        proxy.stop()
+        moto.stop()
+        env.__exit__()
+    rows, peer_rows = [], []
+    for ms in ms_list:
+        at = {(n, e, i): r for (n, m, e, i), r in got.items() if m == ms}
         for e in (1, 2):
-            base = got[("local", e)]
             for name in ("s3 plain", "s3 prefetch", "s3 cached"):
-                r = got[(name, e)]
-                rows.append({"latency_ms": ms, "epoch": e, "loader": name,
-                             "s3/local samples/s": round(r["samples_per_s"] / base["samples_per_s"], 2),
-                             "first batch s3/local": round(r["first_batch_s"] / base["first_batch_s"], 2),
-                             "requests/shard": r["requests_per_shard"], "bytes/listed": r["downloaded_per_listed"],
-                             "workers RSS MB": r["workers_peak_rss_mb"]})
-    proxy.stop()
-    moto.stop()
-    for k, v in saved.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-    print(f"\n{n_shards} shards, {sum(s['samples'] for s in manifest['shards'])} samples, {listed / 1e6:.1f} MB listed; "
-          f"{a.workers} workers, {a.mbps:g} MB/s per connection")
-    print_table(runs, ["latency_ms", "loader", "epoch", "samples_per_s", "first_batch_s", "requests_per_shard",
-                       "downloaded_per_listed", "max_concurrency", "workers_peak_rss_mb"])
+                rate, rate_rounds = _ratios(at, rounds, name, "local", e, "samples_per_s", True)
+                first, first_rounds = _ratios(at, rounds, name, "local", e, "first_batch_s", False)
+                last = at[(name, e, rounds - 1)]
+                rows.append({"latency_ms": ms, "epoch": e, "loader": name, "s3/local samples/s": rate, "rounds": rate_rounds,
+                             "first batch s3/local": first, "first_rounds": first_rounds,
+                             "requests/shard": last["requests_per_shard"], "bytes/listed": last["downloaded_per_listed"],
+                             "workers RSS MB": last["workers_peak_rss_mb"]})
+            for name in names:
+                rate, rate_rounds = _ratios(at, rounds, "s3 cached", name, e, "samples_per_s", True)
+                first, first_rounds = _ratios(at, rounds, "s3 cached", name, e, "first_batch_s", False)
+                last = at[(name, e, rounds - 1)]
+                peer_rows.append({"latency_ms": ms, "epoch": e, "peer": name, "ours/peer samples/s": rate, "rounds": rate_rounds,
+                                  "goal": f">= {PEER_GOAL}", "met": rate >= PEER_GOAL,
+                                  "first batch ours/peer": first, "first_rounds": first_rounds,
+                                  "first_goal": f"<= {FIRST_GOAL}", "first_met": first <= FIRST_GOAL,
+                                  "peer requests/shard": last["requests_per_shard"], "peer bytes/listed": last["downloaded_per_listed"],
+                                  "peer workers RSS MB": last["workers_peak_rss_mb"]})
+    n, size = listed["ours"]
+    print(f"\n{n} shards, {sum(s['samples'] for s in manifest['shards'])} samples, {size / 1e6:.1f} MB listed; "
+          + "".join(f"{p} {listed[p][0]} shards, {listed[p][1] / 1e6:.1f} MB; " for p in names)
+          + f"{a.workers} workers, {a.mbps:g} MB/s per connection, {rounds} round(s)")
+    for line in notes.values():
+        print(line)
+    print_table(runs, ["latency_ms", "round", "loader", "epoch", "samples_per_s", "first_batch_s", "open_s", "requests_per_shard",
+                       "downloaded_per_listed", "max_concurrency", "connections", "workers_peak_rss_mb"])
     print()
     print_table(rows, list(rows[0]))
-    out = {"shards": n_shards, "listed_bytes": listed, "workers": a.workers, "mbps": a.mbps, "runs": runs, "rows": rows}
+    if peer_rows:
+        print()
+        print_table(peer_rows, list(peer_rows[0]))
+    out = {"shards": n, "listed_bytes": size, "listed": listed, "workers": a.workers, "mbps": a.mbps, "rounds": rounds,
+           "peers": names, "notes": notes, "runs": runs, "rows": rows, "peer_rows": peer_rows}
     if a.json:
         a.json.write_text(json.dumps(out, indent=2))
     return out

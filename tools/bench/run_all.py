@@ -30,7 +30,7 @@ QUICK = {  # minimal sizes (the smoke test)
     "train": "--samples 32 --cache-epochs 1 --workers 0",
     "memory": "--lines 100,200 --plan-lines 500 --stream-lines 100 --stream-samples 200 --every 50 --workers 1 --shard-size 64",
     "append": "--frames 4 --base-samples 2000 --history 2 --repeats 1 --workers 1",
-    "remote": "--frames 6 --shard-size 8 --workers 1 --latency-ms 30",
+    "remote": "--frames 6 --shard-size 8 --workers 1 --latency-ms 30 --rounds 1",
     "eval_memory": "--lines 2000,8000",
 }
 SMALL = {"remote": "--frames 60 --shard-size 32 --latency-ms 30"}  # make bench's size: bench-remote sweeps more
@@ -108,6 +108,15 @@ def summarize(results: dict) -> list[dict]:
         rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"{r['loader']} / local samples/s, epoch {r['epoch']}",
                      "measured": r["s3/local samples/s"], "goal": ">= 0.97" if r["epoch"] == 2 else ">= 0.90",
                      "met": r["s3/local samples/s"] >= (0.97 if r["epoch"] == 2 else 0.90) if r["loader"] == "s3 cached" else ""})
+    for r in results.get("remote", {}).get("peer_rows", []):
+        where = f"remote {r['latency_ms']:g} ms"
+        rows.append({"benchmark": where, "ratio_is": f"ours (s3 cached) / {r['peer']} samples/s, epoch {r['epoch']}",
+                     "measured": r["ours/peer samples/s"], "goal": r["goal"], "met": r["met"], "per_round": spread(r["rounds"])})
+        rows.append({"benchmark": where, "ratio_is": f"first batch ours (s3 cached) / {r['peer']}, epoch {r['epoch']}",
+                     "measured": r["first batch ours/peer"], "goal": r["first_goal"], "met": r["first_met"],
+                     "per_round": spread(r["first_rounds"])})
+    for note in results.get("remote", {}).get("notes", {}).values():
+        rows.append({"benchmark": "remote", "ratio_is": note, "measured": "", "goal": "", "met": ""})
     for r in results.get("memory", {}).get("rows", []):
         rows.append({"benchmark": "memory", "ratio_is": f"{r['what']}: {r['to']} / {r['from']}", "measured": r["ratio"],
                      "goal": r["goal"], "met": r["met"]})
