@@ -204,3 +204,13 @@ def test_remote_rows(bench):
     assert all(_positive(x["ours/peer samples/s"]) and _positive(x["first batch ours/peer"]) for x in r["peer_rows"])
     for p in r["peers"]:  # their caches too: epoch 2 downloads nothing
         assert [x["requests_per_shard"] for x in r["runs"] if x["loader"] == p and x["epoch"] == 2] == [0]
+
+
+def test_remote_without_the_peers(monkeypatch):
+    # the CI venv has no .[bench]: the peers are left out with a note each, ours still measured
+    pytest.importorskip("moto.server")
+    peers = _load("peer_formats")
+    monkeypatch.setattr(peers, "available", lambda: [])
+    r = _load("remote_speed").main(["--frames", "4", "--shard-size", "8", "--workers", "1", "--latency-ms", "0", "--rounds", "1"])
+    assert r["peers"] == [] and r["peer_rows"] == [] and all("not installed" in r["notes"][p] for p in ("litdata", "mds"))
+    assert {x["loader"] for x in r["runs"]} == {"local", "s3 plain", "s3 prefetch", "s3 cached"}

@@ -26,11 +26,11 @@ the proxy; each stored sample goes through the same decode + transform as ours
 out with a line saying so (``--peers ""`` leaves both out).
 
 Per loader and epoch: samples/s after the first batch, time to the first batch (from
-``iter``; building the dataset is ``open_s``), requests and bytes per shard seen by the
-proxy, peak RSS of the workers. Every loader runs ``--rounds`` times round-robin (a fresh
-cache each round); a ratio is of the best rates (or first batches) over the rounds, with
-each round's ratio beside it. Ratios: s3 / local, and ours (s3 cached) / each peer, per
-epoch; nothing here asserts a timing.
+``iter``; building the dataset is ``open_s``, and ``open_first_s`` adds it in epoch 1),
+requests and bytes per shard seen by the proxy, peak RSS of the workers. Every loader
+runs ``--rounds`` times round-robin (a fresh cache each round); a ratio is of the best
+rates (or first batches) over the rounds, with each round's ratio beside it. Ratios:
+s3 / local, and ours (s3 cached) / each peer, per epoch; nothing here asserts a timing.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import socket
 import sys
 import tempfile
@@ -160,7 +161,7 @@ class Env:
 
 def loaders(cache: Path, local: str, peer_names: list[str], workers: int, endpoint: str) -> dict:
     """name -> a function building its loader; the caches (ours, the peers') are fresh folders under ``cache``."""
-    import peers as P
+    import peer_formats as P
     from monobev_data.pipeline.format.stream import open_dataset
     from monobev_data.pipeline.format.tensors import collate
     from stream_speed import OursItem, PeerItem
@@ -195,7 +196,7 @@ def loaders(cache: Path, local: str, peer_names: list[str], workers: int, endpoi
 
 def write_peers(tmp: Path, local: Path, names: list[str], shard_size: int) -> dict[str, Path]:
     """Each peer's format of our samples, about ``shard_size`` samples a shard or chunk, as ours."""
-    import peers
+    import peer_formats as peers
 
     items = list(peers.shard_items(str(local)))
     out = {}
@@ -230,7 +231,7 @@ def main(argv=None) -> dict:
     import fsspec
     import s3fs
 
-    import peers as P
+    import peer_formats as P
 
     wanted = [p for p in a.peers.split(",") if p]
     unknown = set(wanted) - set(P.MODULES)
@@ -259,7 +260,7 @@ def main(argv=None) -> dict:
     try:
         s3fs.S3FileSystem.clear_instance_cache()
         fs = fsspec.filesystem("s3")  # moto directly: the uploads are not measured
-        fs.mkdir("bench")
+        fs.makedirs("bench", exist_ok=True)  # moto keeps its buckets per process: a second run finds it
         fs.put(str(local) + "/", "bench/ds/", recursive=True)
         for p, d in peer_dirs.items():
             fs.put(str(d) + "/", f"bench/{p}/", recursive=True)
@@ -281,6 +282,8 @@ def main(argv=None) -> dict:
                         r = epoch(loader)
                         st = proxy.stats()
                         remote = name != "local"
+                        # epoch 2 iterates the same loader again: only epoch 1 waits for the dataset to be built
+                        r["open_first_s"] = round(r["first_batch_s"] + (open_s if e == 1 else 0), 3)
                         r.update({"loader": name, "latency_ms": ms, "epoch": e, "round": i + 1, "open_s": open_s,
                                   "requests_per_shard": round(st["requests"] / n_shards, 2) if remote else None,
                                   "downloaded_per_listed": round(st["bytes_down"] / size, 3) if remote else None,
@@ -293,6 +296,7 @@ def main(argv=None) -> dict:
         proxy.stop()
         moto.stop()
         env.__exit__()
+        shutil.rmtree(tmp, ignore_errors=True)
     rows, peer_rows = [], []
     for ms in ms_list:
         at = {(n, e, i): r for (n, m, e, i), r in got.items() if m == ms}
@@ -308,11 +312,13 @@ def main(argv=None) -> dict:
             for name in names:
                 rate, rate_rounds = _ratios(at, rounds, "s3 cached", name, e, "samples_per_s", True)
                 first, first_rounds = _ratios(at, rounds, "s3 cached", name, e, "first_batch_s", False)
+                built, built_rounds = _ratios(at, rounds, "s3 cached", name, e, "open_first_s", False)
                 last = at[(name, e, rounds - 1)]
                 peer_rows.append({"latency_ms": ms, "epoch": e, "peer": name, "ours/peer samples/s": rate, "rounds": rate_rounds,
                                   "goal": f">= {PEER_GOAL}", "met": rate >= PEER_GOAL,
                                   "first batch ours/peer": first, "first_rounds": first_rounds,
                                   "first_goal": f"<= {FIRST_GOAL}", "first_met": first <= FIRST_GOAL,
+                                  "open+first ours/peer": built, "open_first_rounds": built_rounds, "open_first_met": built <= FIRST_GOAL,
                                   "peer requests/shard": last["requests_per_shard"], "peer bytes/listed": last["downloaded_per_listed"],
                                   "peer workers RSS MB": last["workers_peak_rss_mb"]})
     n, size = listed["ours"]
@@ -321,7 +327,7 @@ def main(argv=None) -> dict:
           + f"{a.workers} workers, {a.mbps:g} MB/s per connection, {rounds} round(s)")
     for line in notes.values():
         print(line)
-    print_table(runs, ["latency_ms", "round", "loader", "epoch", "samples_per_s", "first_batch_s", "open_s", "requests_per_shard",
+    print_table(runs, ["latency_ms", "round", "loader", "epoch", "samples_per_s", "first_batch_s", "open_s", "open_first_s", "requests_per_shard",
                        "downloaded_per_listed", "max_concurrency", "connections", "workers_peak_rss_mb"])
     print()
     print_table(rows, list(rows[0]))

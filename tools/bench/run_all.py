@@ -115,6 +115,10 @@ def summarize(results: dict) -> list[dict]:
         rows.append({"benchmark": where, "ratio_is": f"first batch ours (s3 cached) / {r['peer']}, epoch {r['epoch']}",
                      "measured": r["first batch ours/peer"], "goal": r["first_goal"], "met": r["first_met"],
                      "per_round": spread(r["first_rounds"])})
+        if r["epoch"] == 1 and "open+first ours/peer" in r:
+            rows.append({"benchmark": where, "ratio_is": f"dataset built + first batch, ours (s3 cached) / {r['peer']}, epoch 1",
+                         "measured": r["open+first ours/peer"], "goal": r["first_goal"],
+                         "met": r["open_first_met"], "per_round": spread(r["open_first_rounds"])})
     for note in results.get("remote", {}).get("notes", {}).values():
         rows.append({"benchmark": "remote", "ratio_is": note, "measured": "", "goal": "", "met": ""})
     for r in results.get("memory", {}).get("rows", []):

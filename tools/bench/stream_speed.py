@@ -57,7 +57,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import peers  # noqa: E402
+import peer_formats as peers  # noqa: E402
 from common import print_table, profile_rows  # noqa: E402
 
 BATCH = 64

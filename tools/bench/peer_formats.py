@@ -6,6 +6,8 @@ Every peer stores the same three columns per sample (front and top JPEG bytes, t
 annotation as text), uncompressed, and hands each stored sample to ``transform`` (the
 stream benchmark's decode + augment + tensors), so that only the readers differ.
 Both packages are optional (``.[bench]``): ``available()`` names the ones importable.
+(Not ``peers.py``: the repository root is itself a package, importable under its checkout
+folder's name, and a checkout named ``peers`` shadowed the module.)
 """
 
 from __future__ import annotations
