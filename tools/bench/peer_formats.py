@@ -82,10 +82,10 @@ def mds_dataset(transform: Callable[[dict], dict], **kw):
 
 MDS_FORK_NOTE = ("mds: the S3 client that fetched index.json in the main process (StreamingDataset.__init__) stays on "
                  "each stream's downloader and is inherited by every forked DataLoader worker with its open keep-alive "
-                 "connection (its __getstate__ drops it only when pickled, for spawn); two workers then share one socket "
-                 "and read each other's responses: shards land corrupted (no hash check by default) and a worker fails "
-                 "on a garbled sample. moto alone closes every connection, so it never shows; through a keep-alive "
-                 "server it does. The bench drops that client in each worker (worker_init_fn), as spawn would")
+                 "connection (its __getstate__ drops it only when pickled, for spawn), so two workers can share one "
+                 "socket (a run through the proxy failed on garbled samples; MDS checks no hash by default). moto alone "
+                 "closes every connection, so it cannot show there. The bench drops that client in each worker "
+                 "(worker_init_fn), as spawn would")
 
 
 def mds_fresh_client(_worker_id: int) -> None:
