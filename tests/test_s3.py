@@ -136,3 +136,18 @@ def test_a_stalled_server_fails_the_prefetching_stream_within_the_io_timeout(kit
     proxy.stall = True
     with pytest.raises(OSError, match=r"kitti-stall/.*\.(tar|parquet)?.*no data for 1 s \(a stalled fetch"):
         next(iter(ds))
+
+
+def test_forked_workers_leave_the_parents_kept_alive_connection_working(kitti_src, s3_bucket, proxy):
+    """DataLoader workers fork from a process whose S3 client holds a kept-alive connection
+    (the proxy keeps them, as S3 does). A child that dropped the inherited client closed that
+    socket and took it out of the parent's (shared) epoll set, so the parent's next open sent
+    its request and waited a whole read timeout before a new connection: 10 s an open."""
+    remote = f"{s3_bucket}/kitti-fork"
+    assert run("convert", "kitti", kitti_src, remote, "--shard-size", 5, "--workers", 1).exit_code == 0
+    ds = open_dataset(remote, io_timeout=3)
+    assert sum(ds.loader(batch_size=4, num_workers=2, collate_fn=len)) == 12  # two forked workers read it all
+    proxy.reset()
+    again = open_dataset(remote, io_timeout=3)
+    assert len(again) == 12
+    assert proxy.stats()["connections"] == 0  # the open reused the parent's connection: it still works

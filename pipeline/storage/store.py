@@ -10,6 +10,7 @@ within the command's :class:`IoBudget`, which every Store of the command shares.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -26,6 +27,25 @@ BACKOFF_S = 0.25
 CONNECT_TIMEOUT_S = 3.0
 _AWS_DEFAULTS = {"AWS_METADATA_SERVICE_TIMEOUT": "1", "AWS_METADATA_SERVICE_NUM_ATTEMPTS": "1"}
 _PERMANENT = (RefusedFile, FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+# A forked child (a DataLoader worker, a pool worker) inherits the parent's remote clients.
+# Were it to drop them, aiohttp would close their connections, and closing a socket removes
+# it from the parent's epoll set, which the fork shares: the parent's next request on that
+# kept-alive connection then waits a whole read timeout for an answer it is never told of.
+# So each child keeps what it inherited, unused (fsspec builds the child its own clients),
+# until it exits; the parent lets go of its hold once the fork is done.
+_INHERITED: list = []
+
+
+def _hold_inherited_clients() -> None:
+    spec = sys.modules.get("fsspec.spec")
+    classes = list(getattr(spec, "_registered_classes", ()))  # fsspec's cached filesystem classes
+    _INHERITED[:] = [fs for cls in classes if not issubclass(cls, LocalFileSystem) for fs in list(cls._cache.values())]
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(before=_hold_inherited_clients, after_in_parent=_INHERITED.clear)
 
 
 class IoBudget:
