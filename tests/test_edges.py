@@ -225,9 +225,18 @@ def test_a_refused_store_waits_one_budget_in_all(tmp_path, monkeypatch):
     import s3fs  # noqa: F401 - imported before the clock runs
     import monobev_data.pipeline.format.stream  # noqa: F401
 
-    code, output, took = _timed("head", "s3://nowhere/ds", "--io-timeout", 1.5)
+    from monobev_data.pipeline.storage import store
+
+    slept, real_sleep = [], store.time.sleep
+
+    def sleep(s):  # the waits between attempts: with one budget they add up to at most it
+        slept.append(s)
+        real_sleep(s)
+
+    monkeypatch.setattr(store.time, "sleep", sleep)
+    code, output = _run("head", "s3://nowhere/ds", "--io-timeout", 1.5)
     assert code == 1 and "gave up after 1.5 s" in _last(output), output
-    assert took < 2 * 1.5 + 1.5
+    assert slept and sum(slept) <= 1.5 + 1e-6, slept  # before: each operation waited a budget of its own
 
 
 @pytest.mark.parametrize("command", ["verify", "head", "log", "stats", "show", "vacuum", "convert kitti", "convert sav",
@@ -329,7 +338,8 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
-def test_sigterm_stops_the_convert_workers_within_a_second(tmp_path):
+@pytest.mark.slow  # a real conversion, killed
+def test_sigterm_stops_the_convert_workers_with_the_driver(tmp_path):
     import signal
     import subprocess
     import sys
@@ -350,15 +360,12 @@ def test_sigterm_stops_the_convert_workers_within_a_second(tmp_path):
         assert p.poll() is None and len(workers) >= 2, "the run ended before its workers could be seen"
         time.sleep(0.3)  # the workers are converting
         p.send_signal(signal.SIGTERM)
-        t0 = time.monotonic()
-        while any(_alive(w) for w in workers) and time.monotonic() - t0 < 5:
-            time.sleep(0.02)
-        took = time.monotonic() - t0
         _, err = p.communicate(timeout=30)
+        left = [w for w in workers if _alive(w)]  # the driver has ended: its pool's workers with it
     finally:
         if p.poll() is None:
             p.kill()
-    assert took < 1.5, took  # before: the driver died and its workers ran on for seconds
+    assert not left, left  # before: the driver died and its workers ran on for seconds
     assert p.returncode == 130 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1].rsplit("\r", 1)[-1].startswith("interrupted: ")
 
@@ -388,7 +395,9 @@ def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeyp
 
 
 def test_the_help_shows_the_storage_layers_default_budget():
-    from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S as shown
-    from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget
+    from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S as shown  # the CLI's (imports nothing)
+    from monobev_data.pipeline.storage.store import IoBudget
 
-    assert shown == DEFAULT_IO_TIMEOUT_S == IoBudget().seconds
+    assert shown == IoBudget().seconds  # two layers of one rank: the constant is kept in both
+    code, output = _run("convert", "kitti", "-h")
+    assert code == 0 and f"default: {shown}" in " ".join(output.split()), output

@@ -27,7 +27,7 @@ runner = CliRunner()
 
 
 def test_packaged_recipes_are_the_values_runs_had():
-    assert recipe_names() == ["learn", "paper"]
+    assert recipe_names() == ("learn", "paper")
     for name, stages in BEFORE.items():
         got = read_recipe(name, TrainConfig)
         assert got == stages, name

@@ -120,14 +120,18 @@ def test_one_budget_bounds_a_run_of_failing_operations_as_a_whole():
     """Operations that fail one after another share the budget: the second one does not
     start its own (issue 27 item 7: 'head' waited 3 x the budget against a refused port)."""
     budget = IoBudget(0.4)
+    calls = []
 
     def refused():
+        calls.append(1)
         raise ConnectionRefusedError("connection refused")
 
-    t0 = time.monotonic()
+    attempts = []
     for _ in range(4):
         with pytest.raises(OSError, match=r"gave up after 0.4 s"):
             retry(refused, where="s3://b/x", budget=budget, backoff=0.05)
-    assert time.monotonic() - t0 < 0.4 + 0.3
+        attempts.append(len(calls))
+        calls.clear()
+    assert attempts[0] > 1 and attempts[1:] == [1, 1, 1]  # the budget is spent: no retries of their own
     retry(lambda: None, budget=budget)  # a success: the next failure has the whole budget again
     assert budget.left() == 0.4

@@ -43,7 +43,6 @@ from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_
 from .batches import SampleTransform, stream_options
 from .distributed import all_sum, barrier
 from .model import MonoBEVNet
-from .provenance import data_records
 
 FORMAT = "monobev-features"
 VERSION = 1
@@ -184,7 +183,7 @@ def backbone_fingerprint(model: MonoBEVNet) -> str:
 
 def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list[str],
                         split: str | None, name: str, views: int, rank: int, world: int,
-                        rows_per_shard: int = 4096, records: list[dict] | None = None) -> list[str]:
+                        rows_per_shard: int = 4096, records: list[dict] = ()) -> list[str]:
     """Extract BR-1 features of every crop (``views`` views each) into RUN_DIR/features/NAME-*.
 
     Each rank extracts the share of shards its stream owns; rank 0 then writes
@@ -194,7 +193,6 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     re-converted in place is extracted anew. Returns the feature shard prefixes (of all ranks).
     """
     folder = Path(cfg.out) / "features"
-    records = data_records(urls) if records is None else records
     marker = folder / f"{name}.json"
     fingerprint = {"version": CACHE_VERSION, "backbone": cfg.model.backbone, "weights": backbone_fingerprint(model),
                    "data": [r["digest"] for r in records], "split": split, "views": views, "seed": cfg.seed,

@@ -166,15 +166,16 @@ def parse_sets(items: list[str], *classes) -> dict[str, object]:
 
 # --- recipes ---------------------------------------------------------------------------------
 
-def recipe_names() -> list[str]:
+@functools.cache  # the packaged folder does not change while a process runs
+def recipe_names() -> tuple[str, ...]:
     """The packaged recipes (``recipes/NAME.toml``)."""
-    return sorted(p.stem for p in RECIPE_DIR.glob("*.toml"))
+    return tuple(sorted(p.stem for p in RECIPE_DIR.glob("*.toml")))
 
 
 def recipe_path(spec: str) -> Path:
     """The file of ``--recipe NAME|FILE``: a packaged recipe's name, or a path to a .toml file
     (a name with a slash or the suffix). No I/O beyond listing the packaged names."""
-    names = recipe_names()
+    names = list(recipe_names())
     if spec in names:
         return RECIPE_DIR / f"{spec}.toml"
     if spec.endswith(".toml") or "/" in spec or "\\" in spec:
@@ -202,7 +203,7 @@ def read_recipe(spec: str, cls) -> dict[int, dict]:
     keys = recipe_keys(cls)
     base = doc.pop("base", None)
     if base is not None and base not in recipe_names():
-        raise ValueError(f"recipe {path}: base {base!r} is not one of {recipe_names()}")
+        raise ValueError(f"recipe {path}: base {base!r} is not one of {list(recipe_names())}")
     stages = read_recipe(base, cls) if base is not None else {s: {} for s in STAGE_TABLES}
     tables = {t: doc.pop(t) for t in STAGE_TABLES.values() if isinstance(doc.get(t), dict)}
 

@@ -108,6 +108,9 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     dev = resolve_device(device)
     model = model_from_checkpoint(ck).to(dev).eval()
     norm = ck.get("feature_norm")
+    position = position or model.config.position
+    if position not in POSITIONS:
+        raise ValueError(f"position {position!r} is not one of {', '.join(POSITIONS)}")
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
@@ -141,9 +144,6 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     cols["gt_top_box"] = [list(map(float, g)) if g is not None else None for g in gt]
     cols["top_iou"] = [float(v) if h else None for v, h in zip(iou, has_gt)]
     decoded = []
-    position = position or model.config.position
-    if position not in POSITIONS:
-        raise ValueError(f"position {position!r} is not one of {', '.join(POSITIONS)}")
     if stage == 2:
         for t, m in zip(target, meta):
             (x, y, z), hwl, ry = decode_target(t)

@@ -102,7 +102,8 @@ def show_cmd(
     budget = stores.IoBudget(io_timeout)
     with fail():
         bev, note, dontcare = None, "", None
-        if tables.is_dataset(path, budget):
+        is_dataset = tables.is_dataset(path, budget)
+        if is_dataset:
             table = tables.read_table(path, version=version, budget=budget)
             rows = table.filter(pc.equal(table["frame"], frame)).to_pylist()
             if not rows:
@@ -126,7 +127,7 @@ def show_cmd(
             dontcare = kitti_dontcare(path, frame, budget)
         rows = sorted(rows, key=lambda r: r["object_index"])
         preds = read_predictions(predictions, {r["key"] for r in rows}) if predictions else None
-        title = f"{frames.dataset_title(rows, frame)} in {path}" + ("" if src or not tables.is_dataset(path, budget) else " (rebuilt from the stored crops)")
+        title = f"{frames.dataset_title(rows, frame)} in {path}" + ("" if src or not is_dataset else " (rebuilt from the stored crops)")
         fig = frames.frame_and_bev(img, rows, preds, title=title, birdseye=bev, bev_note=note, dontcare=dontcare)
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out)

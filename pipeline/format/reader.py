@@ -369,7 +369,7 @@ def read_sample(shard: Shard, layout: Layout, j: int, images: tuple[str, ...] | 
     if plan is None:
         keep = np.zeros(shard.samples, bool)
         keep[j] = True
-        return next(iter(read_shard(shard, keep, images, verify=exp is not None)))
+        return next(iter(_read_members(shard, keep, images, exp)))  # exp: the layout's, read once
     store = shard.store()
     m0, m1 = plan.first[j], plan.first[j + 1]
     a, b = plan.at[m0], plan.at[m1] if m1 < len(plan.at) else plan.end

@@ -17,45 +17,35 @@ from .layout import locations
 from .versions import read_version
 
 
-def open_listed(store: Store, name: str, **kw):
-    """``store.open`` of a listed file at the first of its :func:`.layout.locations` (a
+def at_listed(store: Store, name: str, op):
+    """``op(where)`` at the first of a listed file's :func:`.layout.locations` that has it (a
     newer version may have moved an older one's files to the history since it was listed)."""
     for where in locations(name):
         try:
-            return store.open(where, "rb", **kw)
+            return op(where)
         except FileNotFoundError:
             continue
     raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+
+
+def open_listed(store: Store, name: str, **kw):
+    """``store.open`` of a listed file, wherever it is (:func:`at_listed`)."""
+    return at_listed(store, name, lambda where: store.open(where, "rb", **kw))
 
 
 def read_listed_range(store: Store, name: str, start: int, end: int) -> bytes:
-    """Bytes ``start:end`` of a listed file, wherever it is (see :func:`open_listed`)."""
-    for where in locations(name):
-        try:
-            return store.read_range(where, start, end)
-        except FileNotFoundError:
-            continue
-    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+    """Bytes ``start:end`` of a listed file, wherever it is."""
+    return at_listed(store, name, lambda where: store.read_range(where, start, end))
 
 
 def size_listed(store: Store, name: str) -> int:
-    """The size of a listed file, wherever it is (see :func:`open_listed`)."""
-    for where in locations(name):
-        try:
-            return store.size(where)
-        except FileNotFoundError:
-            continue
-    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+    """The size of a listed file, wherever it is."""
+    return at_listed(store, name, store.size)
 
 
 def read_listed(store: Store, name: str) -> bytes:
-    """The bytes of a listed file, wherever it is (see :func:`open_listed`)."""
-    for where in locations(name):
-        try:
-            return store.read_bytes(where)
-        except FileNotFoundError:
-            continue
-    raise FileNotFoundError(f"{store.display(name)}: not found (nor in the dataset's history: was its version vacuumed?)")
+    """The bytes of a listed file, wherever it is."""
+    return at_listed(store, name, store.read_bytes)
 
 
 def is_dataset(url: str, budget: IoBudget | None = None) -> bool:
