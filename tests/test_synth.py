@@ -352,4 +352,5 @@ def test_a_script_without_a_main_guard_fails_instead_of_hanging(tmp_path):
                       f"writers.write_kitti({str(tmp_path / 'src')!r}, 6, 0, workers=2)\n")
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=180)
     assert r.returncode != 0
-    assert "if __name__ == \"__main__\":" in r.stderr.splitlines()[-1], r.stderr[-2000:]
+    said = [ln for ln in r.stderr.splitlines() if ln.startswith("RuntimeError: a synth worker process died")]
+    assert said and 'if __name__ == "__main__":' in said[-1], r.stderr[-2000:]  # not the last line: warnings may follow
