@@ -135,3 +135,24 @@ def test_one_budget_bounds_a_run_of_failing_operations_as_a_whole():
     assert attempts[0] > 1 and attempts[1:] == [1, 1, 1]  # the budget is spent: no retries of their own
     retry(lambda: None, budget=budget)  # a success: the next failure has the whole budget again
     assert budget.left() == 0.4
+
+
+@pytest.mark.parametrize("fsspec_registry", [True, False], ids=["fsspec>=2026.9", "older fsspec"])
+def test_a_fork_holds_every_cached_remote_client_whatever_the_fsspec_version(monkeypatch, fsspec_registry):
+    """Before a fork the store collects the remote filesystems fsspec has cached, so the child
+    keeps (and never closes) their sockets. fsspec lists its classes only from 2026.9
+    (``spec._registered_classes``); with an older one (s3fs 2026.6 in the bench extras) the
+    hold found nothing, and every open after a DataLoader epoch waited a read timeout."""
+    import fsspec.spec
+    from fsspec.implementations.memory import MemoryFileSystem
+
+    if not fsspec_registry:
+        monkeypatch.delattr(fsspec.spec, "_registered_classes", raising=False)
+    remote = MemoryFileSystem()  # cached by fsspec as an S3 client would be
+    local = fsspec.filesystem("file")
+    storage._hold_inherited_clients()
+    try:
+        assert any(fs is remote for fs in storage._INHERITED)
+        assert not any(fs is local for fs in storage._INHERITED)  # local files hold no sockets
+    finally:
+        storage._INHERITED.clear()

@@ -10,7 +10,6 @@ within the command's :class:`IoBudget`, which every Store of the command shares.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
@@ -38,10 +37,22 @@ _PERMANENT = (RefusedFile, FileNotFoundError, FileExistsError, PermissionError, 
 _INHERITED: list = []
 
 
+def _filesystem_classes() -> list[type]:
+    """Every fsspec filesystem class defined so far (each has its instance cache). Walked from
+    the base class: fsspec's own registry of them (``spec._registered_classes``) exists only
+    from 2026.9, and the project accepts older fsspec."""
+    seen, todo = [], [fsspec.AbstractFileSystem]
+    while todo:
+        cls = todo.pop()
+        if cls not in seen:
+            seen.append(cls)
+            todo.extend(cls.__subclasses__())
+    return seen
+
+
 def _hold_inherited_clients() -> None:
-    spec = sys.modules.get("fsspec.spec")
-    classes = list(getattr(spec, "_registered_classes", ()))  # fsspec's cached filesystem classes
-    _INHERITED[:] = [fs for cls in classes if not issubclass(cls, LocalFileSystem) for fs in list(cls._cache.values())]
+    _INHERITED[:] = [fs for cls in _filesystem_classes() if not issubclass(cls, LocalFileSystem)
+                     for fs in list(getattr(cls, "_cache", {}).values())]
 
 
 if hasattr(os, "register_at_fork"):
