@@ -31,7 +31,10 @@ class Stats:
 
     def reset(self) -> None:
         self.requests, self.connections, self.bytes_down, self.bytes_up = 0, 0, 0, 0
-        self.active, self.max_active = 0, 0
+        # active is a gauge: a request answered before the reset may still be finishing
+        # (its decrement would follow a zeroed count and leave it below zero)
+        self.active = getattr(self, "active", 0)
+        self.max_active = self.active
         self.methods: dict[str, int] = {}
         self.paths: dict[str, int] = {}  # bytes sent per object path (query stripped)
 
