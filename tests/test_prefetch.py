@@ -171,4 +171,63 @@ def test_prefetch_holds_at_most_its_budget_plus_the_next_shard(budget, ahead, mo
         assert p.get(k).data == b"x" * 100
     p.close()
     # held (fetched, not yet taken) within the budget, except the one the consumer waits for
-    assert peak <= max(budget, 100) and fetched == [s.name for s in shards]
+    # every shard fetched once (several at a time: in any order)
+    assert peak <= max(budget, 100) and sorted(fetched) == sorted(s.name for s in shards)
+
+
+class _Gauge:
+    """Counts the calls under way at once (what a concurrent fetcher overlaps)."""
+
+    def __init__(self):
+        self.lock, self.now, self.peak = threading.Lock(), 0, 0
+
+    def __enter__(self):
+        with self.lock:
+            self.now += 1
+            self.peak = max(self.peak, self.now)
+
+    def __exit__(self, *exc):
+        with self.lock:
+            self.now -= 1
+
+
+@pytest.mark.parametrize("fetches", [1, 3])
+def test_shards_are_fetched_several_at_a_time_up_to_fetches(fetches, monkeypatch):
+    from monobev_data.pipeline.format.reader import Fetched, Shard
+
+    shards = [Shard("mem", f"s{k}", 1, 100, None) for k in range(8)]
+    gauge, first = _Gauge(), threading.Barrier(fetches, timeout=5)
+
+    def slow(s, cache=None, progress=None):
+        with gauge:
+            if int(s.name[1:]) < fetches:
+                first.wait()  # the first `fetches` return only once all of them are under way
+            return Fetched(s.name.encode(), None)
+
+    monkeypatch.setattr(fetch, "fetch_shard", slow)
+    p = fetch.Prefetcher(shards, 10_000, fetches=fetches)
+    assert [p.get(k).data for k in range(8)] == [s.name.encode() for s in shards]  # handed out in order
+    p.close()
+    assert gauge.peak == fetches  # as many at once as allowed, never more
+
+
+def test_fetches_must_be_positive():
+    with pytest.raises(ValueError, match="fetches must be >= 1, got 0"):
+        fetch.Prefetcher([], 0, fetches=0)
+
+
+def test_a_shards_table_and_tar_are_fetched_at_once(monkeypatch):
+    from monobev_data.pipeline.format.reader import Shard
+
+    table = {"name": "s0.parquet", "bytes": 10, "sha256": None}
+    shard = Shard("mem", "s0.tar", 1, 20, table)
+    gauge, both = _Gauge(), threading.Barrier(2, timeout=5)
+
+    def download(store, name, size, progress=lambda: None):
+        with gauge:
+            both.wait()  # only returns when the other file's read is under way too
+            return name.encode()
+
+    monkeypatch.setattr(fetch, "download", download)
+    got = fetch.fetch_shard(shard)
+    assert (got.data, got.table) == (b"s0.tar", b"s0.parquet") and gauge.peak == 2

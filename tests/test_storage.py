@@ -156,3 +156,15 @@ def test_a_fork_holds_every_cached_remote_client_whatever_the_fsspec_version(mon
         assert not any(fs is local for fs in storage._INHERITED)  # local files hold no sockets
     finally:
         storage._INHERITED.clear()
+
+
+def test_s3_stores_share_one_botocore_data_loader_so_a_forked_worker_parses_nothing(monkeypatch):
+    """Each s3fs filesystem makes a botocore session, and each session parsed the S3 model
+    and endpoint rules again: a fresh DataLoader worker's first request cost 0.3 s of CPU.
+    Our stores' sessions share the process's loader (a fork inherits it, warm)."""
+    pytest.importorskip("s3fs")
+    monkeypatch.setenv("AWS_ENDPOINT_URL", "http://127.0.0.1:9")  # nothing is requested
+    a = Store("s3://bucket-a", IoBudget(5)).fs
+    b = Store("s3://bucket-b", IoBudget(7)).fs  # other timeouts: another filesystem and session
+    assert a is not b and a.session is not b.session
+    assert a.session.get_component("data_loader") is b.session.get_component("data_loader")

@@ -102,6 +102,29 @@ def s3_options(budget: IoBudget) -> dict:
             "endpoint_url": os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")}
 
 
+# botocore's data (the S3 service model, the endpoint rules: JSON files) parsed once per
+# process and kept by its loader. s3fs makes each filesystem its own session, and each
+# session a loader of its own, so every DataLoader worker parsed the files again before its
+# first request. One loader, shared by our sessions, is what a forked worker inherits.
+_LOADERS: dict = {}  # botocore data path -> its loader
+
+
+def _share_botocore_data(fs) -> None:
+    """Give a new s3fs filesystem a session whose data loader is the process's shared one
+    (unless the filesystem has a session already or session options of its own)."""
+    if getattr(fs, "session", True) is not None or getattr(fs, "kwargs", None):
+        return
+    from aiobotocore.session import AioSession
+
+    session = AioSession()
+    path = session.get_config_variable("data_path")
+    if path in _LOADERS:
+        session.register_component("data_loader", _LOADERS[path])
+    else:
+        _LOADERS[path] = session.get_component("data_loader")
+    fs.session = session
+
+
 def _transient(exc: BaseException) -> bool:
     if isinstance(exc, _PERMANENT):
         return False
@@ -184,6 +207,7 @@ class Store:
             self.fs, root = fsspec.core.url_to_fs(url, **options)
             if s3:
                 self.fs.retries = 1  # s3fs's own retry loop would repeat a stalled read: ours bound it
+                _share_botocore_data(self.fs)
         else:
             self.fs, root = LocalFileSystem(), os.path.abspath(url)
         self.local = isinstance(self.fs, LocalFileSystem)
