@@ -190,3 +190,23 @@ def test_cache_options_are_checked(tmp_path):
     r = CliRunner().invoke(app, ["train", "stage1", "--data", str(tmp_path), "--out", str(tmp_path / "r"),
                                  "--cache-limit", "0"])
     assert r.exit_code == 2 and "--cache-limit" in r.output
+
+
+def test_predict_reads_each_manifest_once(sav_stage1, shards, tmp_path, monkeypatch):
+    """The records come from the stream predict opens (its identity), not from a read of
+    the manifest before it (the stream then read the pinned version's record again)."""
+    from monobev_data.pipeline.storage.store import Store
+    reads, real = [], Store.read_bytes
+    monkeypatch.setattr(Store, "read_bytes", lambda self, name, *a: reads.append(name) or real(self, name, *a))
+    r = predict(sav_stage1 / "best.pt", [shards["sav"]], tmp_path / "p", progress=False)
+    assert [n for n in reads if n == "manifest.json" or n.startswith("_versions")] == ["manifest.json"]
+    assert r["datasets"][0]["dataset"] == "sav"
+
+
+def test_data_records_read_within_one_io_budget(shards, monkeypatch):
+    from monobev_data.train import provenance
+    budgets, real = [], provenance.Store
+    monkeypatch.setattr(provenance, "Store", lambda url, budget=None: budgets.append(budget) or real(url, budget))
+    records = provenance.data_records([shards["sav"], shards["kitti"]], None, io_timeout=7.0)
+    assert [r["dataset"] for r in records] == ["sav", "kitti"]
+    assert len(budgets) == 2 and budgets[0] is budgets[1] and budgets[0].seconds == 7.0

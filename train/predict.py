@@ -47,7 +47,7 @@ from .distributed import resolve_device
 from .batches import resize_crop
 from .features import normalize_features
 from .model import POSITIONS, alpha_to_yaw
-from .provenance import check_frame, data_records
+from .provenance import check_frame, stream_records
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
         "truncated", "occluded", "P2")
@@ -114,10 +114,10 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     urls = [str(u) for u in ([data_urls] if isinstance(data_urls, (str, os.PathLike)) else data_urls)]
     if not urls:
         raise ValueError("no data: give at least one --data URL")
-    records = data_records(urls, version)
-    check_frame(checkpoint, ck["config"].get("top_frame"), records, "predict")
     ds = open_dataset(urls, split=split, transform=_Transform(ck["config"].get("image_size", 224)), images=("front",),
-                      version=[r["version"] for r in records], io_timeout=io_timeout)
+                      version=version, io_timeout=io_timeout)
+    records = stream_records(ds)  # what the stream opened: its manifests are not read again
+    check_frame(checkpoint, ck["config"].get("top_frame"), records, "predict")
     loader = ds.loader(batch_size, workers, collate)
     meta, gt, top, target = [], [], [], []
     with torch.no_grad(), P.bar("predict", len(ds), "object", enabled=progress) as bar:

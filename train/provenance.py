@@ -10,9 +10,9 @@ its top boxes: a checkpoint's boxes are only meaningful on data in the same fram
 
 from __future__ import annotations
 
-from monobev_data.pipeline.format.versions import public_url, read_version, shards_digest, version_of
+from monobev_data.pipeline.format.versions import identity_of, public_url, read_version
 from monobev_data.pipeline.geometry.targets import KITTI_TOP_FRAME, SAV_TOP_FRAME
-from monobev_data.pipeline.storage.store import Store
+from monobev_data.pipeline.storage.store import DEFAULT_IO_TIMEOUT_S, IoBudget, Store
 
 # the top-view frame of each converted dataset's top boxes (pipeline/convert/samples.py)
 DATASET_FRAMES = {"kitti": KITTI_TOP_FRAME, "sav": SAV_TOP_FRAME}
@@ -28,15 +28,23 @@ def versions_for(urls: list[str], version) -> list[int | None]:
     return [version] * len(urls)
 
 
-def data_records(urls: list[str], version=None) -> list[dict]:
+def data_records(urls: list[str], version=None, io_timeout: float = DEFAULT_IO_TIMEOUT_S) -> list[dict]:
     """``[{url, version, digest, dataset}]`` of the versions of ``urls`` that a reader opens
-    now (``version``: None for the current one, an int, or one per URL)."""
-    out = []
-    for url, v in zip(urls, versions_for(urls, version)):
-        m = read_version(Store(url), v)
-        out.append({"url": public_url(url), "version": version_of(m), "digest": shards_digest(m),
-                    "dataset": m.get("dataset")})
-    return out
+    now (``version``: None for the current one, an int, or one per URL), their manifests
+    read within one ``io_timeout`` budget. Where a stream is open, :func:`stream_records`
+    has them without reading again."""
+    budget = IoBudget(io_timeout)
+    return [_record(url, read_version(Store(url, budget), v)) for url, v in zip(urls, versions_for(urls, version))]
+
+
+def stream_records(ds) -> list[dict]:
+    """:func:`data_records` of what an open stream (:class:`..pipeline.format.stream.ShardStream`)
+    reads, from the manifests it holds."""
+    return [_record(u, m) for u, m in zip(ds.urls, ds.manifests)]
+
+
+def _record(url: str, manifest: dict) -> dict:
+    return {**identity_of(public_url(url), manifest), "dataset": manifest.get("dataset")}
 
 
 def frame_of(records: list[dict]) -> str | None:

@@ -148,7 +148,8 @@ def resolve_data(cfg: TrainConfig, out: Path) -> TrainConfig:
             train_v = [d["version"] for d in saved["train"]]
         if cfg.val_version is None and same("val", cfg.val_data):
             val_v = [d["version"] for d in saved["val"]]
-    datasets = {"train": data_records(cfg.data, train_v), "val": data_records(cfg.val_data, val_v)}
+    datasets = {"train": data_records(cfg.data, train_v, cfg.io_timeout),
+                "val": data_records(cfg.val_data, val_v, cfg.io_timeout)}
     if saved:
         changed = [f"{d['url']} (version {s['version']} digest {s['digest'][:12]}, now version {d['version']} "
                    f"digest {d['digest'][:12]})" for part in ("train", "val")

@@ -54,7 +54,7 @@ from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
 from .loader import StreamLoader
 from .order import META_FIELDS, STATE_VERSION, Cursor, Order, Share, merge_states  # noqa: F401 (re-exported)
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
-from .versions import read_version, shards_digest, version_of
+from .versions import identity_of, read_version
 
 
 def register_webdataset_fsspec(schemes=("s3", "gs", "gcs", "az", "abfs", "r2", "memory")) -> None:
@@ -127,7 +127,7 @@ class ShardStream(IterableDataset):
         """What this stream reads, per dataset: URL, version and content digest (of every
         listed file's sha256: :func:`.versions.shards_digest`). A run records it; a resume on
         other content is refused."""
-        return [{"url": u, "version": version_of(m), "digest": shards_digest(m)} for u, m in zip(self.urls, self.manifests)]
+        return [identity_of(u, m) for u, m in zip(self.urls, self.manifests)]
 
     shuffle = property(lambda self: self.order.shuffle)
     seed = property(lambda self: self.order.seed)

@@ -50,6 +50,12 @@ def shards_digest(manifest: dict) -> str:
     return hashlib.sha256(canonical_json(files)).hexdigest()
 
 
+def identity_of(url: str, manifest: dict) -> dict:
+    """``{url, version, digest}`` of the version ``manifest`` of the dataset at ``url``: what
+    a stream records of what it reads (:meth:`.stream.ShardStream.identity`)."""
+    return {"url": url, "version": version_of(manifest), "digest": shards_digest(manifest)}
+
+
 def build_record(number: int, manifest: dict, parent: dict | None, *, operation: str, command: dict,
                  time: str | None = None, etags: dict | None = None) -> dict:
     """The record of version ``number``, whose manifest is ``manifest`` and whose parent
