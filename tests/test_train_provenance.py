@@ -210,3 +210,14 @@ def test_data_records_read_within_one_io_budget(shards, monkeypatch):
     records = provenance.data_records([shards["sav"], shards["kitti"]], None, io_timeout=7.0)
     assert [r["dataset"] for r in records] == ["sav", "kitti"]
     assert len(budgets) == 2 and budgets[0] is budgets[1] and budgets[0].seconds == 7.0
+
+
+def test_resume_loads_last_pt_once(shards, tmp_path, monkeypatch):
+    """resolve_data (the versions it started on) and restore (the state) share one load."""
+    from monobev_data.train import trainer
+    out = tmp_path / "run"
+    train(cfg(data=[shards["sav"]], out=str(out), epochs=2, max_steps=1))
+    loads, real = [], trainer.load_checkpoint
+    monkeypatch.setattr(trainer, "load_checkpoint", lambda p: loads.append(Path(p).name) or real(p))
+    r = train(cfg(data=[shards["sav"]], out=str(out), epochs=2, resume=True))
+    assert loads == ["last.pt"] and r["epochs"] == 2

@@ -134,14 +134,20 @@ def setup(cfg: TrainConfig) -> tuple[int, int, torch.device, Path]:
     return rank, world, device, out
 
 
-def resolve_data(cfg: TrainConfig, out: Path) -> TrainConfig:
+def resume_checkpoint(cfg: TrainConfig, out: Path) -> dict | None:
+    """RUN_DIR/last.pt of a ``--resume``, loaded once for :func:`resolve_data` and
+    :func:`restore`; None without ``--resume`` or before the run's first save point."""
+    path = out / "last.pt"
+    return load_checkpoint(path) if cfg.resume and path.exists() else None
+
+
+def resolve_data(cfg: TrainConfig, out: Path, last: dict | None = None) -> TrainConfig:
     """``cfg`` with ``datasets`` (URL, version, digest of what this run reads) and, for stage 1,
-    ``top_frame`` filled in. A ``--resume`` reads the versions it started on (unless
-    ``--version`` names others) and is refused if their content is not what it trained on."""
+    ``top_frame`` filled in. A ``--resume`` (``last``: its :func:`resume_checkpoint`) reads the
+    versions it started on (unless ``--version`` names others) and is refused if their
+    content is not what it trained on."""
     train_v, val_v = versions_for(cfg.data, cfg.version), versions_for(cfg.val_data, cfg.val_version)
-    saved = None
-    if cfg.resume and (out / "last.pt").exists():
-        saved = load_checkpoint(out / "last.pt")["config"].get("datasets") or None
+    saved = last["config"].get("datasets") or None if last is not None else None
     if saved:  # the versions it started on, where this run names none and the URLs are the same
         same = lambda part, urls: [d["url"] for d in saved.get(part, [])] == [public_url(u) for u in urls]  # noqa: E731
         if cfg.version is None and same("train", cfg.data):
@@ -237,15 +243,15 @@ def adamw(params: list, lr: float, weight_decay: float) -> torch.optim.AdamW:
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
 
 
-def restore(run: Run, resume: bool) -> Progress:
-    """Weights, optimiser, schedule and position from RUN_DIR/last.pt (``--resume``), or a fresh start."""
+def restore(run: Run, resume: bool, ck: dict | None) -> Progress:
+    """Weights, optimiser, schedule and position from RUN_DIR/last.pt (``--resume``; ``ck``:
+    its :func:`resume_checkpoint`), or a fresh start."""
     path = run.out / "last.pt"
     if not resume:
         return Progress()
-    if not path.exists():
+    if ck is None:
         log(run, f"--resume: no {path} yet, starting fresh")
         return Progress()
-    ck = load_checkpoint(path)
     if "recipe" not in ck["config"]:  # its optimiser and schedule were SGD/step whatever the options said
         raise ValueError(f"--resume: {path} has no recipe (its optimiser and schedule cannot be restored); start that run afresh")
     saved = TrainConfig(**ck["config"])
@@ -436,8 +442,10 @@ def open_metrics(run: Run, prog: Progress) -> list[dict]:
 def train(cfg: TrainConfig) -> dict:
     """Run (or resume) one stage. Returns a summary: epochs, steps, best_loss, last, best (paths)."""
     rank, world, device, out = setup(cfg)
-    run = build(resolve_data(cfg, out), rank, world, device, out)
-    prog = restore(run, cfg.resume)
+    last = resume_checkpoint(cfg, out)
+    run = build(resolve_data(cfg, out, last), rank, world, device, out)
+    prog = restore(run, cfg.resume, last)
+    del last  # a second copy of the weights and optimiser moments, not to be held through the run
     if run.master:
         atomic_write(out / "config.json", pretty_json(asdict(run.cfg)))
     train_data, val_data = make_data(run)
