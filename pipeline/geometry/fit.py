@@ -13,31 +13,13 @@ box (sum of the absolute side differences, px) wins; for exact inputs it is exac
 from __future__ import annotations
 
 import itertools
-import math
 
 import numpy as np
 
+from .boxes import box_corners, projected_extent
+
 _ASSIGN = np.array(list(itertools.product(range(8), repeat=4)))  # (4096, 4): corner per side x1, y1, x2, y2
 _ROWS = np.array([0, 1, 0, 1])
-
-
-def corner_offsets(dimensions_hwl, rotation_y: float) -> np.ndarray:
-    """(8, 3) corners minus the bottom centre, in the KITTI devkit's computeBox3D order."""
-    h, w, l = (float(v) for v in dimensions_hwl)
-    xs = np.array([l, l, -l, -l, l, l, -l, -l]) / 2
-    ys = np.array([0, 0, 0, 0, -h, -h, -h, -h], dtype=np.float64)
-    zs = np.array([w, -w, -w, w, w, -w, -w, w]) / 2
-    c, s = math.cos(rotation_y), math.sin(rotation_y)
-    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return (rot @ np.stack([xs, ys, zs])).T
-
-
-def projected_extent(P, corners: np.ndarray) -> np.ndarray:
-    """(..., 4) pixel box (x1, y1, x2, y2) of (..., 8, 3) camera-frame corners."""
-    P = np.asarray(P, dtype=np.float64)
-    q = corners @ P[:, :3].T + P[:, 3]
-    uv = q[..., :2] / q[..., 2:3]
-    return np.concatenate([uv.min(axis=-2), uv.max(axis=-2)], axis=-1)
 
 
 def fit_translation(box_px, dimensions_hwl, rotation_y: float, P) -> tuple[np.ndarray, float]:
@@ -50,7 +32,7 @@ def fit_translation(box_px, dimensions_hwl, rotation_y: float, P) -> tuple[np.nd
     box = np.asarray(box_px, dtype=np.float64).reshape(4)
     if not (box[2] > box[0] and box[3] > box[1]):
         raise ValueError(f"2D box {box.tolist()} is empty: need x2 > x1 and y2 > y1")
-    off = corner_offsets(dimensions_hwl, rotation_y)
+    off = box_corners((0.0, 0.0, 0.0), dimensions_hwl, rotation_y)  # (8, 3) offsets from the bottom centre
     coef = P[_ROWS, :3] - box[:, None] * P[2, :3]  # (4, 3): one row per side
     const = P[_ROWS, 3] - box * P[2, 3]  # (4,)
     o = off[_ASSIGN]  # (K, 4, 3): the corner touching each side

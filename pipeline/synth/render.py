@@ -23,7 +23,8 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from .scenes import Scene, SceneObject, camera_centre, footprint, projected_box, rot_y
+from ..geometry.boxes import rot_y
+from .scenes import Scene, SceneObject, camera_centre, footprint, projected_box
 
 SHIFT = 4  # sub-pixel bits of cv2's polygon fill
 _ONE = 1 << SHIFT

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ..geometry.boxes import box_corners, projected_extent
 from ..geometry.targets import alpha_from_rotation, footprint_corners, wrap_angle
 
 KITTI_SIZE = (1242, 375)  # (W, H) px of the reference drive
@@ -176,32 +177,9 @@ def camera_centre(P) -> np.ndarray:
 
 # --- box geometry ----------------------------------------------------------------------
 
-def rot_y(ry: float) -> np.ndarray:
-    """(3, 3) KITTI rotation about the camera y axis."""
-    c, s = math.cos(ry), math.sin(ry)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def box_corners(loc, hwl, ry) -> np.ndarray:
-    """(8, 3) corners exactly as the KITTI devkit's computeBox3D (bottom 0-3, top 4-7)."""
-    h, w, l = hwl
-    xs = np.array([l, l, -l, -l, l, l, -l, -l]) / 2
-    ys = np.array([0, 0, 0, 0, -h, -h, -h, -h], dtype=np.float64)
-    zs = np.array([w, -w, -w, w, w, -w, -w, w]) / 2
-    return (rot_y(ry) @ np.stack([xs, ys, zs])).T + np.asarray(loc, dtype=np.float64)
-
-
-def project(P, pts) -> np.ndarray:
-    """(N, 3) points -> (N, 2) pixels with the (3, 4) ``P``."""
-    pts = np.asarray(pts, dtype=np.float64)
-    q = pts @ np.asarray(P)[:, :3].T + np.asarray(P)[:, 3]
-    return q[:, :2] / q[:, 2:3]
-
-
 def projected_box(P, loc, hwl, ry) -> np.ndarray:
     """(4,) unclipped pixel box (x1, y1, x2, y2) of the 8 projected corners."""
-    uv = project(P, box_corners(loc, hwl, ry))
-    return np.concatenate([uv.min(axis=0), uv.max(axis=0)])
+    return projected_extent(P, box_corners(loc, hwl, ry))
 
 
 def clip_box(box, size) -> np.ndarray:
