@@ -206,15 +206,39 @@ def read_shard(shard: Shard, keep: np.ndarray | None = None, images: tuple[str, 
     plan where it matches: see the module docstring). ``fetched``: the shard's bytes in
     memory, read instead of the store's file, with the same checks."""
     keep = np.ones(shard.samples, bool) if keep is None else keep
-    exp = expected_members(shard, fetched.table if fetched else None) if verify else None
-    if exp is not None and len(exp["key"]) != shard.samples:
-        raise InputError(shard.store().display(shard.name), None,
-                         f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    exp = _checked_rows(shard, fetched.table if fetched else None) if verify else None
     plan = _plan(exp, shard.bytes) if exp is not None else None
     if plan is None:
         yield from _read_members(shard, keep, images, exp, fetched)
     else:
         yield from _read_planned(shard, keep, images, exp, plan, fetched)
+
+
+def _checked_rows(shard: Shard, table: bytes | None = None) -> dict | None:
+    """:func:`expected_members`, once the table has a row for each sample the manifest lists."""
+    exp = expected_members(shard, table)
+    if exp is not None and len(exp["key"]) != shard.samples:
+        raise InputError(shard.store().display(shard.name), None,
+                         f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    return exp
+
+
+def _check_size(store: Store, shard: Shard, size: int) -> None:
+    if size != shard.bytes:
+        raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
+
+
+def _as_planned(data: bytes, a: int, b: int, offsets: list[int], headers: bytes) -> bool:
+    """Whether ``data``, read for file bytes a..b, is all there and holds the writer's
+    ``headers`` at the member ``offsets`` (file offsets, in order)."""
+    return len(data) == b - a and b"".join([data[o - a:o - a + BLOCK] for o in offsets]) == headers
+
+
+def _checked_member(store: Store, shard: Shard, name: str, piece: bytes, crc: int) -> bytes:
+    """``piece``, once its CRC-32 is its table row's."""
+    if member_digest(piece) != crc:
+        raise InputError(store.display(shard.name), None, f"member {name!r} does not match its table row (changed or corrupt)")
+    return piece
 
 
 def _wanted(ext: str, images: tuple[str, ...] | None) -> bool:
@@ -234,9 +258,11 @@ def _open_checked(store: Store, shard: Shard, fetched: Fetched | None = None):
     if size is None:  # the open file's own size: its name may have moved to the history since
         size = f.seek(0, io.SEEK_END)
         f.seek(0)
-    if size != shard.bytes:
+    try:
+        _check_size(store, shard, size)
+    except InputError:
         f.close()
-        raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
+        raise
     return f
 
 
@@ -260,9 +286,9 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
             a, b = at[m0], at[m1] if j1 < shard.samples else shard.bytes
             f.seek(a)
             data = f.read(b - a)
-            got = b"".join([data[o - a:o - a + BLOCK] for o in at[m0:m1]])
             tail = data[plan.end - a:] if j1 == shard.samples else b""
-            if len(data) != b - a or got != headers[(m0 - h0) * BLOCK:(m1 - h0) * BLOCK] or tail.count(0) != len(tail):
+            if not _as_planned(data, a, b, at[m0:m1], headers[(m0 - h0) * BLOCK:(m1 - h0) * BLOCK]) \
+                    or tail.count(0) != len(tail):
                 fault = j0
                 break
             for j in range(j0, j1):
@@ -272,11 +298,7 @@ def _read_planned(shard: Shard, keep: np.ndarray, images, exp: dict, plan: _Plan
                 for m in range(first[j], first[j + 1]):
                     if wanted[m]:
                         o = at[m] + BLOCK - a
-                        piece = data[o:o + sizes[m]]
-                        if member_digest(piece) != crc[m]:
-                            raise InputError(store.display(shard.name), None,
-                                             f"member {plan.names[m]!r} does not match its table row (changed or corrupt)")
-                        members[plan.names[m]] = piece
+                        members[plan.names[m]] = _checked_member(store, shard, plan.names[m], data[o:o + sizes[m]], crc[m])
                 yield exp["key"][j], members
     if fault is not None:  # the member-by-member reader names what differs, or reads the rest
         rest = keep.copy()
@@ -350,13 +372,8 @@ class Layout:
 def shard_layout(shard: Shard, verify: bool = True) -> Layout:
     """The :class:`Layout` of ``shard``, its size checked against the manifest's."""
     store = shard.store()
-    size = size_listed(store, shard.name)
-    if size != shard.bytes:
-        raise InputError(store.display(shard.name), None, f"{size} bytes, the manifest lists {shard.bytes}")
-    exp = expected_members(shard) if verify else None
-    if exp is not None and len(exp["key"]) != shard.samples:
-        raise InputError(store.display(shard.name), None,
-                         f"its table has {len(exp['key'])} rows, the manifest lists {shard.samples} samples")
+    _check_size(store, shard, size_listed(store, shard.name))
+    exp = _checked_rows(shard) if verify else None
     return Layout(exp, _plan(exp, shard.bytes) if exp is not None else None)
 
 
@@ -374,15 +391,12 @@ def read_sample(shard: Shard, layout: Layout, j: int, images: tuple[str, ...] | 
     m0, m1 = plan.first[j], plan.first[j + 1]
     a, b = plan.at[m0], plan.at[m1] if m1 < len(plan.at) else plan.end
     data = read_listed_range(store, shard.name, a, b)
-    got = b"".join([data[o - a:o - a + BLOCK] for o in plan.at[m0:m1]])
-    if len(data) != b - a or got != plan.headers(m0, m1):
+    if not _as_planned(data, a, b, plan.at[m0:m1], plan.headers(m0, m1)):
         raise InputError(store.display(shard.name), None, f"sample {j}'s tar headers differ from its table row (changed or corrupt)")
     members = {}
     for m in range(m0, m1):
         if _wanted(plan.names[m].split(".", 1)[1], images):
             o = plan.at[m] + BLOCK - a
-            piece = data[o:o + int(plan.sizes[m])]
-            if member_digest(piece) != exp["member_crc32"][j][m - m0]:
-                raise InputError(store.display(shard.name), None, f"member {plan.names[m]!r} does not match its table row (changed or corrupt)")
-            members[plan.names[m]] = piece
+            members[plan.names[m]] = _checked_member(store, shard, plan.names[m], data[o:o + int(plan.sizes[m])],
+                                                     exp["member_crc32"][j][m - m0])
     return exp["key"][j], members
