@@ -172,3 +172,14 @@ def test_prefetch_holds_at_most_its_budget_plus_the_next_shard(budget, ahead, mo
     p.close()
     # held (fetched, not yet taken) within the budget, except the one the consumer waits for
     assert peak <= max(budget, 100) and fetched == [s.name for s in shards]
+
+
+def test_unverified_reads_fetch_no_table(shards, tmp_path, monkeypatch):
+    """verify=False checks no member: the prefetch and the cache take the tars alone."""
+    names, real = [], fetch.download
+    monkeypatch.setattr(fetch, "download", lambda store, name, *a: names.append(name) or real(store, name, *a))
+    m = json.loads(open(os.path.join(shards, "manifest.json")).read())
+    ds = open_dataset(shards, transform=keep, verify=False, prefetch_bytes=1 << 20, cache_dir=tmp_path / "cache")
+    assert len(list(ds)) == 36
+    assert sorted(names) == sorted(s["name"] for s in m["shards"])
+    assert {p.name for _, _, p in ds.cache.entries()} == {s["sha256"] for s in m["shards"]}

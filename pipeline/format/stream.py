@@ -36,6 +36,7 @@ must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoc
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import importlib
 import json
 from collections import OrderedDict
@@ -214,7 +215,9 @@ class ShardStream(IterableDataset):
             for i, keep in todo:
                 yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
             return
-        fetcher = Prefetcher([self.shards[i] for i, _ in todo], self.prefetch_bytes, self.cache)
+        # unverified reads check no member: their tables are neither fetched nor counted in the budget
+        fetched = [self.shards[i] if self.verify else dataclasses.replace(self.shards[i], table=None) for i, _ in todo]
+        fetcher = Prefetcher(fetched, self.prefetch_bytes, self.cache)
         try:
             for k, (i, keep) in enumerate(todo):
                 yield from read_shard(self.shards[i], keep, self.images, verify=self.verify, fetched=fetcher.get(k))
