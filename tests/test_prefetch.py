@@ -183,3 +183,20 @@ def test_unverified_reads_fetch_no_table(shards, tmp_path, monkeypatch):
     assert len(list(ds)) == 36
     assert sorted(names) == sorted(s["name"] for s in m["shards"])
     assert {p.name for _, _, p in ds.cache.entries()} == {s["sha256"] for s in m["shards"]}
+
+
+def test_a_download_looks_up_where_the_file_is_once_per_wave(tmp_path, monkeypatch):
+    """A shard moved to the history since it was listed: its ranges after the first wave
+    read it there, not once more at its name first."""
+    from monobev_data.pipeline.format.layout import attic
+    from monobev_data.pipeline.storage.store import Store
+
+    monkeypatch.setattr(fetch, "PART", 1000)
+    data = os.urandom(20_500)  # 21 ranges
+    (tmp_path / attic("s.tar")).parent.mkdir(parents=True)
+    (tmp_path / attic("s.tar")).write_bytes(data)
+    store, tried = Store(str(tmp_path)), []
+    real = store.read_range
+    monkeypatch.setattr(store, "read_range", lambda name, a, b: tried.append(name) or real(name, a, b))
+    assert fetch.download(store, "s.tar", len(data)) == data
+    assert tried.count(attic("s.tar")) == 21 and tried.count("s.tar") <= fetch.PARTS

@@ -20,7 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from ..storage.cache import FileCache
 from ..storage.store import Store
 from .reader import Fetched, Shard
-from .tables import read_listed_range
+from .tables import at_listed
 
 DEFAULT_PREFETCH_BYTES = 64 << 20  # per stream, remote datasets
 PART = 8 << 20  # range read size for a large shard
@@ -30,17 +30,26 @@ PARTS = 4  # range reads of one shard at a time
 def download(store: Store, name: str, size: int, progress=lambda: None) -> bytes:
     """A listed file's bytes: one read, or ``PART``-byte ranges ``PARTS`` at a time. Always
     ranges of the listed size: a whole-file read first asks the store for the size (one
-    more request per file on S3)."""
-    if size <= PART:
-        data = read_listed_range(store, name, 0, size)
+    more request per file on S3). Where the file is (:func:`.tables.at_listed`: a newer
+    version may have moved it to the history) is looked up by the first ranges only: the
+    rest read where they found it, and look again only if it has moved on since."""
+    found: list[str] = []  # where a range found the file (list.append: safe across the pool's threads)
+
+    def part(a: int) -> bytes:
+        b, data = min(a + PART, size), None
+        if found:
+            try:
+                data = store.read_range(found[-1], a, b)
+            except FileNotFoundError:  # moved on since: look again
+                pass
+        if data is None:
+            where, data = at_listed(store, name, lambda w: (w, store.read_range(w, a, b)))
+            found.append(where)
         progress()
         return data
 
-    def part(a: int) -> bytes:
-        b = read_listed_range(store, name, a, min(a + PART, size))
-        progress()
-        return b
-
+    if size <= PART:
+        return part(0)
     with ThreadPoolExecutor(PARTS) as pool:
         return b"".join(pool.map(part, range(0, size, PART)))
 
