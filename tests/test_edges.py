@@ -376,14 +376,18 @@ def test_a_full_disk_names_the_file_and_leaves_no_partial_file(tmp_path, monkeyp
 
     from monobev_data.pipeline.storage import files
 
-    real = files.HashingWriter.write
+    class FillingDisk:  # the shard's file, on a disk that fills up during the first shard
+        def __init__(self, f):
+            self.f, self.size = f, 0
 
-    def write(self, b):
-        if self.size + len(b) > 4000:  # the disk fills up during the first shard
-            raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)))
-        return real(self, b)
+        def write(self, b):
+            if self.size + len(b) > 4000:
+                raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)))
+            self.size += len(b)
+            return self.f.write(b)
 
-    monkeypatch.setattr(files.HashingWriter, "write", write)
+    real = files.HashingWriter.__init__
+    monkeypatch.setattr(files.HashingWriter, "__init__", lambda self, f, where: real(self, FillingDisk(f), where))
     src = kitti_tree(tmp_path / "kitti", {f: [car(10, 10, 60, 50)] for f in ("000000", "000001")})
     out = tmp_path / "out"
     code_, output = _run("convert", "kitti", src, out, "--workers", 1, "--quiet")

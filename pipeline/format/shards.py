@@ -102,7 +102,7 @@ class ShardWriter:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.stem}.tar.tmp-", dir=stage)
         self._tmp = Path(tmp)
         self._file = os.fdopen(fd, "wb")
-        self._hashed = HashingWriter(self._file)
+        self._hashed = HashingWriter(self._file, self._where())
         self._tar = TarWriter(self._hashed)
         self._rows: list[dict] = []  # rows of samples added one by one, not yet in _tables
         self._tables: list[pa.Table] = []  # the rows before them, in order (rows_table's)
@@ -114,10 +114,6 @@ class ShardWriter:
         return self.out.display(staged(f"{SHARDS_DIR}/{self.stem}.tar"))
 
     def add(self, sample: dict, files: dict[str, bytes]) -> None:
-        with naming_errors(self._where()):
-            self._add(sample, files)
-
-    def _add(self, sample: dict, files: dict[str, bytes]) -> None:
         first = not self._keys
         key, chunk, row = encode_sample(sample, files, validate=self._validate == "all" or (self._validate == "first" and first))
         self._key(key)
@@ -143,9 +139,8 @@ class ShardWriter:
             raise ValueError(f"shard {self.stem}: a part of {len(members)} samples with {len(rows)} table rows")
         for key, _ in members:
             self._key(key)
-        with naming_errors(self._where()):
-            for _, chunk in members:
-                self._tar.add_raw(chunk)
+        for _, chunk in members:
+            self._tar.add_raw(chunk)
         self._table_rows()
         self._tables.append(rows_table(rows))
 
@@ -158,8 +153,8 @@ class ShardWriter:
 
     def close(self) -> dict:
         try:
-            with naming_errors(self._where()):
-                self._tar.close()
+            self._tar.close()
+            with naming_errors(self._where()):  # the writes name it themselves (HashingWriter); the flush not
                 self._file.flush()
             tar_sha, tar_bytes = self._hashed.sha.hexdigest(), self._hashed.size
             name = shard_name(self.stem, tar_sha)

@@ -108,16 +108,24 @@ def bounded_lines(f: BinaryIO, where: str, limit: int = MAX_LINE_BYTES) -> Itera
         yield raw
 
 
+def named(e: OSError, where: str) -> OSError:
+    """``e`` naming ``where`` if it names no file (a full disk: ENOSPC, EFBIG, EDQUOT from a
+    write or a flush), so the user learns which file could not be written; else ``e``."""
+    if e.filename is not None or e.errno is None or where in str(e):
+        return e
+    return type(e)(e.errno, e.strerror, where)
+
+
 @contextlib.contextmanager
 def naming_errors(where: str) -> Iterator[None]:
-    """An OSError that names no file (a full disk: ENOSPC, EFBIG, EDQUOT from a write or a
-    flush) re-raised naming ``where``, so the user learns which file could not be written."""
+    """An OSError raised in the block, re-raised :func:`named` ``where``."""
     try:
         yield
     except OSError as e:
-        if e.filename is not None or e.errno is None or where in str(e):
+        n = named(e, where)
+        if n is e:
             raise
-        raise type(e)(e.errno, e.strerror, where) from e
+        raise n from e
 
 
 @contextlib.contextmanager
@@ -193,15 +201,22 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 class HashingWriter:
-    """A write-only file wrapper that hashes and counts what passes through."""
+    """A write-only file wrapper that hashes and counts what passes through; a write's
+    OSError is raised :func:`named` ``where`` (the file's name for the user)."""
 
-    def __init__(self, f: BinaryIO):
-        self._f, self.sha, self.size = f, hashlib.sha256(), 0
+    def __init__(self, f: BinaryIO, where: str):
+        self._f, self.where, self.sha, self.size = f, where, hashlib.sha256(), 0
 
     def write(self, b) -> int:
         self.sha.update(b)
         self.size += len(b)
-        return self._f.write(b)
+        try:
+            return self._f.write(b)
+        except OSError as e:
+            n = named(e, self.where)
+            if n is e:
+                raise
+            raise n from e
 
     def tell(self) -> int:
         return self.size
