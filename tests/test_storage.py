@@ -135,3 +135,24 @@ def test_one_budget_bounds_a_run_of_failing_operations_as_a_whole():
     assert attempts[0] > 1 and attempts[1:] == [1, 1, 1]  # the budget is spent: no retries of their own
     retry(lambda: None, budget=budget)  # a success: the next failure has the whole budget again
     assert budget.left() == 0.4
+
+
+def test_a_local_read_stats_its_file_once(tmp_path, monkeypatch):
+    """read_regular: one fstat decides the kind and the size (it took three)."""
+    import os
+
+    from monobev_data.pipeline.storage import files
+
+    data = os.urandom(3000)
+    (tmp_path / "f").write_bytes(data)
+    (tmp_path / "empty").write_bytes(b"")
+    calls, real = [], os.fstat
+    monkeypatch.setattr(os, "fstat", lambda fd: calls.append(fd) or real(fd))
+    assert files.read_regular(tmp_path / "f") == data and len(calls) == 1
+    assert files.read_regular(tmp_path / "empty") == b""
+    with pytest.raises(files.RefusedFile, match="3000 bytes, above the cap of 2999 bytes"):
+        files.read_regular(tmp_path / "f", limit=2999)
+    assert files.read_regular(tmp_path / "f", limit=3000) == data
+    with files.open_regular(tmp_path / "f") as f:
+        assert f.size == 3000 and f.read() == data
+    assert len(calls) == 5  # one per open

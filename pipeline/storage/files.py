@@ -56,25 +56,34 @@ _KINDS = {stat.S_ISFIFO: "a FIFO", stat.S_ISCHR: "a character device", stat.S_IS
           stat.S_ISSOCK: "a socket"}
 
 
-def open_regular(path: str | os.PathLike, where: str | None = None) -> BinaryIO:
-    """``open(path, "rb")`` of a regular file (symlinks followed); :class:`RefusedFile` for a
-    FIFO, device or socket, decided before any read (the open does not block on a FIFO)."""
-    where = str(path) if where is None else where
+def _open_fd(path: str | os.PathLike, where: str) -> tuple[int, int]:
+    """(descriptor, size) of a regular file, open for reading, from one ``fstat``."""
     fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     try:
-        mode = os.fstat(fd).st_mode
-        if stat.S_ISDIR(mode):
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
             raise IsADirectoryError(f"{where}: is a folder, not a file")
-        if not stat.S_ISREG(mode):
-            kind = next((k for test, k in _KINDS.items() if test(mode)), "not a plain file")
+        if not stat.S_ISREG(st.st_mode):
+            kind = next((k for test, k in _KINDS.items() if test(st.st_mode)), "not a plain file")
             raise RefusedFile(where, f"not a regular file ({kind}); only regular files are read")
         os.set_blocking(fd, True)
-        f = os.fdopen(fd, "rb")
-        f.size = os.fstat(fd).st_size  # as fsspec's files have it
-        return f
+        return fd, st.st_size
     except BaseException:
         os.close(fd)
         raise
+
+
+def open_regular(path: str | os.PathLike, where: str | None = None) -> BinaryIO:
+    """``open(path, "rb")`` of a regular file (symlinks followed); :class:`RefusedFile` for a
+    FIFO, device or socket, decided before any read (the open does not block on a FIFO)."""
+    fd, size = _open_fd(path, str(path) if where is None else where)
+    try:
+        f = os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+    f.size = size  # as fsspec's files have it
+    return f
 
 
 def _too_big(where: str, size: int | str, limit: int) -> RefusedFile:
@@ -83,16 +92,22 @@ def _too_big(where: str, size: int | str, limit: int) -> RefusedFile:
 
 def read_regular(path: str | os.PathLike, where: str | None = None, limit: int = MAX_FILE_BYTES) -> bytes:
     """The bytes of a regular file (:func:`open_regular`), at most ``limit`` of them: a
-    larger one is refused before it is read (or, growing meanwhile, after ``limit`` + 1)."""
+    larger one is refused before it is read (or, growing meanwhile, after ``limit`` + 1).
+    Read from the descriptor: no file object (whose opening would stat the file again)."""
     where = str(path) if where is None else where
-    with open_regular(path, where) as f:
-        size = os.fstat(f.fileno()).st_size
+    fd, size = _open_fd(path, where)
+    try:
         if size > limit:
             raise _too_big(where, size, limit)
-        data = f.read(limit + 1)
-    if len(data) > limit:
+        chunks, n, ask = [], 0, size + 1  # its size and one byte more: the end is seen in the next read
+        while n <= limit and (b := os.read(fd, min(ask, limit + 1 - n))):
+            chunks.append(b)
+            n, ask = n + len(b), CHUNK
+    finally:
+        os.close(fd)
+    if n > limit:
         raise _too_big(where, f"more than {limit}", limit)
-    return data
+    return b"".join(chunks)
 
 
 def bounded_lines(f: BinaryIO, where: str, limit: int = MAX_LINE_BYTES) -> Iterator[bytes]:
