@@ -4,6 +4,7 @@ import json
 import multiprocessing
 import os
 import threading
+import time
 
 import pytest
 
@@ -164,10 +165,16 @@ def test_prefetch_holds_at_most_its_budget_plus_the_next_shard(budget, ahead, mo
     p = fetch.Prefetcher(shards, budget)
     peak = 0
     for k in range(len(shards)):
-        threading.Event().wait(0.02)  # the consumer decodes; the thread fetches ahead meanwhile
+        # the consumer decodes shard k - 1; the thread fetches ahead meanwhile, as far as the
+        # budget allows (the first: at once) and no further
+        want = min(max(k + ahead, 1), len(shards))
+        deadline = time.monotonic() + 10
+        while len(fetched) < want and time.monotonic() < deadline:
+            threading.Event().wait(0.005)
+        threading.Event().wait(0.02)  # time to fetch one too many, were it to
         with p._cv:
             peak = max(peak, p._held)
-            assert len(fetched) <= max(k + ahead, 1)  # never more ahead than the budget allows (the first: at once)
+            assert len(fetched) == want, (k, fetched)
         assert p.get(k).data == b"x" * 100
     p.close()
     # held (fetched, not yet taken) within the budget, except the one the consumer waits for
