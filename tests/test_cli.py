@@ -98,6 +98,7 @@ def test_quiet_and_the_summary(tmp_path, monkeypatch):
 
 
 def _commands(cmd, path=()):
+    cmd = cmd.loaded() if hasattr(cmd, "loaded") else cmd  # a deferred command (cli.DEFERRED): its module's
     yield path, cmd
     for name, sub in getattr(cmd, "commands", {}).items():
         yield from _commands(sub, (*path, name))

@@ -79,7 +79,7 @@ FLAGS = {
 def train_group():
     from monobev_data.pipeline.cli import command
 
-    return command().commands["train"]
+    return command().commands["train"].loaded()  # deferred (cli.DEFERRED): built from its module
 
 
 def test_the_commands_keep_their_flags(train_group):

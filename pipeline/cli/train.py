@@ -25,7 +25,8 @@ from monobev_data.train.options import kind, options, parse_sets, read_recipe, r
 from ..defaults import DEFAULT_IO_TIMEOUT_S
 from .common import IoTimeout, Quiet, choices, default_loader_workers, fail, new_app
 
-app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).")
+app = new_app("Train the paper's model on shards (backbone: BR-1 pretraining; stage 1: top boxes; stage 2: 3D targets).",
+              add_completion=False)  # a group of the top-level app (`DEFERRED` there), not a command of its own
 
 STAGES = {0: ("backbone", "Pretrain BR-1 end to end on the crops (alpha, dimensions, class); writes RUN_DIR/backbone.pt."),
           1: ("stage1", "Stage 1: BR-1 frozen; BR-2 and BR-3 learn the top-view box."),
@@ -188,3 +189,7 @@ def predict_cmd(checkpoint: Annotated[Path, typer.Option("--checkpoint", help="A
     for line in describe(summary["datasets"]):
         typer.echo(line)
     typer.echo(f"{summary['objects']} objects in {summary['frames']} frames -> {out}")
+
+
+predict_app = new_app("Predict with a checkpoint.", add_completion=False)  # one command: Typer makes it the command itself
+predict_app.command("predict")(predict_cmd)

@@ -8,7 +8,6 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ..errors import InputError
@@ -99,6 +98,8 @@ class CommittedKeys:
 
         with ThreadPoolExecutor(min(threads, len(manifest["shards"]))) as pool:
             got = list(pool.map(keys, manifest["shards"]))
+        import pyarrow.compute as pc  # only an append on committed keys needs Arrow's kernels: a create starts without them
+
         key = pa.concat_arrays([k for k, _ in got])
         commits = np.repeat([c for _, c in got], [len(k) for k, _ in got]).astype(np.int64)
         parts = pc.extract_regex(key, r"^(?P<prefix>.*)_(?P<line>[0-9]+)$")  # the writer's keys all match
