@@ -62,10 +62,14 @@ def recipe_keys(cls) -> tuple[str, ...]:
     return tuple(n for n, f in options(cls).items() if f.metadata["recipe"])
 
 
+# a class's annotations are strings (``from __future__ import annotations``): evaluated once per class
+_hints = functools.cache(typing.get_type_hints)
+
+
 @functools.cache
 def kind(cls, name: str) -> tuple[type, bool, bool]:
     """(base type, None allowed, a list) of field ``name``: ``int | None`` is (int, True, False)."""
-    tp = typing.get_type_hints(cls)[name]
+    tp = _hints(cls)[name]
     args = typing.get_args(tp)
     optional = type(None) in args
     if typing.get_origin(tp) in (typing.Union, types.UnionType):
