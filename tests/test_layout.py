@@ -18,8 +18,10 @@ RANK = {
     "pipeline.cli": 5,
 }
 # Imports inside functions are allowed only where they save work: torch-backed layers in
-# the CLI (``monobev-data --help`` and ``convert`` start without torch) and optional extras.
-LAZY_OK = ("monobev_data.train", "monobev_data.pipeline.format.stream", "ray", "datasets", "tqdm", "importlib.metadata")
+# the CLI (``monobev-data --help`` and ``convert`` start without torch), optional extras, and
+# Arrow's kernels (an append's committed keys: a conversion starts without them).
+LAZY_OK = ("monobev_data.train", "monobev_data.pipeline.format.stream", "ray", "datasets", "tqdm", "importlib.metadata",
+           "pyarrow.compute")
 
 
 def _modules():
