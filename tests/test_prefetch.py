@@ -4,6 +4,7 @@ import json
 import multiprocessing
 import os
 import threading
+import time
 
 import pytest
 
@@ -164,10 +165,16 @@ def test_prefetch_holds_at_most_its_budget_plus_the_next_shard(budget, ahead, mo
     p = fetch.Prefetcher(shards, budget)
     peak = 0
     for k in range(len(shards)):
-        threading.Event().wait(0.02)  # the consumer decodes; the thread fetches ahead meanwhile
+        # the consumer decodes shard k - 1; the thread fetches ahead meanwhile, as far as the
+        # budget allows (the first: at once) and no further
+        want = min(max(k + ahead, 1), len(shards))
+        deadline = time.monotonic() + 10
+        while len(fetched) < want and time.monotonic() < deadline:
+            threading.Event().wait(0.005)
+        threading.Event().wait(0.02)  # time to fetch one too many, were it to
         with p._cv:
             peak = max(peak, p._held)
-            assert len(fetched) <= max(k + ahead, 1)  # never more ahead than the budget allows (the first: at once)
+            assert len(fetched) == want, (k, fetched)
         assert p.get(k).data == b"x" * 100
     p.close()
     # held (fetched, not yet taken) within the budget, except the one the consumer waits for
@@ -231,3 +238,31 @@ def test_a_shards_table_and_tar_are_fetched_at_once(monkeypatch):
     monkeypatch.setattr(fetch, "download", download)
     got = fetch.fetch_shard(shard)
     assert (got.data, got.table) == (b"s0.tar", b"s0.parquet") and gauge.peak == 2
+
+
+def test_unverified_reads_fetch_no_table(shards, tmp_path, monkeypatch):
+    """verify=False checks no member: the prefetch and the cache take the tars alone."""
+    names, real = [], fetch.download
+    monkeypatch.setattr(fetch, "download", lambda store, name, *a: names.append(name) or real(store, name, *a))
+    m = json.loads(open(os.path.join(shards, "manifest.json")).read())
+    ds = open_dataset(shards, transform=keep, verify=False, prefetch_bytes=1 << 20, cache_dir=tmp_path / "cache")
+    assert len(list(ds)) == 36
+    assert sorted(names) == sorted(s["name"] for s in m["shards"])
+    assert {p.name for _, _, p in ds.cache.entries()} == {s["sha256"] for s in m["shards"]}
+
+
+def test_a_download_looks_up_where_the_file_is_once_per_wave(tmp_path, monkeypatch):
+    """A shard moved to the history since it was listed: its ranges after the first wave
+    read it there, not once more at its name first."""
+    from monobev_data.pipeline.format.layout import attic
+    from monobev_data.pipeline.storage.store import Store
+
+    monkeypatch.setattr(fetch, "PART", 1000)
+    data = os.urandom(20_500)  # 21 ranges
+    (tmp_path / attic("s.tar")).parent.mkdir(parents=True)
+    (tmp_path / attic("s.tar")).write_bytes(data)
+    store, tried = Store(str(tmp_path)), []
+    real = store.read_range
+    monkeypatch.setattr(store, "read_range", lambda name, a, b: tried.append(name) or real(name, a, b))
+    assert fetch.download(store, "s.tar", len(data)) == data
+    assert tried.count(attic("s.tar")) == 21 and tried.count("s.tar") <= fetch.PARTS

@@ -168,3 +168,24 @@ def test_s3_stores_share_one_botocore_data_loader_so_a_forked_worker_parses_noth
     b = Store("s3://bucket-b", IoBudget(7)).fs  # other timeouts: another filesystem and session
     assert a is not b and a.session is not b.session
     assert a.session.get_component("data_loader") is b.session.get_component("data_loader")
+
+
+def test_a_local_read_stats_its_file_once(tmp_path, monkeypatch):
+    """read_regular: one fstat decides the kind and the size (it took three)."""
+    import os
+
+    from monobev_data.pipeline.storage import files
+
+    data = os.urandom(3000)
+    (tmp_path / "f").write_bytes(data)
+    (tmp_path / "empty").write_bytes(b"")
+    calls, real = [], os.fstat
+    monkeypatch.setattr(os, "fstat", lambda fd: calls.append(fd) or real(fd))
+    assert files.read_regular(tmp_path / "f") == data and len(calls) == 1
+    assert files.read_regular(tmp_path / "empty") == b""
+    with pytest.raises(files.RefusedFile, match="3000 bytes, above the cap of 2999 bytes"):
+        files.read_regular(tmp_path / "f", limit=2999)
+    assert files.read_regular(tmp_path / "f", limit=3000) == data
+    with files.open_regular(tmp_path / "f") as f:
+        assert f.size == 3000 and f.read() == data
+    assert len(calls) == 5  # one per open

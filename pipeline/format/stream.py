@@ -36,6 +36,7 @@ must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoc
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import importlib
 import json
 from collections import OrderedDict
@@ -54,7 +55,7 @@ from .fetch import DEFAULT_PREFETCH_BYTES, Prefetcher
 from .loader import StreamLoader
 from .order import META_FIELDS, STATE_VERSION, Cursor, Order, Share, merge_states  # noqa: F401 (re-exported)
 from .reader import Layout, Shard, read_sample, read_shard, shard_layout, shards_of
-from .versions import read_version, shards_digest, version_of
+from .versions import identity_of, read_version
 
 
 def register_webdataset_fsspec(schemes=("s3", "gs", "gcs", "az", "abfs", "r2", "memory")) -> None:
@@ -127,7 +128,7 @@ class ShardStream(IterableDataset):
         """What this stream reads, per dataset: URL, version and content digest (of every
         listed file's sha256: :func:`.versions.shards_digest`). A run records it; a resume on
         other content is refused."""
-        return [{"url": u, "version": version_of(m), "digest": shards_digest(m)} for u, m in zip(self.urls, self.manifests)]
+        return [identity_of(u, m) for u, m in zip(self.urls, self.manifests)]
 
     shuffle = property(lambda self: self.order.shuffle)
     seed = property(lambda self: self.order.seed)
@@ -214,7 +215,9 @@ class ShardStream(IterableDataset):
             for i, keep in todo:
                 yield from read_shard(self.shards[i], keep, self.images, verify=self.verify)
             return
-        fetcher = Prefetcher([self.shards[i] for i, _ in todo], self.prefetch_bytes, self.cache)
+        # unverified reads check no member: their tables are neither fetched nor counted in the budget
+        fetched = [self.shards[i] if self.verify else dataclasses.replace(self.shards[i], table=None) for i, _ in todo]
+        fetcher = Prefetcher(fetched, self.prefetch_bytes, self.cache)
         try:
             for k, (i, keep) in enumerate(todo):
                 yield from read_shard(self.shards[i], keep, self.images, verify=self.verify, fetched=fetcher.get(k))
