@@ -19,9 +19,10 @@ RANK = {
 }
 # Imports inside functions are allowed only where they save work: torch-backed layers in
 # the CLI (``monobev-data --help`` and ``convert`` start without torch), optional extras, and
-# Arrow's kernels (an append's committed keys: a conversion starts without them).
+# Arrow's kernels (an append's committed keys: a conversion starts without them), and
+# aiobotocore (s3fs's, present only with it, and only an S3 store needs its session).
 LAZY_OK = ("monobev_data.train", "monobev_data.pipeline.format.stream", "ray", "datasets", "tqdm", "importlib.metadata",
-           "pyarrow.compute")
+           "pyarrow.compute", "aiobotocore.session")
 
 
 def _modules():
