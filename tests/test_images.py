@@ -35,6 +35,20 @@ def test_whole_images_decode_exactly_as_cv2(data):
     np.testing.assert_array_equal(images.decode_image(data, "x"), _cv2(data))
 
 
+@pytest.mark.parametrize("data", [_jpeg(), _png(1241, 376)], ids=["jpeg", "png"])
+def test_a_frame_in_its_decoders_order_gives_the_same_crops(data):
+    """decode_frame skips the full-frame swap where the decoder gives RGB (PNG via libspng);
+    a crop resized and encoded from it with rgb= is the same bytes as from the BGR frame."""
+    from monobev_data.pipeline.sources import crops, decode
+
+    frame, rgb = images.decode_frame(data, "x")
+    assert rgb == decode.native_rgb(decode.sniff(data))
+    bgr = images.decode_image(data, "x")
+    np.testing.assert_array_equal(frame[..., ::-1] if rgb else frame, bgr)
+    window = (17, 9, 211, 150)
+    assert images.encode_image(crops.crop(frame, window), rgb=rgb) == images.encode_image(crops.crop(bgr, window))
+
+
 def test_real_frames_decode_exactly_as_cv2():
     files = sorted((KITTI_SAMPLE / "training" / "image_2").glob("*.png")) + sorted(SAV_SAMPLE.glob("*.jpg"))
     if not files:

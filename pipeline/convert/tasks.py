@@ -101,7 +101,7 @@ def _kitti_frame(src: Inputs, frame: str, split: str, opts: Options, reject, wri
     if not objs:
         return dontcare  # nothing to crop: no need to decode the image
     P2 = kitti.parse_calib(src.read(names["calib"]), src.display(names["calib"]))["P2"]
-    img = images.decode_image(src.read(names["image"]), src.display(names["image"]), max_pixels=opts.max_pixels)
+    img, rgb = images.decode_frame(src.read(names["image"]), src.display(names["image"]), max_pixels=opts.max_pixels)
     h, w = img.shape[:2]
     for obj in objs:
         window = crops.kitti_window(obj.bbox, w, h)
@@ -110,7 +110,8 @@ def _kitti_frame(src: Inputs, frame: str, split: str, opts: Options, reject, wri
             reject(InputError(label_path, obj.line + 1, why))
             continue
         sample = kitti_sample(obj, frame=frame, split=split, source=names["label"], image_size=(w, h), P2=P2, window=window)
-        writer.add(sample, {f"front.{opts.image_format}": images.encode_image(crops.crop(img, window), opts.image_format, opts.quality)})
+        crop = images.encode_image(crops.crop(img, window), opts.image_format, opts.quality, rgb=rgb)
+        writer.add(sample, {f"front.{opts.image_format}": crop})
         _tally(oor, sample)
     report(len(objs))
     return dontcare

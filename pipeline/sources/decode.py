@@ -162,6 +162,12 @@ def pixels(data: bytes, fmt: str, path: str, *, rgb: bool = False, out: np.ndarr
     return _opencv(data, fmt, path, rgb) if img is None else img
 
 
+def native_rgb(fmt: str) -> bool:
+    """Whether ``fmt``'s fast decoder gives RGB (libspng does, and only RGB): a caller that
+    takes either order saves the full-frame channel swap to BGR."""
+    return fmt == "png" and pyspng is not None
+
+
 def sniff(data: bytes) -> str:
     """'jpg', 'png', or '' from the first bytes."""
     return "jpg" if data[:2] == b"\xff\xd8" else "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else ""

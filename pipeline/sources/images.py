@@ -127,6 +127,16 @@ def decode_rgb(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) 
     return decode.pixels(data, fmt, path, rgb=True)
 
 
+def decode_frame(data: bytes, path: str, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> tuple[np.ndarray, bool]:
+    """:func:`decode_image`'s checks and pixels in the order the decoder gives them at no
+    cost: ((H, W, 3) uint8, True if RGB, False if BGR). For a frame that is only cropped,
+    resized (per channel: the order does not change a value) and encoded
+    (:func:`encode_image` with ``rgb=``): a KITTI PNG skips a full-frame swap."""
+    fmt = check_complete(data, path, max_pixels)[0]
+    rgb = decode.native_rgb(fmt)
+    return decode.pixels(data, fmt, path, rgb=rgb), rgb
+
+
 def decode_crop(data: bytes, path: str, out: np.ndarray | None = None) -> np.ndarray:
     """A shard's crop member -> (H, W, 3) uint8 RGB, straight from the decoder (into ``out``
     where the decoder can write into a caller's array of the crop's shape).
@@ -139,10 +149,14 @@ def decode_crop(data: bytes, path: str, out: np.ndarray | None = None) -> np.nda
     return decode.pixels(data, fmt, path, rgb=True, out=out)
 
 
-def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_params: list[int] | None = None) -> bytes:
-    """(H, W, 3) uint8 BGR -> JPEG or PNG bytes (deterministic for the same libjpeg/libpng).
+def encode_image(img_bgr: np.ndarray, fmt: str = "jpg", quality: int = 95, png_params: list[int] | None = None,
+                 *, rgb: bool = False) -> bytes:
+    """(H, W, 3) uint8 BGR (RGB with ``rgb=True``) -> JPEG or PNG bytes (deterministic for
+    the same libjpeg/libpng; the same bytes for the same pixels in either order).
 
     ``png_params``: cv2 PNG settings (default: zlib level 3)."""
+    if rgb:
+        img_bgr = cv2.cvtColor(img_bgr, cv2.COLOR_RGB2BGR)
     if fmt == "jpg":
         params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     elif fmt == "png":

@@ -14,7 +14,9 @@ contender in the same number of processes (``--workers``), timed end to end:
            freed memory kept, which makes the floor itself 10-25% faster);
 * fast floor: the same, each frame decoded by the fastest decoder that gives OpenCV's
            pixels (``sources.decode.pixels``: simplejpeg, pyspng; docs/decoding.md), which
-           is what ours decodes with: the limit of a conversion that decodes each frame once;
+           is what ours decodes with, in the channel order that decoder gives (a PNG stays
+           RGB, as ours keeps it: ``images.decode_frame``): the limit of a conversion that
+           decodes each frame once;
 * fixed:   a run's fixed cost, apart: ours on a 2-frame source of the same kind (pool
            start, plan, commit; the command's own start-up is ``startup_s``, ``monobev-data
            -V`` in a fresh interpreter), and the fast floor's pool on those 2 frames;
@@ -83,7 +85,8 @@ def _decode_files_fast(paths: list[str]) -> int:
     for p in paths:
         with open(p, "rb") as f:
             data = f.read()
-        img = decode.pixels(data, decode.sniff(data), p)
+        fmt = decode.sniff(data)
+        img = decode.pixels(data, fmt, p, rgb=decode.native_rgb(fmt))
         n += img is not None
     return n
 
