@@ -103,12 +103,39 @@ def test_stream_rows(bench):
         rounds = rows[name]["rounds"]
         assert rounds and all(map(_positive, rounds)), name
         assert min(rounds) - 0.002 <= rows[name]["ratio"] <= max(rounds) + 0.002, name  # of the best rates
-    for peer in ("mds", "litdata"):  # optional packages (.[bench]): a row either way
+    for peer in ("mds", "litdata", "mds (own decode)", "litdata (own decode)"):  # optional packages (.[bench]): a row either way
         r = rows[peer]
         if r.get("unavailable"):
             assert isinstance(r["unavailable"], str)
         else:
             assert _positive(r["samples_per_s"]) and _positive(r["ratio"])
+
+
+def test_stream_own_decode_rows(tmp_path):
+    """The peers decoding their own way (issue 32), alone at the quick size: each row's goal,
+    its bytes stored as they were, its crops against ours, and the rows in the table."""
+    import shlex
+
+    run_all, stream = _load("run_all"), _load("stream_speed")
+    r = stream.main(shlex.split(run_all.QUICK["stream"]) + ["--skip", "naive,mds,litdata", "--json", str(tmp_path / "s.json")])
+    rows = {x["loader"]: x for x in r["rows"]}
+    assert "mds" not in rows and "litdata" not in rows and "naive" not in rows
+    for name, goal in (("mds (own decode)", ">= 1.5"), ("litdata (own decode)", ">= 1.15")):
+        x = rows[name]
+        assert x["goal"] == goal, x
+        if x.get("unavailable"):  # optional packages (.[bench])
+            assert isinstance(x["unavailable"], str) and name not in r["pixels"]
+            continue
+        assert _positive(x["samples_per_s"]) and _positive(x["ratio"]) and len(x["rounds"]) == 1
+        assert x["ratio_is"] == f"ours/{name}" and x["met"] == (x["ratio"] >= float(goal[3:]))
+        assert x["note"].startswith("stored as is: True; decoded by ")
+        # the same bytes, another decoder: closer to our crops than any re-encode
+        assert r["pixels"][name]["mean_abs"] < r["pixels"]["ours re-encoded, quality 95"]["mean_abs"]
+    assert 0 < r["pixels"]["ours re-encoded, quality 95"]["mean_abs"] < r["pixels"]["ours re-encoded, quality 75"]["mean_abs"]
+    table = run_all.summarize({"stream": r})
+    said = {t["ratio_is"] for t in table}
+    assert {f"ours/{n} samples/s" for n, x in rows.items() if n.endswith("(own decode)") and "ratio" in x} <= said
+    assert len([t for t in table if t["benchmark"] == "stream pixels"]) == len(r["pixels"])
 
 
 def test_stream_raw_rows(bench):

@@ -101,10 +101,13 @@ def summarize(results: dict) -> list[dict]:
     for r in results.get("stream", {}).get("rows", []):
         if r.get("unavailable"):
             rows.append({"benchmark": "stream", "ratio_is": f"ours / {r['loader']}", "measured": f"unavailable: {r['unavailable']}",
-                         "goal": ">= 1.0", "met": ""})
+                         "goal": r.get("goal", ">= 1.0"), "met": ""})
         elif "ratio" in r:
             rows.append({"benchmark": "stream", "ratio_is": r["ratio_is"] + " samples/s", "measured": r["ratio"],
                          "goal": r.get("goal", "(info)"), "met": r.get("met", ""), "per_round": spread(r.get("rounds", []))})
+    for name, d in results.get("stream", {}).get("pixels", {}).items():  # the own-decode rows' crops against ours
+        rows.append({"benchmark": "stream pixels", "ratio_is": f"{name}: mean abs difference from our crops (max {d['max_abs']})",
+                     "measured": d["mean_abs"], "goal": "(info)", "met": ""})
     t = results.get("train")
     if t:
         rows.append({"benchmark": "train", "ratio_is": "epoch w/o cache / with cache", "measured": t["ratio"],

@@ -30,13 +30,22 @@ device (``tensors.model_input``), and is not timed, as the rest of the model is 
 * mds:    MosaicML Streaming: ``MDSWriter`` (columns front, top: bytes, json: str, no
           compression) fed our shards' bytes, read by ``StreamingDataset(local=dir)``.
 * litdata: LitData ``BinaryWriter`` with the same items, read by ``litdata.StreamingDataset``.
+  These two decode the front bytes with the same decoder as the floor (``PeerItem``): the
+  readers alone are compared.
+* mds (own decode), litdata (own decode): each peer stores and decodes the front crop the way
+  its docs show a user (``peer_formats.write_*_own``: the crop's .jpg opened with PIL, MDS's
+  ``jpeg`` column / LitData's JPEG serializer, both of which keep those bytes; decoded by
+  Pillow / torchvision's ``decode_jpeg``), then the same augment + tensors (``OwnItem``).
+  ``peer_formats.own_pixels`` compares a few of their decoded crops with ours (mean absolute difference),
+  and with what a re-encode at quality 75 / 95 would give.
 * floor:  the same front JPEG bytes and parsed annotations held in a Python list in memory;
           items are decode + augment + tensors and nothing else.
 
 Each rate counts the samples after the first batch, timed from the first batch to the
 last (worker start-up excluded alike); every loader runs ``--repeats`` times round-robin
 and keeps its best. Ratios: ours / naive (goal >= 10), ours / mds and ours / litdata
-(>= 1.0), floor / ours (goal <= 1.3); each row's ``rounds``: the same ratio in each round.
+(>= 1.0), ours / mds (own decode) (>= 1.5), ours / litdata (own decode) (>= 1.15),
+floor / ours (goal <= 1.3); each row's ``rounds``: the same ratio in each round.
 ``--profile`` cProfiles our reader in one process (workers 0).
 """
 
@@ -61,7 +70,9 @@ import peer_formats as peers  # noqa: E402
 from common import print_table, profile_rows  # noqa: E402
 
 BATCH = 64
-GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0}  # ours / baseline >= goal
+OWN = {"mds": "mds (own decode)", "litdata": "litdata (own decode)"}  # the peers decoding their own way
+GOALS = {"naive": 10.0, "mds": 1.0, "litdata": 1.0, OWN["mds"]: 1.5, OWN["litdata"]: 1.15}  # ours / baseline >= goal
+PIXEL_CHECKS = 8  # decoded crops compared with ours per own-decode peer
 FLOOR_GOAL = 1.3  # floor / ours <= goal
 FAST_RAW_GOAL = 1.2  # raw reads / the fastest same-pixel decode of the crops
 RAW_GOAL = 1.3  # raw reads: ours time / decoding the same bytes <= goal
@@ -179,6 +190,17 @@ class PeerItem:
         return self.t(_rgb(s["front"]), json.loads(s["json"]))
 
 
+class OwnItem:
+    """A peer's sample as its own reader decoded it -> the same item as ours: ``to_array``
+    makes its image the HWC uint8 RGB array the transform takes, ``parse`` (if any) its annotation a dict."""
+
+    def __init__(self, to_array, parse=None):
+        self.t, self.to_array, self.parse = Tensors(), to_array, parse
+
+    def __call__(self, s):
+        return self.t(self.to_array(s["front"]), self.parse(s["json"]) if self.parse else s["json"])
+
+
 def _mds_dataset(local: Path, items):
     peers.write_mds(local, items())
     peers.clean_mds_shared_memory()
@@ -188,6 +210,17 @@ def _mds_dataset(local: Path, items):
 def _litdata_dataset(local: Path, items):
     peers.write_litdata(local, items())
     return peers.litdata_dataset(str(local), PeerItem(), shuffle=False)
+
+
+def _mds_own_dataset(local: Path, files):
+    peers.write_mds_own(local, files())
+    peers.clean_mds_shared_memory()
+    return peers.mds_dataset(OwnItem(peers.mds_front_array), local=str(local), shuffle=False, batch_size=BATCH)
+
+
+def _litdata_own_dataset(local: Path, files):
+    peers.write_litdata_own(local, files())
+    return peers.litdata_dataset(str(local), OwnItem(peers.litdata_front_array, json.loads), shuffle=False)
 
 
 # --- the benchmark ---------------------------------------------------------------------
@@ -254,7 +287,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--shard-size", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=5, help="round-robin runs of every loader; best kept")
     ap.add_argument("--naive-samples", type=int, default=640, help="samples the naive loader delivers (0: all)")
-    ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, ...)")
+    ap.add_argument("--skip", default="", help="comma-separated loaders to leave out (naive, mds, litdata, mds_own, litdata_own, ...)")
     ap.add_argument("--normalize", action="store_true", help="also normalise every batch in the loop (CPU here)")
     ap.add_argument("--profile", type=int, default=0, metavar="N", help="cProfile our reader over N samples")
     ap.add_argument("--json", type=Path, help="write the result here")
@@ -284,15 +317,34 @@ def main(argv=None) -> dict:
         }
         notes: dict[str, str] = {}
         raw = raw_reads(url, [f for f, _ in floor_items], a.repeats)
-        for peer, build in (("mds", lambda: _mds_dataset(tmp / "mds", raw_items)),
-                            ("litdata", lambda: _litdata_dataset(tmp / "litdata", raw_items))):
-            if peer in skip:
+        crops: list = []
+
+        def files():  # the front crops as .jpg files, written once for both own-decode peers
+            if not crops:
+                crops.extend(peers.write_crop_files(tmp / "crops", raw_items()))
+            return crops
+
+        for peer, skip_as, build in (
+                ("mds", "mds", lambda: _mds_dataset(tmp / "mds", raw_items)),
+                ("litdata", "litdata", lambda: _litdata_dataset(tmp / "litdata", raw_items)),
+                (OWN["mds"], "mds_own", lambda: _mds_own_dataset(tmp / "mds_own", files)),
+                (OWN["litdata"], "litdata_own", lambda: _litdata_own_dataset(tmp / "litdata_own", files))):
+            if skip_as in skip:
                 continue
             try:  # write once; a peer that cannot install/import/write is reported, not fatal
                 ds = build()
                 loaders[peer] = (lambda d: (lambda: d))(ds)
             except Exception as e:  # noqa: BLE001
                 rates[peer] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"}
+        few = [f for f, _ in floor_items[:PIXEL_CHECKS]]
+        if OWN["mds"] in loaders:
+            import PIL
+
+            notes[OWN["mds"]] = (f"stored as is: {peers.stored_as_is(tmp / 'mds_own', few)}; "
+                                 f"decoded by Pillow {PIL.__version__}")
+        if OWN["litdata"] in loaders:
+            notes[OWN["litdata"]] = (f"stored as is: {peers.stored_as_is(tmp / 'litdata_own', few)}; "
+                                     f"decoded by {peers.litdata_decoder(few[0])}")
         if "naive" not in skip:
             rows = read_table(url, columns=["frame", "crop_window"]).to_pylist()
             for r, (_, ann) in zip(rows, floor_items):  # same manifest order as the stream without shuffle
@@ -316,12 +368,24 @@ def main(argv=None) -> dict:
                 if name not in rates or r["samples_per_s"] > rates[name].get("samples_per_s", 0):
                     rates[name] = {**r, **({"note": notes[name]} if notes.get(name) else {})}
 
+        decoded = {}  # after the timed rounds, which these reads must not warm or disturb
+        if OWN["mds"] in loaders:
+            from streaming import StreamingDataset
+
+            mds_own = loaders[OWN["mds"]]()
+            decoded[OWN["mds"]] = lambda i: peers.mds_front_array(StreamingDataset.get_item(mds_own, i)["front"])
+        if OWN["litdata"] in loaders:
+            lit_own = peers.litdata_dataset(str(tmp / "litdata_own"), None, shuffle=False)
+            decoded[OWN["litdata"]] = lambda i: peers.litdata_front_array(lit_own[i]["front"])
+        pixels = peers.own_pixels(url, decoded, PIXEL_CHECKS) if decoded else {}
         prof = profile_ours(url, a.profile) if a.profile else []
 
     ours = rates["ours"]["samples_per_s"]
     rows = []
     for name, r in rates.items():
         row = {"loader": name, **r}
+        if name in GOALS:  # an unavailable peer's row names its goal too
+            row["goal"] = f">= {GOALS[name]}"
         if "samples_per_s" in r and name != "ours":
             # one direction per row, for the best rates and for each round's alike
             ratio = (lambda o, b: o / b) if name in GOALS else (lambda o, b: b / o)
@@ -345,10 +409,14 @@ def main(argv=None) -> dict:
     where = "normalised in the loop" if a.normalize else "uint8 images; the model normalises them (not timed)"
     print(f"training transform (augment + tensors), batch {BATCH}, {a.workers} DataLoader workers, {where}:")
     print_table(rows, ["loader", "samples", "samples_per_s", "wall_s", "ratio_is", "ratio", "goal", "met", "unavailable", "note"])
+    if pixels:
+        print(f"front crops against ours, first {PIXEL_CHECKS} (uint8 levels):")
+        print_table([{"decoded": k, **v} for k, v in pixels.items()], ["decoded", "mean_abs", "max_abs"])
     for p in prof:
         print(f"  [ours, 1 process] {p['share']:6.1%}  own {p['own_s']:7.3f}s  cum {p['cum_s']:7.3f}s  {p['function']}")
     result = {"benchmark": "stream_speed", "samples": manifest["samples"], "shards": len(manifest["shards"]),
-              "normalize_in_loop": a.normalize, "workers": a.workers, "batch": BATCH, "rows": rows, "raw": raw, "raw_rows": raw_rows, "profile": prof}
+              "normalize_in_loop": a.normalize, "workers": a.workers, "batch": BATCH, "rows": rows, "raw": raw, "raw_rows": raw_rows,
+              "pixels": pixels, "profile": prof}
     if a.json:
         a.json.write_text(json.dumps(result, indent=2))
     return result
