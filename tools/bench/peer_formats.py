@@ -121,13 +121,14 @@ def litdata_front_array(image) -> np.ndarray:
 
 
 def litdata_decoder(jpeg: bytes) -> str:
-    """Which decoder LitData's JPEG serializer runs on ``jpeg`` (torchvision unless it has EXIF)."""
+    """Which decoder LitData's JPEG serializer runs on ``jpeg``: Pillow for a JPEG with EXIF (to
+    apply its orientation), else torchvision's (0.2.76 imports it for those, with no Pillow fallback)."""
     from litdata.streaming import serializers
 
     if getattr(serializers, "_jpeg_has_exif_app1", lambda _: False)(jpeg):
-        return "PIL (EXIF present)"
+        return "Pillow (the JPEG has EXIF)"
     if importlib.util.find_spec("torchvision") is None:
-        return "PIL (no torchvision)"
+        return "none: torchvision is not installed (LitData 0.2.76's JPEG serializer imports it)"
     import torchvision
 
     return f"torchvision {torchvision.__version__} decode_jpeg"
