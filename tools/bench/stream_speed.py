@@ -223,6 +223,31 @@ def _litdata_own_dataset(local: Path, files):
     return peers.litdata_dataset(str(local), OwnItem(peers.litdata_front_array, json.loads), shuffle=False)
 
 
+def _own_notes(tmp: Path, loaders: dict, fronts: list[bytes]) -> dict[str, str]:
+    """Per own-decode peer written: whether it stored ``fronts`` as they were, and what decodes them."""
+    import PIL
+
+    notes = {}
+    for peer, decoder in (("mds", lambda: f"Pillow {PIL.__version__}"), ("litdata", lambda: peers.litdata_decoder(fronts[0]))):
+        if OWN[peer] in loaders:
+            notes[OWN[peer]] = f"stored as is: {peers.stored_as_is(tmp / f'{peer}_own', fronts)}; decoded by {decoder()}"
+    return notes
+
+
+def _own_decoded(tmp: Path, loaders: dict) -> dict:
+    """Per own-decode peer written: i -> its i-th front crop as its reader decodes it (HWC uint8)."""
+    decoded = {}  # each read by a dataset of its own without the transform
+    if OWN["mds"] in loaders:
+        from streaming import StreamingDataset
+
+        mds_own = StreamingDataset(local=str(tmp / "mds_own"), shuffle=False)
+        decoded[OWN["mds"]] = lambda i: peers.mds_front_array(mds_own[i]["front"])
+    if OWN["litdata"] in loaders:
+        lit_own = peers.litdata_dataset(str(tmp / "litdata_own"), None, shuffle=False)
+        decoded[OWN["litdata"]] = lambda i: peers.litdata_front_array(lit_own[i]["front"])
+    return decoded
+
+
 # --- the benchmark ---------------------------------------------------------------------
 
 def make_source(tmp: Path, frames: int, repeat: int, seed: int = 0, workers: int = 2) -> Path:
@@ -336,15 +361,7 @@ def main(argv=None) -> dict:
                 loaders[peer] = (lambda d: (lambda: d))(ds)
             except Exception as e:  # noqa: BLE001
                 rates[peer] = {"unavailable": f"{type(e).__name__}: {str(e).splitlines()[0][:160] if str(e) else ''}"}
-        few = [f for f, _ in floor_items[:PIXEL_CHECKS]]
-        if OWN["mds"] in loaders:
-            import PIL
-
-            notes[OWN["mds"]] = (f"stored as is: {peers.stored_as_is(tmp / 'mds_own', few)}; "
-                                 f"decoded by Pillow {PIL.__version__}")
-        if OWN["litdata"] in loaders:
-            notes[OWN["litdata"]] = (f"stored as is: {peers.stored_as_is(tmp / 'litdata_own', few)}; "
-                                     f"decoded by {peers.litdata_decoder(few[0])}")
+        notes.update(_own_notes(tmp, loaders, [f for f, _ in floor_items[:PIXEL_CHECKS]]))
         if "naive" not in skip:
             rows = read_table(url, columns=["frame", "crop_window"]).to_pylist()
             for r, (_, ann) in zip(rows, floor_items):  # same manifest order as the stream without shuffle
@@ -368,15 +385,8 @@ def main(argv=None) -> dict:
                 if name not in rates or r["samples_per_s"] > rates[name].get("samples_per_s", 0):
                     rates[name] = {**r, **({"note": notes[name]} if notes.get(name) else {})}
 
-        decoded = {}  # after the timed rounds, which these reads must not warm or disturb
-        if OWN["mds"] in loaders:
-            from streaming import StreamingDataset
-
-            mds_own = loaders[OWN["mds"]]()
-            decoded[OWN["mds"]] = lambda i: peers.mds_front_array(StreamingDataset.get_item(mds_own, i)["front"])
-        if OWN["litdata"] in loaders:
-            lit_own = peers.litdata_dataset(str(tmp / "litdata_own"), None, shuffle=False)
-            decoded[OWN["litdata"]] = lambda i: peers.litdata_front_array(lit_own[i]["front"])
+        # after the timed rounds, which these reads must not warm or disturb
+        decoded = _own_decoded(tmp, loaders)
         pixels = peers.own_pixels(url, decoded, PIXEL_CHECKS) if decoded else {}
         prof = profile_ours(url, a.profile) if a.profile else []
 
