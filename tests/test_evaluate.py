@@ -60,7 +60,8 @@ def test_eval_end_to_end_stage1_and_stage2(tmp_path):
     assert res["stage"] == 1 and res["objects"] == 8 and not res["errors"]
     assert {r["metric"] for r in res["rows"]} == {"top"} and all(0 <= r["hit_rate"] <= 1 for r in res["rows"] if r["n_gt"])
     r = runner.invoke(app, ["train", "stage2", "--init", str(tmp_path / "s1/last.pt"), "--data", str(tmp_path / "shards"),
-                            "--epochs", "1", "--batch-size", "4", "--no-augment", "--out", str(tmp_path / "s2")])
+                            "--epochs", "1", "--batch-size", "4", "--no-augment", "--depth-form", "box_height",
+                            "--out", str(tmp_path / "s2")])
     assert r.exit_code == 0, r.output
     r = runner.invoke(app, ["eval", "--checkpoint", str(tmp_path / "s2/last.pt"), "--data", str(tmp_path / "shards"),
                             "--out", str(tmp_path / "e2"), "--kitti-gt", str(src)])
@@ -69,3 +70,14 @@ def test_eval_end_to_end_stage1_and_stage2(tmp_path):
     metrics = {r["metric"] for r in res["rows"]}
     assert {"top", "bbox", "bev", "3d"} <= metrics and res["errors"]["depth_m"]["n"] == 8
     assert "| top | all | 0.5 |" in (tmp_path / "e2/results.md").read_text()
+    assert json.loads((tmp_path / "s2/config.json").read_text())["model"]["depth_form"] == "box_height"
+    assert all(math.isfinite(v) for r in res["rows"] if r["metric"] == "bev" for v in (r["ap_r40"],) if v == v)
+    # the ground truth rebuilt from the shards: also by distance band (the cars are 20-23 m and 35 m away)
+    r = runner.invoke(app, ["eval", "--checkpoint", str(tmp_path / "s2/last.pt"), "--data", str(tmp_path / "shards"),
+                            "--out", str(tmp_path / "e3"), "--position", "fit2d"])
+    assert r.exit_code == 0, r.output
+    bands = json.loads((tmp_path / "e3/results.json").read_text())["bands"]
+    assert [(b["band"], b["objects"]) for b in bands] == [("0-20", 0), ("20-40", 8), ("40+", 0)]
+    mid = bands[1]
+    assert {r["metric"] for r in mid["rows"]} == {"bev", "3d"} and mid["errors"]["Car"]["depth_m"]["n"] == 8
+    assert bands[0]["rows"] == [] and bands[0]["errors"] == {}

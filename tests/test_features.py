@@ -26,6 +26,7 @@ def _anns(n: int) -> list[dict]:
             "top_box": [0.1, 0.2, 0.3, 0.4 + 0.01 * i] if kitti or i % 3 else None,
             "target": [0.01 * i] * 8 if kitti else [0.0] * 8,
             "target_mask": [True] * 8 if kitti else [False] * 8,
+            **({"P2": [700.0 + i, 0, 600, 0, 0, 700.0 + i, 180, 0, 0, 0, 1, 0], "image_size": [1242, 375]} if kitti else {}),
         })
     return out
 
@@ -53,8 +54,9 @@ def test_round_trip(tmp_path, dtype):
     assert list(table["dataset"]) == [a["dataset"] for a in anns]
     for i, a in enumerate(anns):
         ref = sample_to_tensors(np.zeros((4, 4, 3), np.uint8), a)
-        for k in ("front_box", "top_box", "top_mask", "target", "target_mask"):
+        for k in ("front_box", "top_box", "top_mask", "target", "target_mask", "focal"):
             np.testing.assert_array_equal(table[k][i], ref[k].numpy())
+    assert table["focal"][0] == np.float32(2 * 700.0 / 375) and table["focal"][1] == 0  # KITTI's f_y; SAV has none
     assert table["front_box"].shape == (n, 4) and table["target_mask"].dtype == bool
     meta = read_feature_meta(prefix)
     assert meta["rows"] == n and meta["dim"] == d and meta["meta"] == {"backbone": "resnet18"}

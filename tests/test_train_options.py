@@ -71,7 +71,7 @@ FLAGS = {
                "--no-cache-features", "--views", "--standardize-features", "--no-standardize-features",
                "--br3-input", "--init"},
     "stage2": {*_BOTH, "--init", "--dropout", "--cache-features", "--no-cache-features", "--views", "--br4-input",
-               "--yaw", "--depth-loss-weight", "--position"},
+               "--yaw", "--depth-loss-weight", "--position", "--depth-form"},
 }
 
 

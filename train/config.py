@@ -30,6 +30,7 @@ BR4_INPUTS: dict[str, tuple[str, ...]] = {
     "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
 }
 POSITIONS = ("br4", "fit2d")
+DEPTH_FORMS = ("linear", "log", "box_height")
 YAW_TARGETS = ("alpha", "rotation_y")
 OPTIMIZERS = ("sgd", "adamw")
 SCHEDULES = ("step", "cosine")
@@ -66,6 +67,13 @@ class ModelConfig:
     # fraction of a degree (docs/training-results.md); rotation_y stays the default.
     yaw: str = option("rotation_y", "What BR-4's sin/cos regress: rotation_y (paper) or alpha (converted with "
                       "BR-4's own position).", choices=YAW_TARGETS, stages=(2,))
+    # What BR-4's Z output regresses (train/model.py, encode_depth): Eq. 1's (z - 50) / 50 weighs
+    # an error in metres alike near and far and leaves the 1 / (box height) law for the MLP to
+    # learn; log and box_height are scale-aware (an error is a ratio), box_height hands BR-4 the
+    # pinhole depth f H / h and leaves it the correction (perspective, truncation).
+    depth_form: str = option("linear", "What BR-4's Z regresses: linear (Eq. 1, paper), log ((ln z - ln 20) / ln 5) "
+                             "or box_height (2 ln(z h / (f H)): z from the 2D box height h, BR-4's H and the focal "
+                             "length f, corrected by BR-4).", choices=DEPTH_FORMS, stages=(2,))
     # fit2d is the translation that makes the 3D box of BR-4's dimensions and yaw fit the 2D
     # box (pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's). Not trained:
     # predict/eval --position overrides it.

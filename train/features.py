@@ -10,7 +10,7 @@ A feature shard is two files, neither of them pickle:
 
     PREFIX.features.npy    (N, D) float16 or float32, ``np.save(allow_pickle=False)``
     PREFIX.index.parquet   one row per feature row: key, view, dataset, class, front_box,
-                           top_box, top_mask, target, target_mask (the fixed-shape,
+                           top_box, top_mask, target, target_mask, focal (the fixed-shape,
                            NaN-free arrays of ``format.tensors.annotation_arrays``), plus schema
                            metadata ``monobev.features`` = JSON {format, version, rows, dim,
                            dtype, features_sha256, meta}
@@ -46,8 +46,10 @@ from .model import MonoBEVNet
 
 FORMAT = "monobev-features"
 VERSION = 1
-CACHE_VERSION = 2  # of the cache's fingerprint: a cache made by another version is rebuilt
+CACHE_VERSION = 3  # of the cache's fingerprint: a cache made by another version is rebuilt (3: focal)
 _META_KEY = b"monobev.features"
+# The annotation arrays a feature row carries, with their per-row shapes
+ARRAYS = {"front_box": (4,), "top_box": (4,), "top_mask": (), "target": (8,), "target_mask": (8,), "focal": ()}
 
 
 def feature_paths(path_prefix: str | os.PathLike) -> tuple[str, str]:
@@ -84,8 +86,7 @@ def write_feature_shard(path_prefix: str | os.PathLike, keys: Sequence[str], fea
 
     arrays = [annotation_arrays(a) for a in anns]
     stack = {k: np.stack([a[k] for a in arrays]) if n else
-             np.zeros((0,) + arrays_shape(k), bool if k.endswith("mask") else np.float32)
-             for k in ("front_box", "top_box", "top_mask", "target", "target_mask")}
+             np.zeros((0,) + shape, bool if k.endswith("mask") else np.float32) for k, shape in ARRAYS.items()}
 
     def fixed_list(x: np.ndarray, typ: pa.DataType) -> pa.Array:
         return pa.FixedSizeListArray.from_arrays(pa.array(x.reshape(-1), type=typ), x.shape[1])
@@ -105,14 +106,10 @@ def write_feature_shard(path_prefix: str | os.PathLike, keys: Sequence[str], fea
         "top_mask": pa.array(stack["top_mask"].astype(bool)),
         "target": fixed_list(stack["target"], pa.float32()),
         "target_mask": fixed_list(stack["target_mask"], pa.bool_()),
+        "focal": pa.array(stack["focal"].astype(np.float32)),
     }).replace_schema_metadata({_META_KEY: json.dumps(info, sort_keys=True).encode()})
     atomic_write(index_path, write=lambda f: pq.write_table(table, f))
     return npy_path, index_path
-
-
-def arrays_shape(column: str) -> tuple[int, ...]:
-    """Per-row shape of an annotation array column."""
-    return {"front_box": (4,), "top_box": (4,), "top_mask": (), "target": (8,), "target_mask": (8,)}[column]
 
 
 def read_feature_meta(path_prefix: str | os.PathLike) -> dict:
@@ -130,7 +127,8 @@ def read_feature_shard(path_prefix: str | os.PathLike, mmap: bool = False,
 
     table: column name -> numpy array: ``key`` (N,) str object, ``view`` (N,) int32,
     ``dataset``/``class`` (N,) object, ``front_box`` (N,4) f32, ``top_box`` (N,4) f32,
-    ``top_mask`` (N,) bool, ``target`` (N,8) f32, ``target_mask`` (N,8) bool.
+    ``top_mask`` (N,) bool, ``target`` (N,8) f32, ``target_mask`` (N,8) bool, ``focal`` (N,) f32
+    (zeros in a shard written before it existed).
     mmap: memory-map the features (large shards, memory independent of N).
     verify: check the features file's sha256 against the index.
     """
@@ -147,10 +145,12 @@ def read_feature_shard(path_prefix: str | os.PathLike, mmap: bool = False,
         table[name] = np.array(t.column(name).to_pylist(), dtype=object)
     table["view"] = t.column("view").to_numpy()
     table["top_mask"] = t.column("top_mask").to_numpy(zero_copy_only=False).astype(bool)
+    table["focal"] = (t.column("focal").to_numpy(zero_copy_only=False).astype(np.float32)
+                      if "focal" in t.column_names else np.zeros(len(t), np.float32))
     for name in ("front_box", "top_box", "target", "target_mask"):
         col = t.column(name).combine_chunks()
         flat = col.flatten().to_numpy(zero_copy_only=False)
-        table[name] = flat.reshape((len(t),) + arrays_shape(name))
+        table[name] = flat.reshape((len(t),) + ARRAYS[name])
     return feats, table
 
 
@@ -283,8 +283,7 @@ class CachedBatches:
         # order rows by (view, key): independent of the rank/worker layout that extracted them
         order = np.lexsort((table["key"].astype(str), table["view"]))
         self.features = torch.from_numpy(np.ascontiguousarray(feats[order]))
-        self.arrays = {k: torch.from_numpy(np.ascontiguousarray(table[k][order]))
-                       for k in ("front_box", "top_box", "top_mask", "target", "target_mask")}
+        self.arrays = {k: torch.from_numpy(np.ascontiguousarray(table[k][order])) for k in ARRAYS}
         self.view = table["view"][order]
         self.keys = table["key"][order]
 

@@ -14,11 +14,13 @@ BR-1..BR-3 frozen. A frozen BR-1 never changes, so its features can be cached on
 
 The batch contract of the losses (what ``pipeline.format.tensors.sample_to_tensors`` and the feature cache
 give, collated): ``front_box`` (B,4) float, ``top_box`` (B,4) float (zeros where absent),
-``top_mask`` (B,) bool, ``target`` (B,8) float (zeros where absent), ``target_mask`` (B,8) bool.
+``top_mask`` (B,) bool, ``target`` (B,8) float (zeros where absent), ``target_mask`` (B,8) bool,
+and where ``depth_form`` is not linear ``focal`` (B,) float (``tensors.front_focal``, 0 where unknown).
 """
 
 from __future__ import annotations
 
+import math
 import os
 
 import torch
@@ -29,7 +31,7 @@ from monobev_data.pipeline.format.tensors import model_input
 from monobev_data.pipeline.geometry.targets import NORMALIZATION
 
 # The config and its choices live in config.py (no torch there); imported from here too.
-from .config import BACKBONES, BR3_INPUTS, BR4_INPUTS, POSITIONS, YAW_TARGETS, ModelConfig  # noqa: F401
+from .config import BACKBONES, BR3_INPUTS, BR4_INPUTS, DEPTH_FORMS, POSITIONS, YAW_TARGETS, ModelConfig  # noqa: F401
 
 RANDOM_INIT_WARNING = (
     "WARNING: BR-1 (the ResNet backbone) is RANDOMLY INITIALISED. No local ImageNet weights "
@@ -257,14 +259,85 @@ def alpha_to_yaw(target: torch.Tensor) -> torch.Tensor:
     return _with_angle(target, torch.atan2(target[:, 6], target[:, 7]) + torch.atan2(x, z))
 
 
+# depth_form "log": Z' = (ln z - ln 20) / ln 5 puts z in [4, 100] m at [-1, 1]
+LOG_DEPTH_CENTRE, LOG_DEPTH_SCALE = math.log(20.0), math.log(5.0)
+# depth_form "box_height": Z' = ln(z h / (f H)) / 0.5; the correction is within +-0.5 for
+# whole objects, larger for those cut by the image's top or bottom edge
+BOX_HEIGHT_SCALE = 0.5
+_MIN_SPAN = 1e-4  # front-box units: a degenerate box or size yields no finite depth
+
+
+def _pinhole_depth(front_box: torch.Tensor, focal: torch.Tensor, height_eq1: torch.Tensor) -> torch.Tensor:
+    """(B,) f H / h in metres: the depth at which an upright object of height H m (Eq. 1's H
+    column) spans the front box's height h (front-box units, focal ``tensors.front_focal``)."""
+    h = (front_box[:, 3] - front_box[:, 1]).to(height_eq1.dtype).clamp(min=_MIN_SPAN)
+    nh = NORMALIZATION["H"]
+    height = (nh["scale"] * height_eq1 + nh["offset"]).clamp(min=_MIN_SPAN)
+    return focal.to(height_eq1.dtype) * height / h
+
+
+def encode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Tensor | None,
+                 form: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B,8) Eq. 1 targets -> (targets with column Z in ``form``, (B,) bool: Z is defined).
+
+    linear: unchanged. log: (ln z - ln 20) / ln 5. box_height: ln(z / (f H / h)) / 0.5 with the
+    target's own H (BR-4 learns the correction to the pinhole depth; :func:`decode_depth`
+    applies it to BR-4's H). Not defined where z <= 0, or (box_height) without a focal length.
+    """
+    if form not in DEPTH_FORMS:
+        raise ValueError(f"depth form {form!r} is not one of {', '.join(DEPTH_FORMS)}")
+    ok = torch.ones(len(target), dtype=torch.bool, device=target.device)
+    if form == "linear":
+        return target, ok
+    nz = NORMALIZATION["Z"]
+    z = nz["scale"] * target[:, 2] + nz["offset"]
+    ok &= z > 0
+    z = z.clamp(min=_MIN_SPAN)
+    if form == "log":
+        col = (torch.log(z) - LOG_DEPTH_CENTRE) / LOG_DEPTH_SCALE
+    else:
+        if focal is None:
+            raise ValueError("depth form box_height needs the batch's focal lengths (batch['focal'])")
+        ok &= (focal > 0) & (front_box[:, 3] - front_box[:, 1] > _MIN_SPAN)
+        col = torch.log(z / _pinhole_depth(front_box, focal.clamp(min=_MIN_SPAN), target[:, 5])) / BOX_HEIGHT_SCALE
+    out = target.clone()
+    out[:, 2] = torch.where(ok, col, torch.zeros_like(col))
+    return out, ok
+
+
+def decode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Tensor | None,
+                 form: str) -> torch.Tensor:
+    """Inverse of :func:`encode_depth` on BR-4's outputs: (B,8) with Z in ``form`` -> Eq. 1.
+
+    box_height uses the row's own (predicted) H; a row without a focal length gets Z NaN (it
+    has no metric depth). Differentiable (the depth-aware term of the loss goes through it)."""
+    if form not in DEPTH_FORMS:
+        raise ValueError(f"depth form {form!r} is not one of {', '.join(DEPTH_FORMS)}")
+    if form == "linear":
+        return target
+    if form == "log":
+        z = torch.exp(target[:, 2] * LOG_DEPTH_SCALE + LOG_DEPTH_CENTRE)
+    else:
+        if focal is None:
+            raise ValueError("depth form box_height needs the batch's focal lengths (batch['focal'])")
+        z = _pinhole_depth(front_box, focal, target[:, 5]) * torch.exp(target[:, 2] * BOX_HEIGHT_SCALE)
+        z = torch.where(focal > 0, z, torch.full_like(z, math.nan))
+    nz = NORMALIZATION["Z"]
+    out = target.clone()
+    out[:, 2] = (z - nz["offset"]) / nz["scale"]
+    return out
+
+
 def stage2_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor],
                       config: ModelConfig) -> dict[str, torch.Tensor]:
     """The parts of :func:`stage2_loss`, for logging: ``mse``, ``depth``, ``total`` (scalars).
 
     mse   = masked MSE of BR-4's 8 targets over the entries of ``target_mask`` (with
-            ``config.yaw == "alpha"``, sin/cos of alpha, :func:`yaw_to_alpha`).
+            ``config.yaw == "alpha"``, sin/cos of alpha, :func:`yaw_to_alpha`; with another
+            ``config.depth_form`` than linear, Z in that form, :func:`encode_depth`).
     depth = mean over samples with X and Z labelled (KITTI: the only top-box frame that is
-            metric) of (X_hat - u_c)^2 + (Z_hat + v_c)^2, where (u_c, v_c) is the centre of
+            metric) of (X_hat - u_c)^2 + (Z_hat + v_c)^2 (Eq. 1's X and Z: BR-4's Z decoded by
+            :func:`decode_depth`, its H detached there), where (u_c, v_c) is the centre of
             BR-3's *estimated* top box (``bev_implied_xz``), detached: it pulls BR-4 toward
             the bird's-eye estimate, never BR-3 toward BR-4.
     total = mse + config.depth_loss_weight * depth.
@@ -274,10 +347,21 @@ def stage2_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tenso
         target = yaw_to_alpha(target.to(out["target"].dtype))
         mask = mask.clone()
         mask[:, 6:] &= mask[:, [0, 2]].all(dim=1, keepdim=True)
-    mse = _masked_mse(out["target"], target, mask)
-    xz_hat = out["target"][:, [0, 2]]
+    pred = out["target"]
+    if config.depth_form != "linear":
+        target, ok = encode_depth(target.to(pred.dtype), batch["front_box"], batch.get("focal"), config.depth_form)
+        mask = mask.clone()
+        mask[:, 2] &= ok & (mask[:, 5] if config.depth_form == "box_height" else ok)  # box_height: f H / h needs H
+    mse = _masked_mse(pred, target, mask)
+    if config.depth_form != "linear":  # the depth term in metres' terms, moving Z, not H
+        pred = decode_depth(torch.cat([pred[:, :5], pred[:, 5:6].detach(), pred[:, 6:]], dim=1),
+                            batch["front_box"], batch.get("focal"), config.depth_form)
+    xz_hat = pred[:, [0, 2]]
     xz_bev = bev_implied_xz(out["top"].detach())
     has_xz = batch["target_mask"][:, [0, 2]].all(dim=1, keepdim=True).expand_as(xz_hat)
+    if config.depth_form != "linear":  # a row without a metric depth (no focal length) has none to pull
+        has_xz = has_xz & torch.isfinite(xz_hat)
+        xz_hat = torch.where(has_xz, xz_hat, torch.zeros_like(xz_hat))
     depth = _masked_mse(xz_hat, xz_bev, has_xz) * 2  # x2: a sum over X and Z, mean over samples
     total = mse + config.depth_loss_weight * depth if config.depth_loss_weight > 0 else mse
     return {"mse": mse, "depth": depth, "total": total}

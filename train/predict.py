@@ -5,7 +5,8 @@ object_index, class, top_box_frame, pred_top_box (4, normalised), pred_top_box_m
 (xmin, zmin, xmax, zmax) metres; only for the metric KITTI top-box frame, else null),
 gt_top_box (null where unlabelled), top_iou (axis-aligned IoU of pred vs gt top box, null
 where gt is null), and for stage-2 checkpoints pred_target (8, Eq. 1 with sin/cos of rotation_y;
-a BR-4 that regresses alpha is converted with its own X and Z), pred_location (x, y, z m),
+a BR-4 that regresses alpha is converted with its own X and Z, one that regresses another
+``depth_form`` than Eq. 1's with :func:`.model.decode_depth`), pred_location (x, y, z m),
 pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 
 With ``position="fit2d"`` a KITTI object's pred_location is the translation that fits its 3D
@@ -46,7 +47,7 @@ from .checkpoint import load_checkpoint, model_from_checkpoint
 from .distributed import resolve_device
 from .batches import resize_crop
 from .features import normalize_features
-from .model import POSITIONS, alpha_to_yaw
+from .model import POSITIONS, alpha_to_yaw, decode_depth
 from .provenance import check_frame, data_records
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
@@ -66,7 +67,7 @@ class _Transform:
         ann = item["json"]
         arr = annotation_arrays(ann)
         return {"image": image_tensor(resize_crop(item["front"], self.image_size), normalize=False),  # uint8: the model normalises
-                "front_box": torch.from_numpy(arr["front_box"]),
+                "front_box": torch.from_numpy(arr["front_box"]), "focal": torch.from_numpy(np.asarray(arr["focal"])),
                 "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
 
 
@@ -125,7 +126,8 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
             bar.update(len(b["meta"]))
             feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)
             o = model(front_box=b["front_box"].to(dev), features=feat)
-            t = o["target"].double()
+            t = decode_depth(o["target"].double(), b["front_box"].to(dev).double(), b["focal"].to(dev).double(),
+                             model.config.depth_form)
             top.append(o["top"].cpu().double().numpy())
             target.append((alpha_to_yaw(t) if model.config.yaw == "alpha" else t).cpu().numpy())
             meta += b["meta"]

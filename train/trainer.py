@@ -63,6 +63,7 @@ from .backbone import BackboneNet, backbone_loss, resnet_state
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
 from .provenance import check_frame, data_records, frame_of, label_of, versions_for
 from .config import ModelConfig, TrainConfig
+from .options import options
 from .model import RANDOM_INIT_WARNING, MonoBEVNet, load_backbone_weights, stage1_loss, stage2_loss
 
 RESUME_VERSION = 1
@@ -164,8 +165,9 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
     """(the config this run trains with, the --init checkpoint or None); ``cfg`` is not changed.
 
     Stage 2 takes BR-1..BR-3 from stage 1, so the checkpoint's architecture, backbone
-    weights and feature standardisation win; BR-4's choices (br4_input, depth_loss_weight)
-    are trained now and may be set anew. Its stage 1 must have learned its top boxes in the
+    weights and feature standardisation win; BR-4's choices (br4_input, depth_loss_weight, yaw,
+    depth_form, position: the model options of stage 2 alone) are trained now and may be set
+    anew. Its stage 1 must have learned its top boxes in the
     data's top-view frame (``provenance.check_frame``). Stage 1 with ``--init`` fine-tunes
     a stage 1 (the paper's SAV -> KITTI path): all of it from the checkpoint, dropout and the
     top-view frame (the data's) anew.
@@ -180,8 +182,9 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
         m = {**asdict(saved), "dropout": cfg.model.dropout}
     else:
         check_frame(cfg.init, ck["config"].get("top_frame"), cfg.datasets.get("train", []), "stage 2")
-        m = {**asdict(saved), "br4_input": cfg.model.br4_input, "depth_loss_weight": cfg.model.depth_loss_weight,
-             "yaw": cfg.model.yaw, "position": cfg.model.position}
+        # BR-4's options (those only stage 2 takes) come from this run
+        m = {**asdict(saved), **{k: getattr(cfg.model, k) for k, f in options(ModelConfig).items()
+                                 if f.metadata["stages"] == (2,)}}
         if cfg.model.br4_input != saved.br4_input:
             m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
     resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"],

@@ -11,6 +11,7 @@ project's own trainer uses (with ``normalize=False``, below)::
         batch["front_box"]    # (B, 4) float32 in [-1, 1]
         batch["top_box"], batch["top_mask"]          # (B, 4) float32 (zeros where unknown), (B,) bool
         batch["target"], batch["target_mask"]        # (B, 8) float32 (zeros where unknown), (B, 8) bool
+        batch["focal"]        # (B,) float32: 2 f_y / image height (0 where unknown)
         batch["key"]          # list of B sample keys
 
 ``normalize=False`` keeps the image uint8, (3, H, W) RGB (channels-last strides; call
@@ -82,7 +83,8 @@ def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
     """The model's view of one annotation, as fixed-shape, NaN-free numpy arrays.
 
     front_box (4,) f32; top_box (4,) f32, zeros where null; top_mask () bool;
-    target (8,) f32, zeros where null/non-finite; target_mask (8,) bool, False there too.
+    target (8,) f32, zeros where null/non-finite; target_mask (8,) bool, False there too;
+    focal () f32, :func:`front_focal` (0 where the sample has no camera matrix).
     """
     front = np.asarray(ann["front_box"], dtype=np.float32)
     top = ann.get("top_box")
@@ -101,7 +103,19 @@ def annotation_arrays(ann: dict) -> dict[str, np.ndarray]:
         "top_mask": np.bool_(top_mask),
         "target": np.where(m, t, 0.0).astype(np.float32),
         "target_mask": m,
+        "focal": np.float32(front_focal(ann)),
     }
+
+
+def front_focal(ann: dict) -> float:
+    """The camera's vertical focal length in front-box units, ``2 f_y / image height``: an
+    object of height H m at depth z m spans about ``focal H / z`` of the front box's
+    [-1, 1] range. 0 where the sample has no P2 (SAV) or no frame size."""
+    P, size = ann.get("P2"), ann.get("image_size")
+    if not P or not size or len(P) != 12 or not size[1]:
+        return 0.0
+    f = 2.0 * float(P[5]) / float(size[1])
+    return f if math.isfinite(f) and f > 0 else 0.0
 
 
 def sample_to_tensors(image: np.ndarray, ann: dict, normalize: bool = True) -> dict[str, torch.Tensor]:
@@ -109,7 +123,7 @@ def sample_to_tensors(image: np.ndarray, ann: dict, normalize: bool = True) -> d
 
     image (3,224,224) f32 normalised (``normalize=False``: uint8, see :func:`image_tensor`);
     front_box (4,); top_box (4,) (zeros where null);
-    top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool.
+    top_mask () bool; target (8,) (zeros where unlabelled); target_mask (8,) bool; focal ().
     ``collate`` (or ``torch.utils.data.default_collate``) stacks these into a batch.
     """
     out = {k: torch.from_numpy(np.asarray(v)) for k, v in annotation_arrays(ann).items()}

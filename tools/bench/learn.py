@@ -36,6 +36,9 @@ GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r
 METRICS = list(GOALS)
 # no goal: what SAV pretraining changes in KITTI's top boxes (moderate, every class)
 EXTRA = ["kitti_top_hit_0.5", "kitti_top_hit_0.75"]
+# no goal: Car bev AP@0.5 (R40, moderate) and depth error median by true depth (train/evaluate.py)
+BANDS = ("0-20", "20-40", "40+")
+BAND_METRICS = [f"{m}_{b}" for b in BANDS for m in ("bev_ap", "depth_m")]
 
 
 def met(name: str, value) -> str:
@@ -54,11 +57,14 @@ def finished(run_dir: Path, cfg) -> bool:
         return False
     from dataclasses import asdict
 
+    from monobev_data.train.model import ModelConfig
+
     want = json.loads(json.dumps(asdict(cfg)))
     keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size"]
     keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []  # stage 2 takes them from --init
+    default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
-        saved["model"].get(k) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight"))
+        saved["model"].get(k, default[k]) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight", "depth_form"))
     return same and last["epoch"] == cfg.epochs - 1 and (run_dir / "best.pt").exists()
 
 
@@ -80,9 +86,16 @@ def kitti_metrics(res: dict, pred_dir: Path, val_shards: list[str]) -> dict:
     cars = [(p, gt[p["key"]]) for p in pq.read_table(pred_dir / "predictions.parquet").to_pylist() if p["class"] == "Car"]
     yaw = [abs(wrap_angle(p["pred_rotation_y"] - g["rotation_y"])) for p, g in cars]
     depth = [abs(p["pred_location"][2] - g["location"][2]) for p, g in cars]
-    return {"yaw_median_deg": float(np.degrees(np.median(yaw))) if cars else None, "aos_r40_moderate": row("aos", None),
-            "depth_median_m": float(np.median(depth)) if cars else None, "bev_ap_0.5_r40_moderate": row("bev", 0.5),
-            "cars": len(cars)}
+    out = {"yaw_median_deg": float(np.degrees(np.median(yaw))) if cars else None, "aos_r40_moderate": row("aos", None),
+           "depth_median_m": float(np.median(depth)) if cars else None, "bev_ap_0.5_r40_moderate": row("bev", 0.5),
+           "cars": len(cars)}
+    for band in res.get("bands", []):
+        car = [r["ap_r40"] for r in band["rows"] if r["metric"] == "bev" and r["class"] == "Car"
+               and r["difficulty"] == "moderate" and r["iou"] == 0.5]
+        err = band["errors"].get("Car", {}).get("depth_m", {})
+        out[f"bev_ap_{band['band']}"], out[f"depth_m_{band['band']}"] = (car[0] if car else None), err.get("median")
+        out[f"cars_{band['band']}"] = err.get("n", 0)
+    return out
 
 
 def top_hit(res: dict, iou: float, difficulty: str = "all"):
@@ -110,8 +123,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer",
-                    help="comma list of random, enc, yaw, no_depth, paper, transfer ('' for none)")
+    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer,fit2d,depth_log,depth_box_height",
+                    help="comma list of random, enc, yaw, no_depth, paper, transfer, fit2d, depth_log, depth_box_height "
+                    "('' for none)")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
     if a.smoke:
@@ -166,7 +180,8 @@ def main(argv=None) -> int:
     common = dict(image_size=a.image_size)
 
     def variant(label: str, weights: str | None, stage1: dict, stage2: dict, reuse_kitti_s1: Path | None = None,
-                sav: bool = True, kitti: bool = True, kitti_init: Path | None = None) -> dict:
+                sav: bool = True, kitti: bool = True, kitti_init: Path | None = None,
+                reuse_kitti_s2: Path | None = None, position: str | None = None) -> dict:
         base = dict(common, backbone=a.backbone, backbone_weights=weights)
         stage1, stage2 = {"epochs": a.stage1_epochs, **stage1}, {"epochs": a.stage2_epochs, **stage2}
         row = {"run": label}
@@ -177,19 +192,19 @@ def main(argv=None) -> int:
             return row
         init = {"init": str(kitti_init / "best.pt")} if kitti_init else {}  # fine-tune: BR-1 and the heads from it
         k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1, **init)
-        k2 = run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
+        k2 = reuse_kitti_s2 or run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
         ev = out / "eval" / f"{label}-kitti"
-        res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev)
+        res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev, position=position)
         row.update(kitti_metrics(res, ev, shards["kitti_val"]))
         row.update({f"kitti_top_hit_{iou:g}": top_hit(res, iou, "moderate") for iou in (0.5, 0.75)})
-        row["_kitti_s1"] = str(k1)
+        row["_kitti_s1"], row["_kitti_s2"] = str(k1), str(k2)
         return row
 
-    from monobev_data.train.model import ModelConfig
+    from monobev_data.train.model import DEPTH_FORMS, ModelConfig
 
     abl = [x for x in a.ablations.split(",") if x]
     rows = [variant("main", weights, {}, {})]
-    main_k1 = Path(rows[0]["_kitti_s1"])
+    main_k1, main_k2 = Path(rows[0]["_kitti_s1"]), Path(rows[0]["_kitti_s2"])
     if "transfer" in abl:
         # the paper's path: the main row's SAV stage 1 fine-tuned on KITTI for as many KITTI epochs as
         # the main row's KITTI stage 1 (which starts from BR-1 alone), then the same stage 2
@@ -211,9 +226,21 @@ def main(argv=None) -> int:
         learn = read_recipe("learn", TrainConfig)
         rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
                             {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
+    # issue 31, item 3: where depth comes from. fit2d: the main row's stage 2 evaluated with the
+    # location that fits its 3D box to the 2D box (no training); depth_*: stage 2 trained anew on
+    # the main row's stage 1 with BR-4's Z in a scale-aware form (the other is the default)
+    other_position = "fit2d" if ModelConfig().position == "br4" else "br4"
+    if "fit2d" in abl:
+        rows.append(variant(f"position_{other_position}", weights, {}, {}, reuse_kitti_s1=main_k1,
+                            reuse_kitti_s2=main_k2, sav=False, position=other_position))
+    for form in DEPTH_FORMS:
+        if f"depth_{form}" in abl and form != ModelConfig().depth_form:  # the default's row is the main one
+            rows.append(variant(f"depth_{form}", weights, {}, {"model": ModelConfig(depth_form=form)},
+                                reuse_kitti_s1=main_k1, sav=False))
     for r in rows:
         r.pop("_kitti_s1", None)
-        for m in METRICS + EXTRA:
+        r.pop("_kitti_s2", None)
+        for m in METRICS + EXTRA + BAND_METRICS:
             r.setdefault(m, None)
 
     main_row = rows[0]
@@ -232,6 +259,8 @@ def main(argv=None) -> int:
     Path(a.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
     print_table([{k: fmt(v) for k, v in r.items()} for r in rows], ["run"] + METRICS + EXTRA)
+    print()
+    print_table([{k: fmt(v) for k, v in r.items()} for r in rows if r.get("cars")], ["run"] + BAND_METRICS)
     print()
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
