@@ -162,10 +162,12 @@ def test_synth_speed_smoke(capsys):
 def test_learn_smoke(tmp_path):
     """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
     learn = _load("learn")
-    assert learn.main(["--smoke", "--ablations", "random,transfer,fit2d,depth_box_height", "--out", str(tmp_path / "l"),
-                       "--json", str(tmp_path / "learn.json")]) == 0
+    assert learn.main(["--smoke", "--ablations", "random,transfer,position_br4,depth_box_height", "--seeds", "0,1",
+                       "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
-    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "position_fit2d", "depth_box_height"]
+    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "position_br4", "main_seed1",
+                                                "position_br4_seed1", "depth_box_height"]
+    assert len(data["seeds"]["main"]["depth_median_m"]) == len(data["seeds"]["position_br4"]["depth_median_m"]) == 2
     for r in data["rows"]:
         assert set(learn.METRICS + learn.EXTRA + learn.BAND_METRICS) <= set(r)
         assert sum(r[f"cars_{b}"] for b in learn.BANDS) == r["cars"]  # every held-out Car in one band
@@ -173,7 +175,9 @@ def test_learn_smoke(tmp_path):
         assert 0 <= r["kitti_top_hit_0.5"] <= 1
         assert r["run"] not in ("main", "random_BR1") or 0 <= r["sav_top_hit_0.5"] <= 1  # the rows with a SAV stage 1
     runs = tmp_path / "l" / "runs"
-    assert not (runs / "position_fit2d-kitti-s2").exists()  # an eval of the main row's stage 2
+    assert not (runs / "position_br4-kitti-s2").exists()  # an eval of the main row's stage 2
+    assert json.loads((runs / "main-kitti-s2" / "config.json").read_text())["model"]["position"] == "br3"  # learn's
+    assert json.loads((runs / "main_seed1-kitti-s2" / "config.json").read_text())["seed"] == 1
     assert json.loads((runs / "depth_box_height-kitti-s2" / "config.json").read_text())["model"]["depth_form"] == "box_height"
     tuned = json.loads((tmp_path / "l" / "runs" / "sav_pretrain-kitti-s1" / "config.json").read_text())
     assert tuned["init"].endswith("main-sav-s1/best.pt") and tuned["top_frame"] == "kitti_bev_80x100m"

@@ -14,12 +14,14 @@ from monobev_data.train.options import read_recipe, recipe_keys, recipe_names
 
 # The recipes as train/trainer.py's RECIPES held them before they became files (and as
 # docs/training-results.md describes them): a run's values must not change.
+# position joined them later: BR-4's location (the paper's, what every run had), br3 in learn
+# since the bench-learn rows of issue 31.3.
 _PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
-              dropout=0.25, cache_features=False, standardize_features=False)
+              dropout=0.25, cache_features=False, standardize_features=False, position="br4")
 _HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
-              augment=False, dropout=0.0, cache_features=True, standardize_features=False)
+              augment=False, dropout=0.0, cache_features=True, standardize_features=False, position="br3")
 _BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
-                 augment=True, dropout=0.0, cache_features=False, standardize_features=False)
+                 augment=True, dropout=0.0, cache_features=False, standardize_features=False, position="br3")
 BEFORE = {"learn": {0: {**_BACKBONE, "epochs": 30}, 1: {**_HEADS, "epochs": 60}, 2: {**_HEADS, "epochs": 40}},
           "paper": {0: {**_PAPER, "epochs": 30}, 1: {**_PAPER, "epochs": 400}, 2: {**_PAPER, "epochs": 120}}}
 
@@ -111,3 +113,18 @@ def test_cli_recipe_file_and_refusals(tmp_path, monkeypatch):
     r = runner.invoke(app, [*base, "--recipe", "fast"])
     assert r.exit_code == 2 and "recipe 'fast' is not one of ['learn', 'paper']" in r.output
     assert "Traceback" not in r.output and len(seen) == 2
+
+
+def test_the_position_is_the_recipes_and_paper_keeps_br4s():
+    """learn reads x and z off BR-3's top box, paper keeps BR-4's X, Y, Z (Eq. 1); --position
+    wins over both, and a config saved before position was a run option keeps its model's."""
+    from monobev_data.train.config import TrainConfig
+
+    base = dict(stage=1, data=["d"], backbone="resnet18")
+    assert TrainConfig(**base).model.position == "br3"
+    assert TrainConfig(**base, recipe="paper").model.position == "br4"
+    assert TrainConfig(**base, recipe="paper", position="fit2d").model.position == "fit2d"
+    old = TrainConfig(**base, model={"backbone": "resnet18", "position": "br4"})
+    assert (old.position, old.model.position) == ("br4", "br4")
+    with pytest.raises(ValueError, match=r"position 'top' is not one of \['br4', 'fit2d', 'br3'\]"):
+        TrainConfig(**base, position="top")

@@ -28,7 +28,7 @@ def test_set_reaches_every_option_field_but_the_fixed_ones():
 @pytest.mark.parametrize("items, match", [
     (["lr"], r"^'lr' is not key=value$"),
     (["=3"], r"^'=3' is not key=value$"),
-    (["lrate=0.1"], r"^'lrate' is not an option --set can change; one of data, split, .*, lr, .*, position$"),
+    (["lrate=0.1"], r"^'lrate' is not an option --set can change; one of data, split, .*, lr, .*, position, .*, depth_form$"),
     (["recipe=paper"], r"^'recipe' is not an option --set can change"),
     (["stage=2"], r"^'stage' is not an option --set can change"),
     (["lr=fast"], r"^lr takes a number, got 'fast'$"),

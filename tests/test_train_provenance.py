@@ -126,9 +126,13 @@ def test_stage1_init_fine_tunes_into_the_data_frame_then_stage2_runs(sav_stage1,
     assert torch.load(tmp_path / "s2" / "best.pt", weights_only=True)["config"]["top_frame"] == KITTI_TOP_FRAME
 
     # the geometry refinement: an untruncated object's location is the fit of its 2D box
-    for position in ("br4", "fit2d"):
+    for position in ("br4", "fit2d", "br3"):
         predict(tmp_path / "s2" / "best.pt", [shards["kitti"]], tmp_path / position, position=position)
-    br4, fit = (pq.read_table(tmp_path / p / "predictions.parquet").to_pylist() for p in ("br4", "fit2d"))
+    br4, fit, br3 = (pq.read_table(tmp_path / p / "predictions.parquet").to_pylist() for p in ("br4", "fit2d", "br3"))
+    for a, c in zip(br4, br3):  # br3: x and z the centre of BR-3's top box, the rest BR-4's
+        xmin, zmin, xmax, zmax = c["pred_top_box_m"]
+        assert c["pred_location"] == pytest.approx([(xmin + xmax) / 2, a["pred_location"][1], (zmin + zmax) / 2])
+        assert a["pred_dimensions_hwl"] == c["pred_dimensions_hwl"] and a["pred_rotation_y"] == c["pred_rotation_y"]
     samples = {r["key"]: r for r in tables.read_table(shards["kitti"]).to_pylist()}
     checked = 0
     for a, b in zip(br4, fit):

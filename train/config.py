@@ -29,13 +29,14 @@ BR4_INPUTS: dict[str, tuple[str, ...]] = {
     "feat+enc": ("feat", "enc"),  # BR-3's input, without its bird's-eye estimate
     "feat+top+box": ("feat", "enc", "top", "box"),  # default plus the raw front box
 }
-POSITIONS = ("br4", "fit2d")
+POSITIONS = ("br4", "fit2d", "br3")
 DEPTH_FORMS = ("linear", "log", "box_height")
 YAW_TARGETS = ("alpha", "rotation_y")
 OPTIMIZERS = ("sgd", "adamw")
 SCHEDULES = ("step", "cosine")
-POSITION_HELP = ("Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z) or fit2d (the 3D box of BR-4's "
-                 "size and yaw fitted to the 2D box, Deep3DBox).")
+POSITION_HELP = ("Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z), fit2d (the 3D box of BR-4's "
+                 "size and yaw fitted to the 2D box, Deep3DBox) or br3 (x and z the centre of BR-3's bird's-eye box, "
+                 "y BR-4's).")
 
 
 @dataclass
@@ -75,9 +76,11 @@ class ModelConfig:
                              "or box_height (2 ln(z h / (f H)): z from the 2D box height h, BR-4's H and the focal "
                              "length f, corrected by BR-4).", choices=DEPTH_FORMS, stages=(2,))
     # fit2d is the translation that makes the 3D box of BR-4's dimensions and yaw fit the 2D
-    # box (pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's). Not trained:
-    # predict/eval --position overrides it.
-    position: str = option("br4", POSITION_HELP + " Saved for predict/eval.", choices=POSITIONS, stages=(2,))
+    # box (pipeline/geometry/fit.py; objects cut by the image edge keep BR-4's); br3 reads x and z
+    # off BR-3's top box. Not trained: predict/eval --position overrides it. TrainConfig.position
+    # (a recipe's: br3 in learn, br4 in paper) sets it for a run.
+    position: str = option("br4", POSITION_HELP + " Saved for predict/eval.", choices=POSITIONS, stages=(),
+                           settable=False)
 
     @classmethod
     def from_saved(cls, saved: dict) -> ModelConfig:
@@ -139,6 +142,10 @@ class TrainConfig:
     weight_decay: float | None = option(None, "Weight decay.", min=0.0, recipe=True)
     # deep tanh heads can blow up at lr 0.01
     grad_clip: float | None = option(None, "Max global gradient norm (0: off).", min=0.0, recipe=True)
+    # overrides model.position; a stage-2 choice that every stage's config carries (recipes set
+    # each key for every stage)
+    position: str | None = option(None, POSITION_HELP + " Saved in the checkpoint for predict/eval.",
+                                  choices=POSITIONS, recipe=True, stages=(2,))
     # overrides model.dropout
     dropout: float | None = option(None, "Dropout after every FC layer of BR-2..BR-4.", min=0.0, max=0.95,
                                    recipe=True, stages=(1, 2))
@@ -205,6 +212,8 @@ class TrainConfig:
 
     def __post_init__(self):
         if isinstance(self.model, dict):
+            if self.position is None and "position" in self.model:  # saved before position was a run option
+                self.position = self.model["position"]
             self.model = ModelConfig.from_saved(self.model)
         self.data, self.val_data = [str(u) for u in self.data], [str(u) for u in self.val_data]
         if self.stage not in (0, 1, 2):
@@ -235,7 +244,7 @@ class TrainConfig:
             raise ValueError("stage 0 takes no --init (continue BR-1 from a file with --backbone-weights)")
         if self.standardize_features and not self.cache_features:
             raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
-        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout)
+        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout, position=self.position)
 
     @property
     def every_epochs(self) -> int:

@@ -10,7 +10,9 @@ a BR-4 that regresses alpha is converted with its own X and Z, one that regresse
 pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 
 With ``position="fit2d"`` a KITTI object's pred_location is the translation that fits its 3D
-box to its 2D box (:func:`fitted_location`), not BR-4's X, Y, Z.
+box to its 2D box (:func:`fitted_location`), not BR-4's X, Y, Z; with ``position="br3"`` its
+x and z are the centre of BR-3's bird's-eye box (the footprint's centre, in the metric KITTI
+frame; y stays BR-4's).
 
 ``OUT/kitti/<frame>.txt`` for KITTI data (stage-2 checkpoints), the 16-field result format:
 ``class -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score``. The model predicts no 2D box,
@@ -147,10 +149,13 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     cols["top_iou"] = [float(v) if h else None for v, h in zip(iou, has_gt)]
     decoded = []
     if stage == 2:
-        for t, m in zip(target, meta):
+        for t, m, tb in zip(target, meta, top):
             (x, y, z), hwl, ry = decode_target(t)
             if position == "fit2d":
                 x, y, z = fitted_location(m, (x, y, z), hwl, ry)
+            elif position == "br3" and m["top_box_frame"] == KITTI_TOP_FRAME:
+                xmin, zmin, xmax, zmax = top_box_to_metres(tb)
+                x, z = (xmin + xmax) / 2, (zmin + zmax) / 2
             decoded.append(((x, y, z), hwl, ry, alpha_from_rotation(ry, x, z)))
         cols["pred_target"] = target.tolist()
         cols["pred_location"] = [list(map(float, d[0])) for d in decoded]

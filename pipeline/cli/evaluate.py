@@ -85,7 +85,7 @@ def eval_cmd(
     batch_size: Annotated[int, typer.Option(min=1)] = 64,
     workers: Annotated[Optional[int], typer.Option(min=0, help="DataLoader worker processes (default: the CPU cores; 0: load in this process).")] = None,
     version: Annotated[Optional[int], typer.Option("--version", min=0, help="Dataset version to read (default: the current one).")] = None,
-    position: Annotated[Optional[str], typer.Option(help="Where a KITTI object's location comes from: br4 or fit2d (the 3D box fitted to the 2D box); default: the checkpoint's.")] = None,
+    position: Annotated[Optional[str], typer.Option(help="Where a KITTI object's location comes from: br4, fit2d (the 3D box fitted to the 2D box) or br3 (the centre of BR-3's bird's-eye box); default: the checkpoint's.")] = None,
     io_timeout: IoTimeout = DEFAULT_IO_TIMEOUT_S,
     quiet_: Quiet = False,
 ) -> None:

@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import print_table  # noqa: E402
+from common import print_table, spread  # noqa: E402
 
 GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r40_moderate": (">=", 95.0),
          "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
@@ -60,7 +60,8 @@ def finished(run_dir: Path, cfg) -> bool:
     from monobev_data.train.model import ModelConfig
 
     want = json.loads(json.dumps(asdict(cfg)))
-    keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size"]
+    keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size",
+            "seed"]
     keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []  # stage 2 takes them from --init
     default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
@@ -123,9 +124,13 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer,fit2d,depth_log,depth_box_height",
-                    help="comma list of random, enc, yaw, no_depth, paper, transfer, fit2d, depth_log, depth_box_height "
-                    "('' for none)")
+    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
+                    "position_br4,depth_log,depth_box_height,depth_linear",
+                    help="comma list of random, enc, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
+                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; '' for none)")
+    ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
+                    "its position_ rows): every seed after the first adds a row main_seedN (and position_X_seedN) "
+                    "and the JSON's seeds the spread")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
     if a.smoke:
@@ -194,13 +199,15 @@ def main(argv=None) -> int:
         k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1, **init)
         k2 = reuse_kitti_s2 or run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
         ev = out / "eval" / f"{label}-kitti"
+        # the position the run's recipe saves (a stage 2 kept from before position was a recipe key has none)
+        position = position or read_recipe(stage2.get("recipe", "learn"), TrainConfig)[2]["position"]
         res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev, position=position)
         row.update(kitti_metrics(res, ev, shards["kitti_val"]))
         row.update({f"kitti_top_hit_{iou:g}": top_hit(res, iou, "moderate") for iou in (0.5, 0.75)})
         row["_kitti_s1"], row["_kitti_s2"] = str(k1), str(k2)
         return row
 
-    from monobev_data.train.model import DEPTH_FORMS, ModelConfig
+    from monobev_data.train.model import DEPTH_FORMS, POSITIONS, ModelConfig
 
     abl = [x for x in a.ablations.split(",") if x]
     rows = [variant("main", weights, {}, {})]
@@ -226,13 +233,22 @@ def main(argv=None) -> int:
         learn = read_recipe("learn", TrainConfig)
         rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
                             {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
-    # issue 31, item 3: where depth comes from. fit2d: the main row's stage 2 evaluated with the
-    # location that fits its 3D box to the 2D box (no training); depth_*: stage 2 trained anew on
-    # the main row's stage 1 with BR-4's Z in a scale-aware form (the other is the default)
-    other_position = "fit2d" if ModelConfig().position == "br4" else "br4"
-    if "fit2d" in abl:
-        rows.append(variant(f"position_{other_position}", weights, {}, {}, reuse_kitti_s1=main_k1,
-                            reuse_kitti_s2=main_k2, sav=False, position=other_position))
+    # issue 31, item 3: where depth comes from. position_*: the main row's stage 2 evaluated with
+    # another location (fit2d: the one that fits its 3D box to the 2D box; br3: the centre of
+    # BR-3's top box), no training; depth_*: stage 2 trained anew on the main row's stage 1 with
+    # BR-4's Z in another form (log, box_height: scale-aware; linear: Eq. 1's)
+    default_position = read_recipe("learn", TrainConfig)[2]["position"]
+    positions = [p for p in POSITIONS if f"position_{p}" in abl and p != default_position]
+    for pos in positions:
+        rows.append(variant(f"position_{pos}", weights, {}, {}, reuse_kitti_s1=main_k1, reuse_kitti_s2=main_k2,
+                            sav=False, position=pos))
+    seeds = [int(v) for v in a.seeds.split(",") if v.strip()]
+    for seed in seeds[1:]:  # the main row's KITTI stages again (BR-1 and the data are shared), seeded anew
+        r = variant(f"main_seed{seed}", weights, {"seed": seed}, {"seed": seed}, sav=False)
+        rows.append(r)
+        for pos in positions:
+            rows.append(variant(f"position_{pos}_seed{seed}", weights, {}, {}, reuse_kitti_s1=Path(r["_kitti_s1"]),
+                                reuse_kitti_s2=Path(r["_kitti_s2"]), sav=False, position=pos))
     for form in DEPTH_FORMS:
         if f"depth_{form}" in abl and form != ModelConfig().depth_form:  # the default's row is the main one
             rows.append(variant(f"depth_{form}", weights, {}, {"model": ModelConfig(depth_form=form)},
@@ -252,8 +268,12 @@ def main(argv=None) -> int:
                    (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in METRICS]
         goals.append({"metric": "pretrained beats random on every metric", "goal": "yes", "value": all(better),
                       "status": "met" if all(better) else "not met"})
+    by_seed = {}  # row -> metric -> its values over the seeds
+    for base in ["main"] + [f"position_{p}" for p in positions]:
+        group = [r for r in rows if r["run"] == base or r["run"] in {f"{base}_seed{s}" for s in seeds[1:]}]
+        by_seed[base] = {m: [r[m] for r in group if r[m] is not None] for m in METRICS[1:]}
     times["total_s"] = round(time.time() - t_start, 1)
-    result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times,
+    result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times, "seeds": by_seed,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
@@ -263,6 +283,9 @@ def main(argv=None) -> int:
     print_table([{k: fmt(v) for k, v in r.items()} for r in rows if r.get("cars")], ["run"] + BAND_METRICS)
     print()
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
+    if len(seeds) > 1:
+        print(f"\nover the seeds {', '.join(map(str, seeds))}:")
+        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()], ["run"] + METRICS[1:])
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
     return 0
 
