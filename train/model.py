@@ -276,6 +276,13 @@ def _pinhole_depth(front_box: torch.Tensor, focal: torch.Tensor, height_eq1: tor
     return focal.to(height_eq1.dtype) * height / h
 
 
+def _check_form(form: str, focal) -> None:
+    if form not in DEPTH_FORMS:
+        raise ValueError(f"depth form {form!r} is not one of {', '.join(DEPTH_FORMS)}")
+    if form == "box_height" and focal is None:
+        raise ValueError("depth form box_height needs the batch's focal lengths (batch['focal'])")
+
+
 def encode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Tensor | None,
                  form: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(B,8) Eq. 1 targets -> (targets with column Z in ``form``, (B,) bool: Z is defined).
@@ -284,8 +291,7 @@ def encode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Ten
     target's own H (BR-4 learns the correction to the pinhole depth; :func:`decode_depth`
     applies it to BR-4's H). Not defined where z <= 0, or (box_height) without a focal length.
     """
-    if form not in DEPTH_FORMS:
-        raise ValueError(f"depth form {form!r} is not one of {', '.join(DEPTH_FORMS)}")
+    _check_form(form, focal)
     ok = torch.ones(len(target), dtype=torch.bool, device=target.device)
     if form == "linear":
         return target, ok
@@ -296,8 +302,6 @@ def encode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Ten
     if form == "log":
         col = (torch.log(z) - LOG_DEPTH_CENTRE) / LOG_DEPTH_SCALE
     else:
-        if focal is None:
-            raise ValueError("depth form box_height needs the batch's focal lengths (batch['focal'])")
         ok &= (focal > 0) & (front_box[:, 3] - front_box[:, 1] > _MIN_SPAN)
         col = torch.log(z / _pinhole_depth(front_box, focal.clamp(min=_MIN_SPAN), target[:, 5])) / BOX_HEIGHT_SCALE
     out = target.clone()
@@ -311,15 +315,12 @@ def decode_depth(target: torch.Tensor, front_box: torch.Tensor, focal: torch.Ten
 
     box_height uses the row's own (predicted) H; a row without a focal length gets Z NaN (it
     has no metric depth). Differentiable (the depth-aware term of the loss goes through it)."""
-    if form not in DEPTH_FORMS:
-        raise ValueError(f"depth form {form!r} is not one of {', '.join(DEPTH_FORMS)}")
+    _check_form(form, focal)
     if form == "linear":
         return target
     if form == "log":
         z = torch.exp(target[:, 2] * LOG_DEPTH_SCALE + LOG_DEPTH_CENTRE)
     else:
-        if focal is None:
-            raise ValueError("depth form box_height needs the batch's focal lengths (batch['focal'])")
         z = _pinhole_depth(front_box, focal, target[:, 5]) * torch.exp(target[:, 2] * BOX_HEIGHT_SCALE)
         z = torch.where(focal > 0, z, torch.full_like(z, math.nan))
     nz = NORMALIZATION["Z"]
@@ -351,7 +352,9 @@ def stage2_loss_terms(out: dict[str, torch.Tensor], batch: dict[str, torch.Tenso
     if config.depth_form != "linear":
         target, ok = encode_depth(target.to(pred.dtype), batch["front_box"], batch.get("focal"), config.depth_form)
         mask = mask.clone()
-        mask[:, 2] &= ok & (mask[:, 5] if config.depth_form == "box_height" else ok)  # box_height: f H / h needs H
+        mask[:, 2] &= ok
+        if config.depth_form == "box_height":  # f H / h needs the label's H
+            mask[:, 2] &= mask[:, 5]
     mse = _masked_mse(pred, target, mask)
     if config.depth_form != "linear":  # the depth term in metres' terms, moving Z, not H
         pred = decode_depth(torch.cat([pred[:, :5], pred[:, 5:6].detach(), pred[:, 6:]], dim=1),
