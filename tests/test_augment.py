@@ -269,7 +269,8 @@ def test_sample_to_tensors_masks_nulls():
     ann = {"front_box": [-0.5, -0.5, 0.0, 0.0], "top_box": None,
            "target": [0.1, None, float("nan"), 0.0, 0.0, 0.0, 0.5, 0.5], "target_mask": [True] * 8}
     s = sample_to_tensors(np.zeros((224, 224, 3), np.uint8), ann)
-    assert set(s) == {"image", "front_box", "top_box", "top_mask", "target", "target_mask"}
+    assert set(s) == {"image", "front_box", "top_box", "top_mask", "target", "target_mask", "focal"}
+    assert s["focal"].item() == 0.0  # no P2
     assert s["image"].shape == (3, 224, 224)
     assert s["top_box"].tolist() == [0.0] * 4 and not s["top_mask"].item() and s["top_mask"].dtype == torch.bool
     assert s["target_mask"].tolist() == [True, False, False, True, True, True, True, True]
