@@ -15,7 +15,8 @@ then stage 2; the main row is KITTI alone). Where a Car's position comes from (i
 ``position_<p>`` rows evaluate the main row's stage 2 at another ``--position`` than its
 recipe's (br4: BR-4's X, Y, Z; fit2d: the 3D box fitted to the 2D box; br3, learn's: the
 centre of BR-3's top box), without training; ``depth_<form>`` rows train stage 2 anew with
-BR-4's Z in another ``depth_form`` (log, box_height). Each KITTI row also has bev AP and the
+BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position that
+reads BR-4's Z). Each KITTI row also has bev AP and the
 depth error by distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's
 KITTI stages per training seed (BR-1 shared) and prints the spread. Writes ``OUT/learn.json``.
 
@@ -258,8 +259,9 @@ def main(argv=None) -> int:
                                 reuse_kitti_s2=Path(r["_kitti_s2"]), sav=False, position=pos))
     for form in DEPTH_FORMS:
         if f"depth_{form}" in abl and form != ModelConfig().depth_form:  # the default's row is the main one
+            # at BR-4's position: the depth form changes BR-4's Z, which only br4 reads for every object
             rows.append(variant(f"depth_{form}", weights, {}, {"model": ModelConfig(depth_form=form)},
-                                reuse_kitti_s1=main_k1, sav=False))
+                                reuse_kitti_s1=main_k1, sav=False, position="br4"))
     for r in rows:
         r.pop("_kitti_s1", None)
         r.pop("_kitti_s2", None)
