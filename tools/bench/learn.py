@@ -15,10 +15,10 @@ then stage 2; the main row is KITTI alone). Where a Car's position comes from (i
 ``position_<p>`` rows evaluate the main row's stage 2 at another ``--position`` than its
 recipe's (br4: BR-4's X, Y, Z; fit2d: the 3D box fitted to the 2D box; br3, learn's: the
 centre of BR-3's top box), without training; ``depth_<form>`` rows train stage 2 anew with
-BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position that
-reads BR-4's Z). Each KITTI row also has bev AP and the
-depth error by distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's
-KITTI stages per training seed (BR-1 shared) and prints the spread. Writes ``OUT/learn.json``.
+BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position
+that reads BR-4's Z for every object). Each KITTI row also has bev AP and the depth error by
+distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KITTI stages
+per training seed (BR-1 shared) and prints the spread. Writes ``OUT/learn.json``.
 
 Default size: about 45 minutes on a 2-core CPU (the sum of the stage times of the README's
 run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s, plus two stage-2
