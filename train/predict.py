@@ -5,11 +5,14 @@ object_index, class, top_box_frame, pred_top_box (4, normalised), pred_top_box_m
 (xmin, zmin, xmax, zmax) metres; only for the metric KITTI top-box frame, else null),
 gt_top_box (null where unlabelled), top_iou (axis-aligned IoU of pred vs gt top box, null
 where gt is null), and for stage-2 checkpoints pred_target (8, Eq. 1 with sin/cos of rotation_y;
-a BR-4 that regresses alpha is converted with its own X and Z), pred_location (x, y, z m),
+a BR-4 that regresses alpha is converted with its own X and Z, one that regresses another
+``depth_form`` than Eq. 1's with :func:`.model.decode_depth`), pred_location (x, y, z m),
 pred_dimensions_hwl (h, w, l m), pred_rotation_y and pred_alpha (rad, wrapped).
 
 With ``position="fit2d"`` a KITTI object's pred_location is the translation that fits its 3D
-box to its 2D box (:func:`fitted_location`), not BR-4's X, Y, Z.
+box to its 2D box (:func:`fitted_location`), not BR-4's X, Y, Z; with ``position="br3"`` its
+x and z are the centre of BR-3's bird's-eye box (the footprint's centre, in the metric KITTI
+frame; y stays BR-4's).
 
 ``OUT/kitti/<frame>.txt`` for KITTI data (stage-2 checkpoints), the 16-field result format:
 ``class -1 -1 alpha x1 y1 x2 y2 h w l x y z rotation_y score``. The model predicts no 2D box,
@@ -46,7 +49,7 @@ from .checkpoint import load_checkpoint, model_from_checkpoint
 from .distributed import resolve_device
 from .batches import resize_crop
 from .features import normalize_features
-from .model import POSITIONS, alpha_to_yaw
+from .model import POSITIONS, alpha_to_yaw, decode_depth
 from .provenance import check_frame, stream_records
 
 META = ("key", "dataset", "split", "frame", "object_index", "class", "top_box_frame", "front_box_px",
@@ -66,7 +69,7 @@ class _Transform:
         ann = item["json"]
         arr = annotation_arrays(ann)
         return {"image": image_tensor(resize_crop(item["front"], self.image_size), normalize=False),  # uint8: the model normalises
-                "front_box": torch.from_numpy(arr["front_box"]),
+                "front_box": torch.from_numpy(arr["front_box"]), "focal": torch.from_numpy(np.asarray(arr["focal"])),
                 "meta": {k: ann.get(k) for k in META}, "gt_top_box": ann.get("top_box")}
 
 
@@ -125,7 +128,8 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
             bar.update(len(b["meta"]))
             feat = normalize_features(model.backbone_features(b["image"].to(dev)), norm)
             o = model(front_box=b["front_box"].to(dev), features=feat)
-            t = o["target"].double()
+            t = decode_depth(o["target"].double(), b["front_box"].to(dev).double(), b["focal"].to(dev).double(),
+                             model.config.depth_form)
             top.append(o["top"].cpu().double().numpy())
             target.append((alpha_to_yaw(t) if model.config.yaw == "alpha" else t).cpu().numpy())
             meta += b["meta"]
@@ -145,10 +149,13 @@ def predict(checkpoint, data_urls, out_dir, batch_size: int = 64, workers: int =
     cols["top_iou"] = [float(v) if h else None for v, h in zip(iou, has_gt)]
     decoded = []
     if stage == 2:
-        for t, m in zip(target, meta):
+        for t, m, tb in zip(target, meta, top):
             (x, y, z), hwl, ry = decode_target(t)
             if position == "fit2d":
                 x, y, z = fitted_location(m, (x, y, z), hwl, ry)
+            elif position == "br3" and m["top_box_frame"] == KITTI_TOP_FRAME:
+                xmin, zmin, xmax, zmax = top_box_to_metres(tb)
+                x, z = (xmin + xmax) / 2, (zmin + zmax) / 2
             decoded.append(((x, y, z), hwl, ry, alpha_from_rotation(ry, x, z)))
         cols["pred_target"] = target.tolist()
         cols["pred_location"] = [list(map(float, d[0])) for d in decoded]

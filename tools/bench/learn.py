@@ -11,10 +11,18 @@ the paper's recipe (on cached features: the paper streams images through BR-1 ev
 which a CPU cannot afford; a frozen BR-1 makes them the same computation without
 augmentation), and the paper's transfer (``sav_pretrain``: the SAV stage 1 fine-tuned on
 KITTI with ``train stage1 --init`` for as many KITTI epochs as the main row's KITTI stage 1,
-then stage 2; the main row is KITTI alone). Writes ``OUT/learn.json``.
+then stage 2; the main row is KITTI alone). Where a Car's position comes from (issue 31.3):
+``position_<p>`` rows evaluate the main row's stage 2 at another ``--position`` than its
+recipe's (br4: BR-4's X, Y, Z; fit2d: the 3D box fitted to the 2D box; br3, learn's: the
+centre of BR-3's top box), without training; ``depth_<form>`` rows train stage 2 anew with
+BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position
+that reads BR-4's Z for every object). Each KITTI row also has bev AP and the depth error by
+distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KITTI stages
+per training seed (BR-1 shared) and prints the spread. Writes ``OUT/learn.json``.
 
-Default size: about 40 minutes on a 2-core CPU (the sum of the stage times of the README's
-run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s). A GPU run would use ``--kitti-frames 3000
+Default size: about 45 minutes on a 2-core CPU (the sum of the stage times of the README's
+run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s, plus two stage-2
+rows of issue 31.3). A GPU run would use ``--kitti-frames 3000
 --sav-frames 3000 --image-size 224 --backbone-epochs 30 --backbone resnet50`` (hours on
 CPU). ``--smoke`` is the tiny size the tests run.
 """
@@ -29,13 +37,16 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import print_table  # noqa: E402
+from common import print_table, spread  # noqa: E402
 
 GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r40_moderate": (">=", 95.0),
          "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
 METRICS = list(GOALS)
 # no goal: what SAV pretraining changes in KITTI's top boxes (moderate, every class)
 EXTRA = ["kitti_top_hit_0.5", "kitti_top_hit_0.75"]
+# no goal: Car bev AP@0.5 (R40, moderate) and depth error median by true depth (train/evaluate.py)
+BANDS = ("0-20", "20-40", "40+")
+BAND_METRICS = [f"{m}_{b}" for b in BANDS for m in ("bev_ap", "depth_m")]
 
 
 def met(name: str, value) -> str:
@@ -54,11 +65,15 @@ def finished(run_dir: Path, cfg) -> bool:
         return False
     from dataclasses import asdict
 
+    from monobev_data.train.model import ModelConfig
+
     want = json.loads(json.dumps(asdict(cfg)))
-    keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size"]
+    keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size",
+            "seed"]
     keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []  # stage 2 takes them from --init
+    default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
-        saved["model"].get(k) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight"))
+        saved["model"].get(k, default[k]) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight", "depth_form"))
     return same and last["epoch"] == cfg.epochs - 1 and (run_dir / "best.pt").exists()
 
 
@@ -80,9 +95,16 @@ def kitti_metrics(res: dict, pred_dir: Path, val_shards: list[str]) -> dict:
     cars = [(p, gt[p["key"]]) for p in pq.read_table(pred_dir / "predictions.parquet").to_pylist() if p["class"] == "Car"]
     yaw = [abs(wrap_angle(p["pred_rotation_y"] - g["rotation_y"])) for p, g in cars]
     depth = [abs(p["pred_location"][2] - g["location"][2]) for p, g in cars]
-    return {"yaw_median_deg": float(np.degrees(np.median(yaw))) if cars else None, "aos_r40_moderate": row("aos", None),
-            "depth_median_m": float(np.median(depth)) if cars else None, "bev_ap_0.5_r40_moderate": row("bev", 0.5),
-            "cars": len(cars)}
+    out = {"yaw_median_deg": float(np.degrees(np.median(yaw))) if cars else None, "aos_r40_moderate": row("aos", None),
+           "depth_median_m": float(np.median(depth)) if cars else None, "bev_ap_0.5_r40_moderate": row("bev", 0.5),
+           "cars": len(cars)}
+    for band in res.get("bands", []):
+        car = [r["ap_r40"] for r in band["rows"] if r["metric"] == "bev" and r["class"] == "Car"
+               and r["difficulty"] == "moderate" and r["iou"] == 0.5]
+        err = band["errors"].get("Car", {}).get("depth_m", {})
+        out[f"bev_ap_{band['band']}"], out[f"depth_m_{band['band']}"] = (car[0] if car else None), err.get("median")
+        out[f"cars_{band['band']}"] = err.get("n", 0)
+    return out
 
 
 def top_hit(res: dict, iou: float, difficulty: str = "all"):
@@ -110,8 +132,13 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer",
-                    help="comma list of random, enc, yaw, no_depth, paper, transfer ('' for none)")
+    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
+                    "position_br4,depth_log,depth_box_height,depth_linear",
+                    help="comma list of random, enc, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
+                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; '' for none)")
+    ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
+                    "its position_ rows): every seed after the first adds a row main_seedN (and position_X_seedN) "
+                    "and the JSON's seeds the spread")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
     if a.smoke:
@@ -166,7 +193,8 @@ def main(argv=None) -> int:
     common = dict(image_size=a.image_size)
 
     def variant(label: str, weights: str | None, stage1: dict, stage2: dict, reuse_kitti_s1: Path | None = None,
-                sav: bool = True, kitti: bool = True, kitti_init: Path | None = None) -> dict:
+                sav: bool = True, kitti: bool = True, kitti_init: Path | None = None,
+                reuse_kitti_s2: Path | None = None, position: str | None = None) -> dict:
         base = dict(common, backbone=a.backbone, backbone_weights=weights)
         stage1, stage2 = {"epochs": a.stage1_epochs, **stage1}, {"epochs": a.stage2_epochs, **stage2}
         row = {"run": label}
@@ -177,19 +205,21 @@ def main(argv=None) -> int:
             return row
         init = {"init": str(kitti_init / "best.pt")} if kitti_init else {}  # fine-tune: BR-1 and the heads from it
         k1 = reuse_kitti_s1 or run(f"{label}-kitti-s1", stage=1, data=shards["kitti"], **base, **stage1, **init)
-        k2 = run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
+        k2 = reuse_kitti_s2 or run(f"{label}-kitti-s2", stage=2, init=str(k1 / "best.pt"), data=shards["kitti"], **stage2)
         ev = out / "eval" / f"{label}-kitti"
-        res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev)
+        # the position the run's recipe saves (a stage 2 kept from before position was a recipe key has none)
+        position = position or read_recipe(stage2.get("recipe", "learn"), TrainConfig)[2]["position"]
+        res = evaluate_run(k2 / "best.pt", shards["kitti_val"], ev, position=position)
         row.update(kitti_metrics(res, ev, shards["kitti_val"]))
         row.update({f"kitti_top_hit_{iou:g}": top_hit(res, iou, "moderate") for iou in (0.5, 0.75)})
-        row["_kitti_s1"] = str(k1)
+        row["_kitti_s1"], row["_kitti_s2"] = str(k1), str(k2)
         return row
 
-    from monobev_data.train.model import ModelConfig
+    from monobev_data.train.model import DEPTH_FORMS, POSITIONS, ModelConfig
 
     abl = [x for x in a.ablations.split(",") if x]
     rows = [variant("main", weights, {}, {})]
-    main_k1 = Path(rows[0]["_kitti_s1"])
+    main_k1, main_k2 = Path(rows[0]["_kitti_s1"]), Path(rows[0]["_kitti_s2"])
     if "transfer" in abl:
         # the paper's path: the main row's SAV stage 1 fine-tuned on KITTI for as many KITTI epochs as
         # the main row's KITTI stage 1 (which starts from BR-1 alone), then the same stage 2
@@ -211,9 +241,31 @@ def main(argv=None) -> int:
         learn = read_recipe("learn", TrainConfig)
         rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
                             {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
+    # issue 31, item 3: where depth comes from. position_*: the main row's stage 2 evaluated with
+    # another location (fit2d: the one that fits its 3D box to the 2D box; br3: the centre of
+    # BR-3's top box), no training; depth_*: stage 2 trained anew on the main row's stage 1 with
+    # BR-4's Z in another form (log, box_height: scale-aware; linear: Eq. 1's)
+    default_position = read_recipe("learn", TrainConfig)[2]["position"]
+    positions = [p for p in POSITIONS if f"position_{p}" in abl and p != default_position]
+    for pos in positions:
+        rows.append(variant(f"position_{pos}", weights, {}, {}, reuse_kitti_s1=main_k1, reuse_kitti_s2=main_k2,
+                            sav=False, position=pos))
+    seeds = [int(v) for v in a.seeds.split(",") if v.strip()]
+    for seed in seeds[1:]:  # the main row's KITTI stages again (BR-1 and the data are shared), seeded anew
+        r = variant(f"main_seed{seed}", weights, {"seed": seed}, {"seed": seed}, sav=False)
+        rows.append(r)
+        for pos in positions:
+            rows.append(variant(f"position_{pos}_seed{seed}", weights, {}, {}, reuse_kitti_s1=Path(r["_kitti_s1"]),
+                                reuse_kitti_s2=Path(r["_kitti_s2"]), sav=False, position=pos))
+    for form in DEPTH_FORMS:
+        if f"depth_{form}" in abl and form != ModelConfig().depth_form:  # the default's row is the main one
+            # at BR-4's position: the depth form changes BR-4's Z, which only br4 reads for every object
+            rows.append(variant(f"depth_{form}", weights, {}, {"model": ModelConfig(depth_form=form)},
+                                reuse_kitti_s1=main_k1, sav=False, position="br4"))
     for r in rows:
         r.pop("_kitti_s1", None)
-        for m in METRICS + EXTRA:
+        r.pop("_kitti_s2", None)
+        for m in METRICS + EXTRA + BAND_METRICS:
             r.setdefault(m, None)
 
     main_row = rows[0]
@@ -225,15 +277,24 @@ def main(argv=None) -> int:
                    (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in METRICS]
         goals.append({"metric": "pretrained beats random on every metric", "goal": "yes", "value": all(better),
                       "status": "met" if all(better) else "not met"})
+    by_seed = {}  # row -> metric -> its values over the seeds
+    for base in ["main"] + [f"position_{p}" for p in positions]:
+        group = [r for r in rows if r["run"] == base or r["run"] in {f"{base}_seed{s}" for s in seeds[1:]}]
+        by_seed[base] = {m: [r[m] for r in group if r[m] is not None] for m in METRICS[1:]}
     times["total_s"] = round(time.time() - t_start, 1)
-    result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times,
+    result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times, "seeds": by_seed,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
     Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     Path(a.json).write_text(json.dumps(result, indent=2, sort_keys=True) + "\n")
     fmt = lambda v: "-" if v is None else (f"{v:.3f}" if isinstance(v, float) else str(v))  # noqa: E731
     print_table([{k: fmt(v) for k, v in r.items()} for r in rows], ["run"] + METRICS + EXTRA)
     print()
+    print_table([{k: fmt(v) for k, v in r.items()} for r in rows if r.get("cars")], ["run"] + BAND_METRICS)
+    print()
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
+    if len(seeds) > 1:
+        print(f"\nover the seeds {', '.join(map(str, seeds))}:")
+        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()], ["run"] + METRICS[1:])
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
     return 0
 
