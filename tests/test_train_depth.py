@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from monobev_data.pipeline.format.tensors import annotation_arrays, front_focal
-from monobev_data.pipeline.geometry.fit import corner_offsets, projected_extent
+from monobev_data.pipeline.geometry.boxes import box_corners, projected_extent
 from monobev_data.pipeline.geometry.targets import encode_target, normalize_box
 from monobev_data.train.model import (DEPTH_FORMS, ModelConfig, decode_depth, encode_depth, stage2_loss_terms)
 
@@ -21,7 +21,7 @@ SIZE = (1242, 375)
 
 def _sample(location, hwl, ry, P=P2) -> dict:
     """A KITTI sample whose front box is the exact projection of its 3D box."""
-    corners = np.asarray(location) + corner_offsets(hwl, ry)
+    corners = box_corners(location, hwl, ry)
     box_px = projected_extent(np.reshape(P, (3, 4)), corners)
     return {"P2": P, "image_size": list(SIZE), "front_box": normalize_box(box_px, *SIZE),
             "target": encode_target(location, hwl, ry), "target_mask": [True] * 8}
