@@ -131,7 +131,10 @@ def test_stream_own_decode_rows(tmp_path):
         assert x["note"].startswith("stored as is: True; decoded by ")
         # the same bytes, another decoder: closer to our crops than any re-encode
         assert r["pixels"][name]["mean_abs"] < r["pixels"]["ours re-encoded, quality 95"]["mean_abs"]
-    assert 0 < r["pixels"]["ours re-encoded, quality 95"]["mean_abs"] < r["pixels"]["ours re-encoded, quality 75"]["mean_abs"]
+    if r["pixels"]:  # compared only where a peer decoded (optional packages: .[bench])
+        assert 0 < r["pixels"]["ours re-encoded, quality 95"]["mean_abs"] < r["pixels"]["ours re-encoded, quality 75"]["mean_abs"]
+    else:
+        assert all(rows[n].get("unavailable") for n in ("mds (own decode)", "litdata (own decode)"))
     table = run_all.summarize({"stream": r})
     said = {t["ratio_is"] for t in table}
     assert {f"ours/{n} samples/s" for n, x in rows.items() if n.endswith("(own decode)") and "ratio" in x} <= said
