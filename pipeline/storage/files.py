@@ -28,7 +28,7 @@ import stat
 import tempfile
 from collections.abc import Callable, Collection, Iterator
 from pathlib import Path
-from typing import BinaryIO
+from typing import BinaryIO, NoReturn
 
 CHUNK = 1 << 20
 # Caps of what one read takes into memory (docs/reliability.md): a whole input file (label,
@@ -131,16 +131,21 @@ def named(e: OSError, where: str) -> OSError:
     return type(e)(e.errno, e.strerror, where)
 
 
+def raise_named(e: OSError, where: str) -> NoReturn:
+    """Raise ``e`` :func:`named` ``where`` (chained to ``e`` where that made a new error)."""
+    n = named(e, where)
+    if n is e:
+        raise e
+    raise n from e
+
+
 @contextlib.contextmanager
 def naming_errors(where: str) -> Iterator[None]:
     """An OSError raised in the block, re-raised :func:`named` ``where``."""
     try:
         yield
     except OSError as e:
-        n = named(e, where)
-        if n is e:
-            raise
-        raise n from e
+        raise_named(e, where)
 
 
 @contextlib.contextmanager
@@ -227,11 +232,8 @@ class HashingWriter:
         self.size += len(b)
         try:
             return self._f.write(b)
-        except OSError as e:
-            n = named(e, self.where)
-            if n is e:
-                raise
-            raise n from e
+        except OSError as e:  # no context manager per write: this is the shard writer's hot path
+            raise_named(e, self.where)
 
     def tell(self) -> int:
         return self.size

@@ -41,13 +41,13 @@ def _filesystem_classes() -> list[type]:
     """Every fsspec filesystem class defined so far (each has its instance cache). Walked from
     the base class: fsspec's own registry of them (``spec._registered_classes``) exists only
     from 2026.9, and the project accepts older fsspec."""
-    seen, todo = [], [fsspec.AbstractFileSystem]
+    seen, todo = {fsspec.AbstractFileSystem}, [fsspec.AbstractFileSystem]
     while todo:
-        cls = todo.pop()
-        if cls not in seen:
-            seen.append(cls)
-            todo.extend(cls.__subclasses__())
-    return seen
+        for sub in todo.pop().__subclasses__():
+            if sub not in seen:
+                seen.add(sub)
+                todo.append(sub)
+    return list(seen)
 
 
 def _hold_inherited_clients() -> None:
