@@ -196,8 +196,9 @@ def test_learn_smoke(tmp_path):
                        "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
     assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "position_br4", "main_seed1",
-                                                "position_br4_seed1", "depth_box_height"]
-    assert len(data["seeds"]["main"]["depth_median_m"]) == len(data["seeds"]["position_br4"]["depth_median_m"]) == 2
+                                                "sav_pretrain_seed1", "position_br4_seed1", "depth_box_height"]
+    assert all(len(data["seeds"][b]["depth_median_m"]) == 2 for b in ("main", "sav_pretrain", "position_br4"))
+    assert len(data["seeds"]["sav_pretrain"]["kitti_top_hit_0.75"]) == 2
     for r in data["rows"]:
         assert set(learn.METRICS + learn.EXTRA + learn.BAND_METRICS) <= set(r)
         assert sum(r[f"cars_{b}"] for b in learn.BANDS) == r["cars"]  # every held-out Car in one band
@@ -208,6 +209,8 @@ def test_learn_smoke(tmp_path):
     assert not (runs / "position_br4-kitti-s2").exists()  # an eval of the main row's stage 2
     assert json.loads((runs / "main-kitti-s2" / "config.json").read_text())["model"]["position"] == "br3"  # learn's
     assert json.loads((runs / "main_seed1-kitti-s2" / "config.json").read_text())["seed"] == 1
+    seeded = json.loads((runs / "sav_pretrain_seed1-kitti-s1" / "config.json").read_text())
+    assert seeded["seed"] == 1 and seeded["init"].endswith("main-sav-s1/best.pt")  # the seed-0 SAV stage 1, shared
     assert json.loads((runs / "depth_box_height-kitti-s2" / "config.json").read_text())["model"]["depth_form"] == "box_height"
     tuned = json.loads((tmp_path / "l" / "runs" / "sav_pretrain-kitti-s1" / "config.json").read_text())
     assert tuned["init"].endswith("main-sav-s1/best.pt") and tuned["top_frame"] == "kitti_bev_80x100m"

@@ -18,7 +18,7 @@ centre of BR-3's top box), without training; ``depth_<form>`` rows train stage 2
 BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position
 that reads BR-4's Z for every object). Each KITTI row also has bev AP and the depth error by
 distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KITTI stages
-per training seed (BR-1 shared) and prints the spread. Writes ``OUT/learn.json``.
+(and the transfer's) per training seed (BR-1 and the SAV stage 1 shared) and prints the spread. Writes ``OUT/learn.json``.
 
 Default size: about 45 minutes on a 2-core CPU (the sum of the stage times of the README's
 run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s, plus two stage-2
@@ -137,7 +137,8 @@ def main(argv=None) -> int:
                     help="comma list of random, enc, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
                     "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; '' for none)")
     ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
-                    "its position_ rows): every seed after the first adds a row main_seedN (and position_X_seedN) "
+                    "its position_ and transfer rows): every seed after the first adds a row main_seedN (and "
+                    "position_X_seedN, sav_pretrain_seedN) "
                     "and the JSON's seeds the spread")
     ap.add_argument("--smoke", action="store_true", help="tiny sizes, for the tests")
     a = ap.parse_args(argv)
@@ -254,6 +255,9 @@ def main(argv=None) -> int:
     for seed in seeds[1:]:  # the main row's KITTI stages again (BR-1 and the data are shared), seeded anew
         r = variant(f"main_seed{seed}", weights, {"seed": seed}, {"seed": seed}, sav=False)
         rows.append(r)
+        if "transfer" in abl:  # and the transfer's, from the same SAV stage 1 (shared like BR-1)
+            rows.append(variant(f"sav_pretrain_seed{seed}", weights, {"seed": seed}, {"seed": seed}, sav=False,
+                                kitti_init=out / "runs" / "main-sav-s1"))
         for pos in positions:
             rows.append(variant(f"position_{pos}_seed{seed}", weights, {}, {}, reuse_kitti_s1=Path(r["_kitti_s1"]),
                                 reuse_kitti_s2=Path(r["_kitti_s2"]), sav=False, position=pos))
@@ -278,9 +282,9 @@ def main(argv=None) -> int:
         goals.append({"metric": "pretrained beats random on every metric", "goal": "yes", "value": all(better),
                       "status": "met" if all(better) else "not met"})
     by_seed = {}  # row -> metric -> its values over the seeds
-    for base in ["main"] + [f"position_{p}" for p in positions]:
+    for base in ["main"] + ["sav_pretrain"] * ("transfer" in abl) + [f"position_{p}" for p in positions]:
         group = [r for r in rows if r["run"] == base or r["run"] in {f"{base}_seed{s}" for s in seeds[1:]}]
-        by_seed[base] = {m: [r[m] for r in group if r[m] is not None] for m in METRICS[1:]}
+        by_seed[base] = {m: [r[m] for r in group if r.get(m) is not None] for m in METRICS[1:] + EXTRA}
     times["total_s"] = round(time.time() - t_start, 1)
     result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times, "seeds": by_seed,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
@@ -294,7 +298,7 @@ def main(argv=None) -> int:
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
     if len(seeds) > 1:
         print(f"\nover the seeds {', '.join(map(str, seeds))}:")
-        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()], ["run"] + METRICS[1:])
+        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()], ["run"] + METRICS[1:] + EXTRA)
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
     return 0
 
