@@ -176,7 +176,7 @@ def test_stage1_on_the_pretrained_backbone_then_predict_refuses_stage0(shards, b
                       image_size=32, batch_size=4, epochs=1))
     saved = json.loads((out / "config.json").read_text())
     assert saved["backbone"] == "resnet18"  # read from the weights file
-    assert saved["model"]["br3_input"] == "feat+enc" and saved["cache_features"] is True
+    assert saved["model"]["br3_input"] == saved["br3_input"] == "enc" and saved["cache_features"] is True  # learn's
     cache = json.loads((out / "features" / "train.json").read_text())
     assert cache["fingerprint"]["image_size"] == 32
     with pytest.raises(ValueError, match="stage-0"):

@@ -192,11 +192,12 @@ def test_synth_speed_smoke(capsys):
 def test_learn_smoke(tmp_path):
     """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
     learn = _load("learn")
-    assert learn.main(["--smoke", "--ablations", "random,transfer,position_br4,depth_box_height", "--seeds", "0,1",
+    assert learn.main(["--smoke", "--ablations", "random,br3,transfer,position_br4,depth_box_height", "--seeds", "0,1",
                        "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
-    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "position_br4", "main_seed1",
-                                                "sav_pretrain_seed1", "position_br4_seed1", "depth_box_height"]
+    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "br3_feat+enc", "position_br4",
+                                                "main_seed1", "sav_pretrain_seed1", "position_br4_seed1",
+                                                "depth_box_height"]
     assert all(len(data["seeds"][b]["depth_median_m"]) == 2 for b in ("main", "sav_pretrain", "position_br4"))
     assert len(data["seeds"]["sav_pretrain"]["kitti_top_hit_0.75"]) == 2
     for r in data["rows"]:
@@ -208,13 +209,19 @@ def test_learn_smoke(tmp_path):
     runs = tmp_path / "l" / "runs"
     assert not (runs / "position_br4-kitti-s2").exists()  # an eval of the main row's stage 2
     assert json.loads((runs / "main-kitti-s2" / "config.json").read_text())["model"]["position"] == "br3"  # learn's
+    for name, want in (("main", "enc"), ("br3_feat+enc", "feat+enc")):  # learn's BR-3 input, then the paper's
+        for part in ("sav-s1", "kitti-s1", "kitti-s2"):  # stage 2 keeps its --init's
+            assert json.loads((runs / f"{name}-{part}" / "config.json").read_text())["model"]["br3_input"] == want
     assert json.loads((runs / "main_seed1-kitti-s2" / "config.json").read_text())["seed"] == 1
     seeded = json.loads((runs / "sav_pretrain_seed1-kitti-s1" / "config.json").read_text())
     assert seeded["seed"] == 1 and seeded["init"].endswith("main-sav-s1/best.pt")  # the seed-0 SAV stage 1, shared
     assert json.loads((runs / "depth_box_height-kitti-s2" / "config.json").read_text())["model"]["depth_form"] == "box_height"
     tuned = json.loads((tmp_path / "l" / "runs" / "sav_pretrain-kitti-s1" / "config.json").read_text())
     assert tuned["init"].endswith("main-sav-s1/best.pt") and tuned["top_frame"] == "kitti_bev_80x100m"
-    assert [g["metric"] for g in data["goals"]][:5] == learn.METRICS
+    assert [g["metric"] for g in data["goals"]][:len(learn.METRICS)] == learn.METRICS
+    assert "sav_top_hit_0.75" in learn.METRICS and "sav_top_hit_0.75" not in data["seeds"]["main"]  # no SAV per seed
+    main = data["rows"][0]
+    assert 0 <= main["sav_top_hit_0.9"] <= main["sav_top_hit_0.75"] <= main["sav_top_hit_0.5"] <= 1
     assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
     assert data["seconds"]["total_s"] > 0
@@ -271,3 +278,21 @@ def test_remote_without_the_peers(monkeypatch):
     r = _load("remote_speed").main(["--frames", "4", "--shard-size", "8", "--workers", "1", "--latency-ms", "0", "--rounds", "1"])
     assert r["peers"] == [] and r["peer_rows"] == [] and all("not installed" in r["notes"][p] for p in ("litdata", "mds"))
     assert {x["loader"] for x in r["runs"]} == {"local", "s3 plain", "s3 prefetch", "s3 cached"}
+
+
+def test_top_ceiling_fits_each_input_and_refuses_bad_epochs(tmp_path, capsys):
+    """tools/bench/top_ceiling.py: one row per input, hit rates that are fractions; --epochs 0 refused."""
+    from builders import synth_shards
+
+    shards = synth_shards(tmp_path, 4, 1, sav_seed=5, kitti_seed=6)
+    ceiling = _load("top_ceiling")
+    assert ceiling.main([shards["sav"], shards["sav"], "--epochs", "2"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if "@0.75" in ln]
+    assert [r.split("  @")[0].strip() for r in rows] == list(ceiling.INPUTS)
+    for r in rows:
+        assert all(0 <= float(v.split()[1].rstrip("%")) <= 100 for v in r.split("@")[1:])
+    with pytest.raises(SystemExit):
+        ceiling.main([shards["sav"], shards["sav"], "--epochs", "0"])
+    assert "--epochs must be >= 1, got 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no SAV vehicle with a top box"):
+        ceiling.load(shards["kitti"])

@@ -49,9 +49,9 @@ def test_demo_end_to_end_small_and_says_where_it_ended(tmp_path):
     res = json.loads((tmp_path / "d/eval/kitti/results.json").read_text())
     assert res["stage"] == 2 and {"top", "aos", "bev", "3d"} <= {r["metric"] for r in res["rows"]}
     assert "pretraining BR-1" in r.output and "| yaw_deg |" in r.output and "| aos |" in r.output
-    # the stages ran on the pretrained BR-1 with the paper's BR-3 input
+    # the stages ran on the pretrained BR-1 with the learn recipe's BR-3 input
     s1 = json.loads((tmp_path / "d/runs/sav_stage1/config.json").read_text())
-    assert s1["backbone_weights"].endswith("backbone.pt") and s1["model"]["br3_input"] == "feat+enc"
+    assert s1["backbone_weights"].endswith("backbone.pt") and s1["model"]["br3_input"] == "enc"
     for p in (tmp_path / "d/pictures").iterdir():
         assert cv2.imread(str(p)) is not None
     # the SAV pair is `show`'s figure over the real (rendered) bird's-eye frame; predictions are blue

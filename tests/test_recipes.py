@@ -15,13 +15,16 @@ from monobev_data.train.options import read_recipe, recipe_keys, recipe_names
 # The recipes as train/trainer.py's RECIPES held them before they became files (and as
 # docs/training-results.md describes them): a run's values must not change.
 # position joined them later: BR-4's location (the paper's, what every run had), br3 in learn
-# since the bench-learn rows of issue 31.3.
+# since the bench-learn rows of issue 31.3; then br3_input: the paper's feat+enc (every run's
+# before), enc in learn since issue 31.4's rows.
 _PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
-              dropout=0.25, cache_features=False, standardize_features=False, position="br4")
+              dropout=0.25, cache_features=False, standardize_features=False, position="br4", br3_input="feat+enc")
 _HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
-              augment=False, dropout=0.0, cache_features=True, standardize_features=False, position="br3")
+              augment=False, dropout=0.0, cache_features=True, standardize_features=False, position="br3",
+              br3_input="enc")
 _BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
-                 augment=True, dropout=0.0, cache_features=False, standardize_features=False, position="br3")
+                 augment=True, dropout=0.0, cache_features=False, standardize_features=False, position="br3",
+                 br3_input="enc")
 BEFORE = {"learn": {0: {**_BACKBONE, "epochs": 30}, 1: {**_HEADS, "epochs": 60}, 2: {**_HEADS, "epochs": 40}},
           "paper": {0: {**_PAPER, "epochs": 30}, 1: {**_PAPER, "epochs": 400}, 2: {**_PAPER, "epochs": 120}}}
 
@@ -128,3 +131,17 @@ def test_the_position_is_the_recipes_and_paper_keeps_br4s():
     assert (old.position, old.model.position) == ("br4", "br4")
     with pytest.raises(ValueError, match=r"position 'top' is not one of \['br4', 'fit2d', 'br3'\]"):
         TrainConfig(**base, position="top")
+
+
+def test_br3_input_is_the_recipes_and_paper_keeps_feat_enc():
+    """learn's BR-3 sees the front box's encoding alone, paper's concat(feature, encoding);
+    --br3-input wins over both, and a config saved before it was a run option keeps its model's."""
+    base = dict(stage=1, data=["d"], backbone="resnet18")
+    assert TrainConfig(**base).model.br3_input == "enc"
+    assert TrainConfig(**base, recipe="paper").model.br3_input == "feat+enc"
+    assert TrainConfig(**base, br3_input="feat+enc").model.br3_input == "feat+enc"
+    old = TrainConfig(**base, model={"backbone": "resnet18", "br3_input": "feat+enc"})
+    assert (old.br3_input, old.model.br3_input) == ("feat+enc", "feat+enc")
+    assert TrainConfig(**base, model={"backbone": "resnet18"}).model.br3_input == "enc"  # nothing saved: the recipe's
+    with pytest.raises(ValueError, match=r"br3_input 'box' is not one of \['feat\+enc', 'enc'\]"):
+        TrainConfig(**base, br3_input="box")

@@ -41,8 +41,9 @@ def cfg(**kw) -> TrainConfig:
 @pytest.fixture(scope="module")
 def stage1_run(shards, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("s1") / "run"
+    # the paper's BR-3 input (learn's is enc): the features reach BR-3, and stage 2 must keep it
     train(cfg(data=[shards["sav"]], val_data=[shards["sav"]], out=str(out), cache_features=True,
-              standardize_features=True, epochs=15))
+              standardize_features=True, epochs=15, br3_input="feat+enc"))
     return out
 
 
@@ -124,6 +125,8 @@ def test_stage2_trains_only_br4_then_predict(stage1_run, shards, tmp_path):
     s1 = torch.load(ft / "best.pt", weights_only=True)["model"]
     s2 = torch.load(out / "last.pt", weights_only=True)
     assert s2["config"]["stage"] == 2 and s2["config"]["model"]["top_hidden"] == 128  # architecture from --init
+    # BR-3's input too, though this run's recipe (learn) says enc
+    assert s2["config"]["model"]["br3_input"] == s2["config"]["br3_input"] == "feat+enc"
     changed = {k.split(".")[0] for k, v in s2["model"].items() if not torch.equal(v, s1[k])}
     assert changed == {"target_head"}
     assert metrics(out)[-1]["stage"] == 2

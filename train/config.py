@@ -34,6 +34,8 @@ DEPTH_FORMS = ("linear", "log", "box_height")
 YAW_TARGETS = ("alpha", "rotation_y")
 OPTIMIZERS = ("sgd", "adamw")
 SCHEDULES = ("step", "cosine")
+BR3_HELP = ("What BR-3 sees: feat+enc (the paper's: BR-1's feature and BR-2's encoding of the front box) or enc "
+            "(BR-2's encoding alone).")
 POSITION_HELP = ("Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z), fit2d (the 3D box of BR-4's "
                  "size and yaw fitted to the 2D box, Deep3DBox) or br3 (x and z the centre of BR-3's bird's-eye box, "
                  "y BR-4's).")
@@ -54,11 +56,9 @@ class ModelConfig:
     target_layers: int = option(8, "BR-4 depth incl. the 8-d output layer (paper: 8).", min=1, stages=())
     # after every FC layer but a head's output layer (paper: 0.25); TrainConfig.dropout sets it for a run
     dropout: float = option(0.25, "Dropout.", stages=(), settable=False)
-    # "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding); "enc" (front box only) is
-    # an ablation: with a random BR-1 it was the only input that learned, a BR-1 pretrained
-    # by `train backbone` makes "feat+enc" learn (docs/training-results.md).
-    br3_input: str = option("feat+enc", "What BR-3 sees: feat+enc (paper) or enc (front box only; an ablation).",
-                            choices=BR3_INPUTS, stages=(1,))
+    # "feat+enc" is the paper's concat(BR-1 feature, BR-2 encoding); "enc" is the front box
+    # alone. TrainConfig.br3_input (a recipe's: enc in learn, feat+enc in paper) sets it for a run.
+    br3_input: str = option("feat+enc", BR3_HELP, choices=BR3_INPUTS, stages=(), settable=False)
     br4_input: str = option("feat+top", "What BR-4 sees (train/config.py, BR4_INPUTS).", choices=BR4_INPUTS,
                             stages=(2,))
     depth_loss_weight: float = option(0.1, "Weight of the depth-aware term of the stage-2 loss (0: off).", min=0.0,
@@ -146,6 +146,10 @@ class TrainConfig:
     # each key for every stage)
     position: str | None = option(None, POSITION_HELP + " Saved in the checkpoint for predict/eval.",
                                   choices=POSITIONS, recipe=True, stages=(2,))
+    # overrides model.br3_input; the front box alone places the top box better than with BR-1's
+    # feature here (docs/training-results.md, "Top-view boxes at IoU 0.75")
+    br3_input: str | None = option(None, BR3_HELP + " Stage 2 and a fine-tune take --init's.", choices=BR3_INPUTS,
+                                   recipe=True, stages=(1,))
     # overrides model.dropout
     dropout: float | None = option(None, "Dropout after every FC layer of BR-2..BR-4.", min=0.0, max=0.95,
                                    recipe=True, stages=(1, 2))
@@ -212,8 +216,9 @@ class TrainConfig:
 
     def __post_init__(self):
         if isinstance(self.model, dict):
-            if self.position is None and "position" in self.model:  # saved before position was a run option
-                self.position = self.model["position"]
+            for k in ("position", "br3_input"):  # saved before they were run options: the model's
+                if getattr(self, k) is None and k in self.model:
+                    setattr(self, k, self.model[k])
             self.model = ModelConfig.from_saved(self.model)
         self.data, self.val_data = [str(u) for u in self.data], [str(u) for u in self.val_data]
         if self.stage not in (0, 1, 2):
@@ -244,7 +249,8 @@ class TrainConfig:
             raise ValueError("stage 0 takes no --init (continue BR-1 from a file with --backbone-weights)")
         if self.standardize_features and not self.cache_features:
             raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
-        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout, position=self.position)
+        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout,
+                                         position=self.position, br3_input=self.br3_input)
 
     @property
     def every_epochs(self) -> int:

@@ -194,7 +194,7 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
                                  if f.metadata["stages"] == (2,)}}
         if cfg.model.br4_input != saved.br4_input:
             m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
-    resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"],
+    resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"], br3_input=m["br3_input"],
                                    backbone_weights=ck["config"]["backbone_weights"],
                                    image_size=ck["config"].get("image_size", 224),
                                    standardize_features=ck.get("feature_norm") is not None,

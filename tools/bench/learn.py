@@ -5,7 +5,8 @@ converts them, pretrains BR-1 (``train backbone``) on the training crops of both
 the paper's stages on top of it with every option at its default but data and output:
 stage 1 on SAV-format crops (held-out top-view hit rate), stage 1 then stage 2 on
 KITTI-format crops (held-out yaw error, AOS, depth error, bev AP). Ablation rows in the
-same run: random BR-1, BR-3 input ``enc`` (SAV stage 1), BR-4 regressing the other yaw
+same run: random BR-1, BR-3's other input (``br3``: the paper's ``feat+enc``; learn's is ``enc``,
+the front box alone), BR-4 regressing the other yaw
 reading (alpha: the default is the paper's rotation_y), the depth term off,
 the paper's recipe (on cached features: the paper streams images through BR-1 every step,
 which a CPU cannot afford; a frozen BR-1 makes them the same computation without
@@ -18,7 +19,8 @@ centre of BR-3's top box), without training; ``depth_<form>`` rows train stage 2
 BR-4's Z in another ``depth_form`` (log, box_height), evaluated at br4 (the only position
 that reads BR-4's Z for every object). Each KITTI row also has bev AP and the depth error by
 distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KITTI stages
-(and the transfer's) per training seed (BR-1 and the SAV stage 1 shared) and prints the spread. Writes ``OUT/learn.json``.
+(and the transfer's) per training seed (BR-1 and the SAV stage 1 shared) and prints the
+spread. Writes ``OUT/learn.json``.
 
 Default size: about 45 minutes on a 2-core CPU (the sum of the stage times of the README's
 run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s, plus two stage-2
@@ -39,11 +41,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import print_table, spread  # noqa: E402
 
-GOALS = {"sav_top_hit_0.5": (">=", 0.90), "yaw_median_deg": ("<=", 10.0), "aos_r40_moderate": (">=", 95.0),
-         "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
+GOALS = {"sav_top_hit_0.5": (">=", 0.90), "sav_top_hit_0.75": (">=", 0.75), "yaw_median_deg": ("<=", 10.0),
+         "aos_r40_moderate": (">=", 95.0), "depth_median_m": ("<=", 1.0), "bev_ap_0.5_r40_moderate": (">=", 40.0)}
 METRICS = list(GOALS)
-# no goal: what SAV pretraining changes in KITTI's top boxes (moderate, every class)
-EXTRA = ["kitti_top_hit_0.5", "kitti_top_hit_0.75"]
+KITTI_METRICS = [m for m in METRICS if not m.startswith("sav_")]  # what the seeds repeat
+# no goal: the SAV top boxes at 0.9 (the paper's third IoU); what SAV pretraining changes in
+# KITTI's top boxes (moderate, every class)
+EXTRA = ["sav_top_hit_0.9", "kitti_top_hit_0.5", "kitti_top_hit_0.75"]
 # no goal: Car bev AP@0.5 (R40, moderate) and depth error median by true depth (train/evaluate.py)
 BANDS = ("0-20", "20-40", "40+")
 BAND_METRICS = [f"{m}_{b}" for b in BANDS for m in ("bev_ap", "depth_m")]
@@ -70,10 +74,13 @@ def finished(run_dir: Path, cfg) -> bool:
     want = json.loads(json.dumps(asdict(cfg)))
     keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size",
             "seed"]
-    keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []  # stage 2 takes them from --init
+    # BR-3's input is stage 1's alone (stage 2 takes it from --init, stage 0 has no BR-3); the
+    # backbone, its weights and image size stage 2 takes from --init too
+    model_keys = ["yaw", "depth_loss_weight", "depth_form"] + (["br3_input"] if cfg.stage == 1 else [])
+    keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []
     default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
-        saved["model"].get(k, default[k]) == want["model"][k] for k in ("br3_input", "yaw", "depth_loss_weight", "depth_form"))
+        saved["model"].get(k, default[k]) == want["model"][k] for k in model_keys)
     return same and last["epoch"] == cfg.epochs - 1 and (run_dir / "best.pt").exists()
 
 
@@ -115,7 +122,7 @@ def top_hit(res: dict, iou: float, difficulty: str = "all"):
 
 
 def sav_metrics(res: dict) -> dict:
-    return {"sav_top_hit_0.5": top_hit(res, 0.5)}
+    return {f"sav_top_hit_{iou:g}": top_hit(res, iou) for iou in (0.5, 0.75, 0.9)}
 
 
 def main(argv=None) -> int:
@@ -132,9 +139,9 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,enc,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
+    ap.add_argument("--ablations", default="random,br3,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
                     "position_br4,depth_log,depth_box_height,depth_linear",
-                    help="comma list of random, enc, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
+                    help="comma list of random, br3, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
                     "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; '' for none)")
     ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
                     "its position_ and transfer rows): every seed after the first adds a row main_seedN (and "
@@ -227,9 +234,10 @@ def main(argv=None) -> int:
         rows.append(variant("sav_pretrain", weights, {}, {}, sav=False, kitti_init=out / "runs" / "main-sav-s1"))
     if "random" in abl:
         rows.append(variant("random_BR1", None, {}, {}))
-    if "enc" in abl:
-        # BR-3's input is a stage-1 question: measured on the SAV-format top boxes only
-        rows.append(variant("br3_enc", weights, {"model": ModelConfig(br3_input="enc")}, {}, kitti=False))
+    if "br3" in abl:
+        # BR-3's other input than learn's: both formats' top boxes, and KITTI's bev AP (position br3)
+        other = "feat+enc" if read_recipe("learn", TrainConfig)[1]["br3_input"] == "enc" else "enc"
+        rows.append(variant(f"br3_{other}", weights, {"br3_input": other}, {}))
     if "yaw" in abl:  # the other reading of BR-4's sin/cos than the default
         other = "alpha" if ModelConfig().yaw == "rotation_y" else "rotation_y"
         rows.append(variant(f"yaw_{other}", weights, {}, {"model": ModelConfig(yaw=other)}, reuse_kitti_s1=main_k1, sav=False))
@@ -284,7 +292,7 @@ def main(argv=None) -> int:
     by_seed = {}  # row -> metric -> its values over the seeds
     for base in ["main"] + ["sav_pretrain"] * ("transfer" in abl) + [f"position_{p}" for p in positions]:
         group = [r for r in rows if r["run"] == base or r["run"] in {f"{base}_seed{s}" for s in seeds[1:]}]
-        by_seed[base] = {m: [r[m] for r in group if r.get(m) is not None] for m in METRICS[1:] + EXTRA}
+        by_seed[base] = {m: [r[m] for r in group if r.get(m) is not None] for m in KITTI_METRICS + EXTRA[1:]}
     times["total_s"] = round(time.time() - t_start, 1)
     result = {"config": vars(a), "rows": rows, "goals": goals, "seconds": times, "seeds": by_seed,
               "machine": {"cpus": os.cpu_count(), "python": sys.version.split()[0]}}
@@ -298,7 +306,8 @@ def main(argv=None) -> int:
     print_table([{k: fmt(v) for k, v in g.items()} for g in goals], ["metric", "goal", "value", "status"])
     if len(seeds) > 1:
         print(f"\nover the seeds {', '.join(map(str, seeds))}:")
-        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()], ["run"] + METRICS[1:] + EXTRA)
+        print_table([{"run": b, **{m: spread(v) for m, v in ms.items()}} for b, ms in by_seed.items()],
+                    ["run"] + KITTI_METRICS + EXTRA[1:])
     print(f"\n{times['total_s']:.0f} s in all -> {a.json}")
     return 0
 
