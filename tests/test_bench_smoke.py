@@ -205,7 +205,7 @@ def test_learn_smoke(tmp_path):
         assert sum(r[f"cars_{b}"] for b in learn.BANDS) == r["cars"]  # every held-out Car in one band
         assert r["yaw_median_deg"] is not None and 0 <= r["yaw_median_deg"] <= 180
         assert 0 <= r["kitti_top_hit_0.5"] <= 1
-        assert r["run"] not in ("main", "random_BR1") or 0 <= r["sav_top_hit_0.5"] <= 1  # the rows with a SAV stage 1
+        assert r["run"] not in ("main", "br3_feat+enc") or 0 <= r["sav_top_hit_0.5"] <= 1  # the rows with a SAV stage 1
     runs = tmp_path / "l" / "runs"
     assert not (runs / "position_br4-kitti-s2").exists()  # an eval of the main row's stage 2
     assert json.loads((runs / "main-kitti-s2" / "config.json").read_text())["model"]["position"] == "br3"  # learn's
@@ -222,7 +222,10 @@ def test_learn_smoke(tmp_path):
     assert "sav_top_hit_0.75" in learn.METRICS and "sav_top_hit_0.75" not in data["seeds"]["main"]  # no SAV per seed
     main = data["rows"][0]
     assert 0 <= main["sav_top_hit_0.9"] <= main["sav_top_hit_0.75"] <= main["sav_top_hit_0.5"] <= 1
-    assert data["goals"][-1]["metric"] == "pretrained beats random on every metric"
+    # learn's BR-3 (enc) never reads BR-1: no SAV stage 1 on the random one, the KITTI metrics compared
+    assert data["goals"][-1]["metric"] == "pretrained beats random on every metric BR-1 reaches"
+    assert data["rows"][2]["run"] == "random_BR1" and data["rows"][2]["sav_top_hit_0.5"] is None
+    assert not (runs / "random_BR1-sav-s1").exists()
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
     assert data["seconds"]["total_s"] > 0
 

@@ -232,11 +232,14 @@ def main(argv=None) -> int:
         # the paper's path: the main row's SAV stage 1 fine-tuned on KITTI for as many KITTI epochs as
         # the main row's KITTI stage 1 (which starts from BR-1 alone), then the same stage 2
         rows.append(variant("sav_pretrain", weights, {}, {}, sav=False, kitti_init=out / "runs" / "main-sav-s1"))
+    # learn's BR-3 input; with enc BR-3 never reads BR-1, so a SAV stage 1 on a random BR-1
+    # would give the main row's top boxes again: not trained, not compared
+    br3_reads_br1 = read_recipe("learn", TrainConfig)[1]["br3_input"] != "enc"
     if "random" in abl:
-        rows.append(variant("random_BR1", None, {}, {}))
+        rows.append(variant("random_BR1", None, {}, {}, sav=br3_reads_br1))
     if "br3" in abl:
         # BR-3's other input than learn's: both formats' top boxes, and KITTI's bev AP (position br3)
-        other = "feat+enc" if read_recipe("learn", TrainConfig)[1]["br3_input"] == "enc" else "enc"
+        other = "enc" if br3_reads_br1 else "feat+enc"
         rows.append(variant(f"br3_{other}", weights, {"br3_input": other}, {}))
     if "yaw" in abl:  # the other reading of BR-4's sin/cos than the default
         other = "alpha" if ModelConfig().yaw == "rotation_y" else "rotation_y"
@@ -285,9 +288,11 @@ def main(argv=None) -> int:
              for m in METRICS]
     rnd = next((r for r in rows if r["run"] == "random_BR1"), None)
     if rnd is not None:
+        compared = METRICS if br3_reads_br1 else KITTI_METRICS
         better = [(main_row[m] is not None and rnd[m] is not None and
-                   (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in METRICS]
-        goals.append({"metric": "pretrained beats random on every metric", "goal": "yes", "value": all(better),
+                   (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in compared]
+        goals.append({"metric": "pretrained beats random on every metric" + ("" if br3_reads_br1 else " BR-1 reaches"),
+                      "goal": "yes", "value": all(better),
                       "status": "met" if all(better) else "not met"})
     by_seed = {}  # row -> metric -> its values over the seeds
     for base in ["main"] + ["sav_pretrain"] * ("transfer" in abl) + [f"position_{p}" for p in positions]:
