@@ -234,7 +234,8 @@ def main(argv=None) -> int:
         rows.append(variant("sav_pretrain", weights, {}, {}, sav=False, kitti_init=out / "runs" / "main-sav-s1"))
     # learn's BR-3 input; with enc BR-3 never reads BR-1, so a SAV stage 1 on a random BR-1
     # would give the main row's top boxes again: not trained, not compared
-    br3_reads_br1 = read_recipe("learn", TrainConfig)[1]["br3_input"] != "enc"
+    learn = read_recipe("learn", TrainConfig)  # {stage: its values}
+    br3_reads_br1 = learn[1]["br3_input"] != "enc"
     if "random" in abl:
         rows.append(variant("random_BR1", None, {}, {}, sav=br3_reads_br1))
     if "br3" in abl:
@@ -250,14 +251,13 @@ def main(argv=None) -> int:
         # the paper's recipe at the learn recipe's epoch counts (its 400 + 120 epochs would take
         # this run's whole budget; the lr step at epoch 100 then never comes)
         paper = {"recipe": "paper", "cache_features": True}
-        learn = read_recipe("learn", TrainConfig)
         rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
                             {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
     # issue 31, item 3: where depth comes from. position_*: the main row's stage 2 evaluated with
     # another location (fit2d: the one that fits its 3D box to the 2D box; br3: the centre of
     # BR-3's top box), no training; depth_*: stage 2 trained anew on the main row's stage 1 with
     # BR-4's Z in another form (log, box_height: scale-aware; linear: Eq. 1's)
-    default_position = read_recipe("learn", TrainConfig)[2]["position"]
+    default_position = learn[2]["position"]
     positions = [p for p in POSITIONS if f"position_{p}" in abl and p != default_position]
     for pos in positions:
         rows.append(variant(f"position_{pos}", weights, {}, {}, reuse_kitti_s1=main_k1, reuse_kitti_s2=main_k2,
