@@ -188,7 +188,7 @@ def test_stage1_on_the_pretrained_backbone_then_predict_refuses_stage0(shards, b
 def test_recipes_fill_only_unset_options():
     learn = TrainConfig(stage=1, data=["x"])
     assert (learn.optimizer, learn.schedule, learn.dropout, learn.cache_features, learn.grad_clip) == ("adamw", "cosine", 0.0, True, 1.0)
-    assert learn.model.dropout == 0.0 and not learn.standardize_features and learn.epochs == 60
+    assert learn.model.dropout == 0.0 and not learn.standardize_features and learn.epochs == 200
     paper = TrainConfig(stage=1, data=["x"], recipe="paper")
     assert (paper.optimizer, paper.lr, paper.schedule, paper.lr_step, paper.augment, paper.cache_features) == \
         ("sgd", 0.01, "step", 100, True, False)

@@ -192,10 +192,11 @@ def test_synth_speed_smoke(capsys):
 def test_learn_smoke(tmp_path):
     """`make bench-learn` at its tiny size: every stage runs, held-out metrics and goals are written."""
     learn = _load("learn")
-    assert learn.main(["--smoke", "--ablations", "random,br3,transfer,position_br4,depth_box_height", "--seeds", "0,1",
+    assert learn.main(["--smoke", "--ablations", "random,br3,br3_size,transfer,position_br4,depth_box_height",
+                       "--seeds", "0,1",
                        "--out", str(tmp_path / "l"), "--json", str(tmp_path / "learn.json")]) == 0
     data = json.loads((tmp_path / "learn.json").read_text())
-    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "br3_feat+enc", "position_br4",
+    assert [r["run"] for r in data["rows"]] == ["main", "sav_pretrain", "random_BR1", "br3_feat+enc", "br3_1024x8", "position_br4",
                                                 "main_seed1", "sav_pretrain_seed1", "position_br4_seed1",
                                                 "depth_box_height"]
     assert all(len(data["seeds"][b]["depth_median_m"]) == 2 for b in ("main", "sav_pretrain", "position_br4"))
@@ -212,6 +213,10 @@ def test_learn_smoke(tmp_path):
     for name, want in (("main", "enc"), ("br3_feat+enc", "feat+enc")):  # learn's BR-3 input, then the paper's
         for part in ("sav-s1", "kitti-s1", "kitti-s2"):  # stage 2 keeps its --init's
             assert json.loads((runs / f"{name}-{part}" / "config.json").read_text())["model"]["br3_input"] == want
+    for name, want in (("main", (256, 4)), ("br3_1024x8", (1024, 8))):  # learn's BR-3 size, then the paper's
+        for part in ("sav-s1", "kitti-s1", "kitti-s2"):
+            m = json.loads((runs / f"{name}-{part}" / "config.json").read_text())["model"]
+            assert (m["top_hidden"], m["top_layers"]) == want, (name, part)
     assert json.loads((runs / "main_seed1-kitti-s2" / "config.json").read_text())["seed"] == 1
     seeded = json.loads((runs / "sav_pretrain_seed1-kitti-s1" / "config.json").read_text())
     assert seeded["seed"] == 1 and seeded["init"].endswith("main-sav-s1/best.pt")  # the seed-0 SAV stage 1, shared
@@ -228,6 +233,30 @@ def test_learn_smoke(tmp_path):
     assert not (runs / "random_BR1-sav-s1").exists()
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()
     assert data["seconds"]["total_s"] > 0
+
+
+def test_learn_keeps_a_finished_run_only_while_its_init_is_older(tmp_path):
+    """A rerun of bench-learn keeps a finished run of the same config, but not one whose --init
+    was trained again since (a stage 2 on a retrained stage 1 reads the same config)."""
+    import os
+    from dataclasses import asdict
+
+    from monobev_data.train.trainer import TrainConfig
+
+    learn = _load("learn")
+    init, rd = tmp_path / "s1.pt", tmp_path / "s2"
+    init.write_bytes(b"stage 1")
+    cfg = TrainConfig(stage=2, data=["d"], out=str(rd), init=str(init), epochs=2)
+    rd.mkdir()
+    (rd / "config.json").write_text(json.dumps(asdict(cfg)))
+    (rd / "metrics.jsonl").write_text(json.dumps({"epoch": 1}) + "\n")
+    (rd / "best.pt").write_bytes(b"stage 2")
+    os.utime(init, (1000, 1000))
+    assert learn.finished(rd, cfg)
+    assert not learn.finished(rd, TrainConfig(stage=2, data=["d"], out=str(rd), init=str(init), epochs=3))
+    os.utime(init, None)  # the stage 1 trained again, after this stage 2
+    os.utime(rd / "best.pt", (2000, 2000))
+    assert not learn.finished(rd, cfg)
 
 
 def test_spread_gives_range_and_median():

@@ -16,16 +16,18 @@ from monobev_data.train.options import read_recipe, recipe_keys, recipe_names
 # docs/training-results.md describes them): a run's values must not change.
 # position joined them later: BR-4's location (the paper's, what every run had), br3 in learn
 # since the bench-learn rows of issue 31.3; then br3_input: the paper's feat+enc (every run's
-# before), enc in learn since issue 31.4's rows.
+# before), enc in learn since issue 31.4's rows; then BR-3's size: ModelConfig's 1024 x 8 (every
+# run's before), 256 x 4 in learn with 200 stage-1 epochs (60 before) since issue 31.4's KITTI seeds.
 _PAPER = dict(optimizer="sgd", lr=0.01, schedule="step", lr_step=100, weight_decay=0.0, grad_clip=0.0, augment=True,
-              dropout=0.25, cache_features=False, standardize_features=False, position="br4", br3_input="feat+enc")
+              dropout=0.25, cache_features=False, standardize_features=False, position="br4", br3_input="feat+enc",
+              top_hidden=1024, top_layers=8)
 _HEADS = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=1.0,
               augment=False, dropout=0.0, cache_features=True, standardize_features=False, position="br3",
-              br3_input="enc")
+              br3_input="enc", top_hidden=256, top_layers=4)
 _BACKBONE = dict(optimizer="adamw", lr=1e-3, schedule="cosine", lr_step=100, weight_decay=1e-4, grad_clip=0.0,
                  augment=True, dropout=0.0, cache_features=False, standardize_features=False, position="br3",
-                 br3_input="enc")
-BEFORE = {"learn": {0: {**_BACKBONE, "epochs": 30}, 1: {**_HEADS, "epochs": 60}, 2: {**_HEADS, "epochs": 40}},
+                 br3_input="enc", top_hidden=256, top_layers=4)
+BEFORE = {"learn": {0: {**_BACKBONE, "epochs": 30}, 1: {**_HEADS, "epochs": 200}, 2: {**_HEADS, "epochs": 40}},
           "paper": {0: {**_PAPER, "epochs": 30}, 1: {**_PAPER, "epochs": 400}, 2: {**_PAPER, "epochs": 120}}}
 
 runner = CliRunner()
@@ -145,3 +147,19 @@ def test_br3_input_is_the_recipes_and_paper_keeps_feat_enc():
     assert TrainConfig(**base, model={"backbone": "resnet18"}).model.br3_input == "enc"  # nothing saved: the recipe's
     with pytest.raises(ValueError, match=r"br3_input 'box' is not one of \['feat\+enc', 'enc'\]"):
         TrainConfig(**base, br3_input="box")
+
+
+def test_br3_size_is_the_recipes_and_paper_keeps_eight_layers():
+    """learn's BR-3 is 256 wide and 4 layers, paper's 1024 x 8; --set wins over both, and a
+    config saved before they were run options keeps its model's."""
+    base = dict(stage=1, data=["d"], backbone="resnet18")
+    size = lambda c: (c.top_hidden, c.top_layers, c.model.top_hidden, c.model.top_layers)  # noqa: E731
+    assert size(TrainConfig(**base)) == (256, 4, 256, 4)
+    assert size(TrainConfig(**base, recipe="paper")) == (1024, 8, 1024, 8)
+    assert size(TrainConfig(**base, recipe="paper", top_layers=3)) == (1024, 3, 1024, 3)
+    old = TrainConfig(**base, model={"backbone": "resnet18", "top_hidden": 1024, "top_layers": 8})
+    assert size(old) == (1024, 8, 1024, 8)
+    with pytest.raises(ValueError, match=r"^top_layers must be >= 1, got 0$"):
+        TrainConfig(**base, top_layers=0)
+    r = runner.invoke(app, ["train", "stage1", "--data", "d", "--out", "o", "--set", "top_hidden=wide"])
+    assert r.exit_code != 0 and "top_hidden takes an integer, got 'wide'" in r.output and "Traceback" not in r.output

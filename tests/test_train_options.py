@@ -95,7 +95,7 @@ def test_flag_help_and_bounds_come_from_the_field(train_group):
     for name in ("lr", "image_size", "cache_dir", "br3_input", "io_timeout"):
         f = {**options(TrainConfig), **options(ModelConfig)}[name]
         assert stage1[name].help.startswith(f.metadata["help"]), name
-    assert "Default: the recipe's (learn: 60; paper: 400)." in stage1["epochs"].help
+    assert "Default: the recipe's (learn: 200; paper: 400)." in stage1["epochs"].help
     stage2 = {p.name: p for p in train_group.commands["stage2"].params}
     assert "Default: the recipe's (learn: 40; paper: 120)." in stage2["epochs"].help
 
@@ -136,7 +136,7 @@ def test_set_on_the_command_line(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     c = seen[-1]
     assert (c.lr_gamma, c.model.top_hidden, c.batch_size, c.lr, c.workers, c.val_data) == (0.5, 64, 5, 0.3, 0, ["a", "b"])
-    assert c.epochs == 60  # the rest as the recipe has it
+    assert (c.epochs, c.model.top_layers) == (200, 4)  # the rest as the recipe has it
     for argv, line in [
         (["--lr", "0.1", "--set", "lr=0.3"], "lr is given twice: --lr and --set lr=..."),
         (["--set", "lrate=0.1"], "'lrate' is not an option --set can change; one of data,"),

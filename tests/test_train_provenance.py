@@ -25,11 +25,12 @@ from monobev_data.train.model import ModelConfig
 from monobev_data.train.predict import predict
 from monobev_data.train.trainer import TrainConfig, train
 
-SMALL = ModelConfig(backbone="resnet18", top_hidden=64, top_layers=3, target_hidden=64, target_layers=3, dropout=0.0)
+SMALL = ModelConfig(backbone="resnet18", target_hidden=64, target_layers=3, dropout=0.0)
 
 
 def cfg(**kw) -> TrainConfig:
-    base = dict(backbone="resnet18", model=SMALL, batch_size=4, lr=0.003, augment=False, seed=0, image_size=32,
+    base = dict(backbone="resnet18", model=SMALL, top_hidden=64, top_layers=3, batch_size=4, lr=0.003, augment=False,
+                seed=0, image_size=32,
                 cache_features=True, epochs=1)
     return TrainConfig(**{**base, **kw})
 

@@ -25,7 +25,7 @@ from monobev_data.train.trainer import TrainConfig, train
 pytestmark = pytest.mark.slow
 
 
-SMALL = ModelConfig(backbone="resnet18", top_hidden=128, target_hidden=128, dropout=0.0)  # memorise fast
+SMALL = ModelConfig(backbone="resnet18", target_hidden=128, dropout=0.0)  # memorise fast
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def shards(tmp_path_factory) -> dict[str, str]:
 
 
 def cfg(**kw) -> TrainConfig:
-    base = dict(backbone="resnet18", model=SMALL, batch_size=4, lr=0.003, augment=False, seed=0)
+    base = dict(backbone="resnet18", model=SMALL, top_hidden=128, batch_size=4, lr=0.003, augment=False, seed=0)
     return TrainConfig(**{**base, **kw})
 
 
@@ -43,7 +43,7 @@ def stage1_run(shards, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("s1") / "run"
     # the paper's BR-3 input (learn's is enc): the features reach BR-3, and stage 2 must keep it
     train(cfg(data=[shards["sav"]], val_data=[shards["sav"]], out=str(out), cache_features=True,
-              standardize_features=True, epochs=15, br3_input="feat+enc"))
+              standardize_features=True, epochs=15, br3_input="feat+enc", top_layers=8))
     return out
 
 
@@ -119,12 +119,18 @@ def test_resume_streaming_with_augmentation(shards, tmp_path):
 def test_stage2_trains_only_br4_then_predict(stage1_run, shards, tmp_path):
     out, ft = tmp_path / "s2", tmp_path / "ft"
     # the SAV stage 1 fine-tuned into KITTI's top-view frame first (the paper's path)
-    train(cfg(init=str(stage1_run / "best.pt"), data=[shards["kitti"]], out=str(ft), cache_features=True, epochs=1))
+    # BR-3's size left to the recipe (learn: 256 x 4): the fine-tune and stage 2 keep --init's 128 x 8
+    lean = dict(top_hidden=None, top_layers=None)
+    train(cfg(init=str(stage1_run / "best.pt"), data=[shards["kitti"]], out=str(ft), cache_features=True, epochs=1,
+              **lean))
     train(cfg(stage=2, init=str(ft / "best.pt"), data=[shards["kitti"]], out=str(out),
-              cache_features=True, epochs=2, model=ModelConfig()))
-    s1 = torch.load(ft / "best.pt", weights_only=True)["model"]
+              cache_features=True, epochs=2, model=ModelConfig(), **lean))
+    s1 = torch.load(ft / "best.pt", weights_only=True)
     s2 = torch.load(out / "last.pt", weights_only=True)
-    assert s2["config"]["stage"] == 2 and s2["config"]["model"]["top_hidden"] == 128  # architecture from --init
+    for c in (s1["config"], s2["config"]):  # architecture from --init
+        assert (c["top_hidden"], c["top_layers"], c["model"]["top_hidden"], c["model"]["top_layers"]) == (128, 8, 128, 8)
+    assert s2["config"]["stage"] == 2
+    s1 = s1["model"]
     # BR-3's input too, though this run's recipe (learn) says enc
     assert s2["config"]["model"]["br3_input"] == s2["config"]["br3_input"] == "feat+enc"
     changed = {k.split(".")[0] for k, v in s2["model"].items() if not torch.equal(v, s1[k])}

@@ -36,6 +36,8 @@ OPTIMIZERS = ("sgd", "adamw")
 SCHEDULES = ("step", "cosine")
 BR3_HELP = ("What BR-3 sees: feat+enc (the paper's: BR-1's feature and BR-2's encoding of the front box) or enc "
             "(BR-2's encoding alone).")
+TOP_HIDDEN_HELP = "BR-3 hidden width."
+TOP_LAYERS_HELP = "BR-3 depth incl. the 4-d output layer (paper: 8)."
 POSITION_HELP = ("Where a KITTI object's location comes from: br4 (BR-4's X, Y, Z), fit2d (the 3D box of BR-4's "
                  "size and yaw fitted to the 2D box, Deep3DBox) or br3 (x and z the centre of BR-3's bird's-eye box, "
                  "y BR-4's).")
@@ -49,9 +51,10 @@ class ModelConfig:
     backbone: str = option("resnet50", "BR-1.", choices=BACKBONES, stages=(), settable=False)
     box_hidden: int = option(256, "BR-2 width: all its FC layers, so its encoding (paper: 256).", min=1, stages=())
     box_layers: int = option(4, "BR-2 depth (paper: 4).", min=1, stages=())
-    # paper: unstated; 512 halves the heads' size
-    top_hidden: int = option(1024, "BR-3 hidden width.", min=1, stages=())
-    top_layers: int = option(8, "BR-3 depth incl. the 4-d output layer (paper: 8).", min=1, stages=())
+    # paper: 8 layers, width unstated. TrainConfig.top_hidden/top_layers (a recipe's: 256 x 4 in
+    # learn, 1024 x 8 in paper) set them for a run.
+    top_hidden: int = option(1024, TOP_HIDDEN_HELP, min=1, stages=(), settable=False)
+    top_layers: int = option(8, TOP_LAYERS_HELP, min=1, stages=(), settable=False)
     target_hidden: int = option(1024, "BR-4 hidden width.", min=1, stages=())
     target_layers: int = option(8, "BR-4 depth incl. the 8-d output layer (paper: 8).", min=1, stages=())
     # after every FC layer but a head's output layer (paper: 0.25); TrainConfig.dropout sets it for a run
@@ -150,6 +153,12 @@ class TrainConfig:
     # feature here (docs/training-results.md, "Top-view boxes at IoU 0.75")
     br3_input: str | None = option(None, BR3_HELP + " Stage 2 and a fine-tune take --init's.", choices=BR3_INPUTS,
                                    recipe=True, stages=(1,))
+    # override model.top_hidden/top_layers; 256 x 4 (learn) places the top box better at IoU 0.75
+    # and trains faster than 1024 x 8 (docs/training-results.md, "Top-view boxes at IoU 0.75")
+    top_hidden: int | None = option(None, TOP_HIDDEN_HELP + " Stage 2 and a fine-tune take --init's.", min=1,
+                                    recipe=True, stages=())
+    top_layers: int | None = option(None, TOP_LAYERS_HELP + " Stage 2 and a fine-tune take --init's.", min=1,
+                                    recipe=True, stages=())
     # overrides model.dropout
     dropout: float | None = option(None, "Dropout after every FC layer of BR-2..BR-4.", min=0.0, max=0.95,
                                    recipe=True, stages=(1, 2))
@@ -216,7 +225,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if isinstance(self.model, dict):
-            for k in ("position", "br3_input"):  # saved before they were run options: the model's
+            for k in ("position", "br3_input", "top_hidden", "top_layers"):  # saved before they were run options
                 if getattr(self, k) is None and k in self.model:
                     setattr(self, k, self.model[k])
             self.model = ModelConfig.from_saved(self.model)
@@ -250,7 +259,8 @@ class TrainConfig:
         if self.standardize_features and not self.cache_features:
             raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
         self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout,
-                                         position=self.position, br3_input=self.br3_input)
+                                         position=self.position, br3_input=self.br3_input,
+                                         top_hidden=self.top_hidden, top_layers=self.top_layers)
 
     @property
     def every_epochs(self) -> int:

@@ -194,7 +194,9 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
                                  if f.metadata["stages"] == (2,)}}
         if cfg.model.br4_input != saved.br4_input:
             m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
+    # BR-3 as --init built it (what its weights fit), whatever this run's recipe says
     resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"], br3_input=m["br3_input"],
+                                   top_hidden=m["top_hidden"], top_layers=m["top_layers"],
                                    backbone_weights=ck["config"]["backbone_weights"],
                                    image_size=ck["config"].get("image_size", 224),
                                    standardize_features=ck.get("feature_norm") is not None,

@@ -89,15 +89,15 @@ def pictures(out: Path, kitti_src: Path, kitti_shards: Path, sav_src: Path, sav_
 
 
 DEMO_IMAGE_SIZE = 64  # BR-1's input side in the demo: small enough to pretrain on 2 CPU cores in a minute
-DEMO_HEAD_WIDTH = 256  # BR-3/BR-4 hidden width: the defaults' 1024 make every checkpoint twice the size
+DEMO_HEAD_WIDTH = 256  # BR-4 hidden width: the default 1024 makes every checkpoint twice the size
 DEMO_SAV_SIZE = (960, 540)  # SAV-format frames at half SAV's size (bench-learn's): a quarter of the bytes
 KEEP = ("final", "all")  # checkpoints the demo leaves: kitti_stage2/best.pt only, or every run's best.pt
 
 
 def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int = 4, keep: str = "final") -> dict:
     """The bench-learn path at a tiny size: pretrain BR-1 on the demo's training crops (both
-    formats), then the paper's stages on top of it with the trainer's defaults (BR-3 sees
-    ``feat+enc``) but narrower heads, then `eval` on the held-out frames.
+    formats), then the paper's stages on top of it with the trainer's defaults (the learn
+    recipe) but a narrower BR-4 and ``epochs`` per stage, then `eval` on the held-out frames.
 
     Stage 1 on SAV (held-out SAV frames give the top-view hit rate), stage 1 and stage 2
     on KITTI train (its val split gives the KITTI metrics and the stage-2 errors). Every run
@@ -127,7 +127,7 @@ def train_and_evaluate(out: Path, epochs: int, echo=print, backbone_epochs: int 
                       out=str(runs / "backbone"), epochs=backbone_epochs, image_size=DEMO_IMAGE_SIZE, batch_size=16,
                       log_epochs=backbone_epochs, save_epochs=backbone_epochs, **quiet_runs))
     weights = str(runs / "backbone" / "backbone.pt")
-    heads = ModelConfig(top_hidden=DEMO_HEAD_WIDTH, target_hidden=DEMO_HEAD_WIDTH)
+    heads = ModelConfig(target_hidden=DEMO_HEAD_WIDTH)  # BR-3's size is the recipe's
     jobs = [
         ("sav_stage1", "stage 1 (SAV)", dict(stage=1, data=[str(out / "shards_sav")], backbone_weights=weights,
                                              image_size=DEMO_IMAGE_SIZE, val_data=[str(out / "shards_sav_val")], model=heads)),

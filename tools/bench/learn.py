@@ -6,7 +6,8 @@ the paper's stages on top of it with every option at its default but data and ou
 stage 1 on SAV-format crops (held-out top-view hit rate), stage 1 then stage 2 on
 KITTI-format crops (held-out yaw error, AOS, depth error, bev AP). Ablation rows in the
 same run: random BR-1, BR-3's other input (``br3``: the paper's ``feat+enc``; learn's is ``enc``,
-the front box alone), BR-4 regressing the other yaw
+the front box alone), BR-3 at the paper's size (``br3_size``: 8 layers 1024 wide for 60 epochs;
+learn's is 4 x 256 for 200; asked for, not in the default list), BR-4 regressing the other yaw
 reading (alpha: the default is the paper's rotation_y), the depth term off,
 the paper's recipe (on cached features: the paper streams images through BR-1 every step,
 which a CPU cannot afford; a frozen BR-1 makes them the same computation without
@@ -50,6 +51,9 @@ KITTI_METRICS = [m for m in METRICS if not m.startswith("sav_")]  # what the see
 EXTRA = ["sav_top_hit_0.9", "kitti_top_hit_0.5", "kitti_top_hit_0.75"]
 # no goal: Car bev AP@0.5 (R40, moderate) and depth error median by true depth (train/evaluate.py)
 BANDS = ("0-20", "20-40", "40+")
+# stage-1 epochs of the rows with the paper's 1024 x 8 BR-3 (paper_recipe, br3_size): learn's
+# count before its 256 x 4 BR-3 took 200; 200 of the wide one would add about 14 minutes
+WIDE_BR3_EPOCHS = 60
 BAND_METRICS = [f"{m}_{b}" for b in BANDS for m in ("bev_ap", "depth_m")]
 
 
@@ -76,12 +80,18 @@ def finished(run_dir: Path, cfg) -> bool:
             "seed"]
     # BR-3's input is stage 1's alone (stage 2 takes it from --init, stage 0 has no BR-3); the
     # backbone, its weights and image size stage 2 takes from --init too
-    model_keys = ["yaw", "depth_loss_weight", "depth_form"] + (["br3_input"] if cfg.stage == 1 else [])
+    model_keys = ["yaw", "depth_loss_weight", "depth_form"] + (["br3_input", "top_hidden", "top_layers"]
+                                                              if cfg.stage == 1 else [])
     keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []
     default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
         saved["model"].get(k, default[k]) == want["model"][k] for k in model_keys)
-    return same and last["epoch"] == cfg.epochs - 1 and (run_dir / "best.pt").exists()
+    best = run_dir / "best.pt"
+    if not (same and last["epoch"] == cfg.epochs - 1 and best.exists()):
+        return False
+    # a run started from a checkpoint trained again since (a changed default retrains a stage 1
+    # under the same name) is stale though its config reads the same
+    return not cfg.init or os.path.getmtime(cfg.init) <= os.path.getmtime(best)
 
 
 def kitti_metrics(res: dict, pred_dir: Path, val_shards: list[str]) -> dict:
@@ -141,8 +151,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--ablations", default="random,br3,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
                     "position_br4,depth_log,depth_box_height,depth_linear",
-                    help="comma list of random, br3, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
-                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; '' for none)")
+                    help="comma list of random, br3, br3_size, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
+                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; br3_size, "
+                    "the paper's BR-3 size for 60 epochs, is not in the default list: ~10 min more; '' for none)")
     ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
                     "its position_ and transfer rows): every seed after the first adds a row main_seedN (and "
                     "position_X_seedN, sav_pretrain_seedN) "
@@ -242,16 +253,22 @@ def main(argv=None) -> int:
         # BR-3's other input than learn's: both formats' top boxes, and KITTI's bev AP (position br3)
         other = "enc" if br3_reads_br1 else "feat+enc"
         rows.append(variant(f"br3_{other}", weights, {"br3_input": other}, {}))
+    if "br3_size" in abl:
+        # the paper's BR-3 (8 layers, 1024 wide here) in learn's stage 1 as it was before 256 x 4 for 200
+        paper = read_recipe("paper", TrainConfig)[1]
+        rows.append(variant(f"br3_{paper['top_hidden']}x{paper['top_layers']}", weights,
+                            {"top_hidden": paper["top_hidden"], "top_layers": paper["top_layers"],
+                             "epochs": a.stage1_epochs or WIDE_BR3_EPOCHS}, {}))
     if "yaw" in abl:  # the other reading of BR-4's sin/cos than the default
         other = "alpha" if ModelConfig().yaw == "rotation_y" else "rotation_y"
         rows.append(variant(f"yaw_{other}", weights, {}, {"model": ModelConfig(yaw=other)}, reuse_kitti_s1=main_k1, sav=False))
     if "no_depth" in abl:
         rows.append(variant("depth_term_off", weights, {}, {"model": ModelConfig(depth_loss_weight=0.0)}, reuse_kitti_s1=main_k1, sav=False))
     if "paper" in abl:
-        # the paper's recipe at the learn recipe's epoch counts (its 400 + 120 epochs would take
-        # this run's whole budget; the lr step at epoch 100 then never comes)
+        # the paper's recipe at short epoch counts (its 400 + 120 epochs would take this run's whole
+        # budget; the lr step at epoch 100 then never comes): stage 1 as br3_size's, stage 2 learn's
         paper = {"recipe": "paper", "cache_features": True}
-        rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or learn[1]["epochs"]},
+        rows.append(variant("paper_recipe", weights, {**paper, "epochs": a.stage1_epochs or WIDE_BR3_EPOCHS},
                             {**paper, "epochs": a.stage2_epochs or learn[2]["epochs"]}))
     # issue 31, item 3: where depth comes from. position_*: the main row's stage 2 evaluated with
     # another location (fit2d: the one that fits its 3D box to the 2D box; br3: the centre of
