@@ -116,6 +116,32 @@ def test_resume_streaming_with_augmentation(shards, tmp_path):
         assert torch.equal(v, kb["model"][k]), k
 
 
+def test_stage1_on_the_front_box_alone_never_runs_br1(shards, tmp_path, monkeypatch):
+    """br3_input enc: the cache holds annotations only (no crop decoded, BR-1 never run) and
+    trains BR-2/BR-3 to the same weights as a cache with BR-1's features (which BR-3 ignores);
+    then the stage-1 checkpoint still predicts from images and feeds a stage 2."""
+    from monobev_data.train import features as F
+
+    common = dict(data=[shards["kitti"]], val_data=[shards["kitti"]], cache_features=True, epochs=3, br3_input="enc")
+    train(cfg(out=str(tmp_path / "with"), standardize_features=True, **common))  # statistics need the features
+    real = F.model_features
+    monkeypatch.setattr(F, "model_features", lambda *a: pytest.fail("BR-1 ran for a stage 1 on the front box alone"))
+    train(cfg(out=str(tmp_path / "without"), **common))
+    monkeypatch.setattr(F, "model_features", real)
+    dims = {d: {F.read_feature_meta(p[: -len(".index.parquet")])["dim"]
+                for p in map(str, (tmp_path / d / "features").glob("*.index.parquet"))} for d in ("with", "without")}
+    assert dims == {"with": {512}, "without": {0}}
+    a, b = (torch.load(tmp_path / d / "last.pt", weights_only=True)["model"] for d in ("with", "without"))
+    for k in a:
+        if k.startswith(("box_encoder.", "top_head.")):
+            assert torch.equal(a[k], b[k]), k
+    summary = predict(tmp_path / "without" / "best.pt", [shards["kitti"]], tmp_path / "pred", batch_size=8)
+    assert summary["objects"] > 0 and summary["stage"] == 1
+    train(cfg(stage=2, init=str(tmp_path / "without" / "best.pt"), data=[shards["kitti"]], out=str(tmp_path / "s2"),
+              cache_features=True, epochs=1))
+    assert metrics(tmp_path / "s2")[-1]["stage"] == 2
+
+
 def test_stage2_trains_only_br4_then_predict(stage1_run, shards, tmp_path):
     out, ft = tmp_path / "s2", tmp_path / "ft"
     # the SAV stage 1 fine-tuned into KITTI's top-view frame first (the paper's path)

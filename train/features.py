@@ -40,7 +40,7 @@ from monobev_data.pipeline.format.stream import open_dataset
 from monobev_data.pipeline.format.tensors import annotation_arrays, collate
 from monobev_data.pipeline.storage.files import atomic_write, pretty_json, read_document, sha256_file
 
-from .batches import SampleTransform, stream_options
+from .batches import STREAM_FIELDS, SampleTransform, stream_options
 from .distributed import all_sum, barrier
 from .model import MonoBEVNet
 
@@ -183,8 +183,11 @@ def backbone_fingerprint(model: MonoBEVNet) -> str:
 
 def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list[str],
                         split: str | None, name: str, views: int, rank: int, world: int,
-                        rows_per_shard: int = 4096, records: list[dict] = ()) -> list[str]:
+                        rows_per_shard: int = 4096, records: list[dict] = (), features: bool = True) -> list[str]:
     """Extract BR-1 features of every crop (``views`` views each) into RUN_DIR/features/NAME-*.
+
+    ``features=False`` (a stage 1 whose BR-3 reads the front box alone, views un-augmented):
+    the annotations only, features of width 0; no crop is read or decoded, BR-1 never runs.
 
     Each rank extracts the share of shards its stream owns; rank 0 then writes
     ``NAME.json`` (the commit point: fingerprint and shard list). An existing cache with the
@@ -196,7 +199,8 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
     marker = folder / f"{name}.json"
     fingerprint = {"version": CACHE_VERSION, "backbone": cfg.model.backbone, "weights": backbone_fingerprint(model),
                    "data": [r["digest"] for r in records], "split": split, "views": views, "seed": cfg.seed,
-                   "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p, "image_size": cfg.image_size}
+                   "augment": cfg.augment and views > 1, "augment_p": cfg.augment_p, "image_size": cfg.image_size,
+                   "features": features}
     if marker.exists():
         try:
             done = read_document(marker.read_bytes(), str(marker), versions=(CACHE_VERSION,))
@@ -215,8 +219,10 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
             os.remove(old)
     barrier()
     t0 = time.time()
+    assert features or not (cfg.augment and views > 1), "an augmented view changes the annotation with the crop"
     tf = SampleTransform(cfg.seed, cfg.augment and views > 1, cfg.augment_p, keep_ann=True, image_size=cfg.image_size)
-    ds = open_dataset(urls, split=split, transform=tf, images=("front",), version=[r["version"] for r in records],
+    ds = open_dataset(urls, split=split, transform=tf if features else annotation_only,
+                      images=("front",) if features else (), version=[r["version"] for r in records],
                       **stream_options(cfg))
     n_rows = 0
     for view in range(views):
@@ -231,7 +237,8 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
             if not buf["keys"]:
                 return
             feats = torch.cat(buf["feats"])
-            dtype = "float16" if float(feats.abs().max()) < 6e4 else "float32"  # random-init features can be huge
+            # random-init features can be huge
+            dtype = "float16" if not feats.numel() or float(feats.abs().max()) < 6e4 else "float32"
             write_feature_shard(folder / f"{name}-r{rank:03d}-v{view:02d}-{part:05d}", buf["keys"], feats,
                                 buf["anns"], views=[view] * len(buf["keys"]), dtype=dtype, meta=fingerprint)
             part += 1
@@ -239,7 +246,8 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
                 v.clear()
 
         for batch in loader:
-            buf["feats"].append(model_features(model, batch["image"].to(device)))
+            buf["feats"].append(model_features(model, batch["image"].to(device)) if features
+                                else torch.zeros(len(batch["__key__"]), 0))
             buf["keys"] += batch["__key__"]
             buf["anns"] += batch["ann"]
             n_rows += len(batch["__key__"])
@@ -257,6 +265,12 @@ def build_feature_cache(cfg, model: MonoBEVNet, device: torch.device, urls: list
               flush=True)
     barrier()
     return prefixes
+
+
+def annotation_only(item: dict) -> dict:
+    """A stream item read without images -> its annotation and the stream's fields (the
+    feature cache of a stage 1 that needs no BR-1 features)."""
+    return {"ann": item["json"], **{k: item[k] for k in STREAM_FIELDS}}
 
 
 def model_features(model: MonoBEVNet, images: torch.Tensor) -> torch.Tensor:

@@ -287,15 +287,20 @@ def make_data(run: Run):
     if not cfg.cache_features:
         return (StreamBatches(cfg, cfg.data, cfg.split, run.world, True, tv),
                 StreamBatches(cfg, cfg.val_data, cfg.val_split, run.world, False, vv) if cfg.val_data else None)
+    # a stage 1 whose BR-3 reads the front box alone needs no BR-1 feature, unless augmented
+    # views (their flips change the annotation with the crop) or standardisation statistics
+    # (saved for stage 2) are asked for
+    feats = cfg.stage == 2 or "feat" in run.model.br3_parts or (cfg.augment and cfg.views > 1) \
+        or cfg.standardize_features
     prefixes = build_feature_cache(cfg, run.model, run.device, cfg.data, cfg.split, "train", cfg.views, run.rank, run.world,
-                                   records=cfg.datasets["train"])
+                                   records=cfg.datasets["train"], features=feats)
     train_data = CachedBatches(prefixes, cfg, run.rank, run.world, True, None)
     if cfg.standardize_features and run.feature_norm is None:
         run.feature_norm = feature_stats(train_data.features.float())
     val_data = None
     if cfg.val_data:
         vp = build_feature_cache(cfg, run.model, run.device, cfg.val_data, cfg.val_split, "val", 1, run.rank, run.world,
-                                 records=cfg.datasets["val"])
+                                 records=cfg.datasets["val"], features=feats)
         val_data = CachedBatches(vp, cfg, run.rank, run.world, False, None)
     return train_data, val_data
 
@@ -307,8 +312,10 @@ def forward(run: Run, module: torch.nn.Module, batch: dict) -> tuple[dict, dict]
         b = {k: v.to(run.device) for k, v in batch.items() if isinstance(v, torch.Tensor) and k != "image"}
         return module(batch["image"].to(run.device)), b
     feat = batch.get("features")
-    feat = model_features(run.model, batch["image"].to(run.device)) if feat is None else feat.to(run.device)
     b = {k: v.to(run.device) for k, v in batch.items() if isinstance(v, torch.Tensor) and k not in ("image", "features")}
+    if feat is not None and feat.shape[-1] == 0:  # a cache without features: BR-3 reads the front box alone
+        return module(front_box=b["front_box"]), b
+    feat = model_features(run.model, batch["image"].to(run.device)) if feat is None else feat.to(run.device)
     return module(front_box=b["front_box"], features=normalize_features(feat, run.feature_norm)), b
 
 
