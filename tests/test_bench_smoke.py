@@ -228,7 +228,8 @@ def test_learn_smoke(tmp_path):
     main = data["rows"][0]
     assert 0 <= main["sav_top_hit_0.9"] <= main["sav_top_hit_0.75"] <= main["sav_top_hit_0.5"] <= 1
     # learn's BR-3 (enc) never reads BR-1: no SAV stage 1 on the random one, the KITTI metrics compared
-    assert data["goals"][-1]["metric"] == "pretrained beats random on every metric BR-1 reaches"
+    assert data["goals"][-1]["metric"] == ("pretrained beats random on every metric BR-1 reaches (yaw_median_deg, "
+                                           "aos_r40_moderate, bev_ap_0.5_r40_moderate)")  # depth: BR-3's (position br3)
     assert data["rows"][2]["run"] == "random_BR1" and data["rows"][2]["sav_top_hit_0.5"] is None
     assert not (runs / "random_BR1-sav-s1").exists()
     assert (tmp_path / "l" / "runs" / "backbone" / "backbone.pt").is_file()

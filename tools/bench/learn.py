@@ -23,9 +23,8 @@ distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KIT
 (and the transfer's) per training seed (BR-1 and the SAV stage 1 shared) and prints the
 spread. Writes ``OUT/learn.json``.
 
-Default size: about 45 minutes on a 2-core CPU (the sum of the stage times of the README's
-run: BR-1 pretraining 313 s, the main rows ~450 s, the ablations 1453 s, plus two stage-2
-rows of issue 31.3). A GPU run would use ``--kitti-frames 3000
+Default size: about 55 minutes on a 2-core CPU (2026-12-24: 3,174 s for every row but BR-1's
+pretraining, 313 s, partly beside a test run; docs/training-results.md). A GPU run would use ``--kitti-frames 3000
 --sav-frames 3000 --image-size 224 --backbone-epochs 30 --backbone resnet50`` (hours on
 CPU). ``--smoke`` is the tiny size the tests run.
 """
@@ -305,10 +304,13 @@ def main(argv=None) -> int:
              for m in METRICS]
     rnd = next((r for r in rows if r["run"] == "random_BR1"), None)
     if rnd is not None:
-        compared = METRICS if br3_reads_br1 else KITTI_METRICS
+        # with enc BR-3's top box does not depend on BR-1, nor then (position br3) a car's depth
+        compared = METRICS if br3_reads_br1 else [m for m in KITTI_METRICS if not (
+            m == "depth_median_m" and learn[2]["position"] == "br3")]
         better = [(main_row[m] is not None and rnd[m] is not None and
                    (main_row[m] > rnd[m] if GOALS[m][0] == ">=" else main_row[m] < rnd[m])) for m in compared]
-        goals.append({"metric": "pretrained beats random on every metric" + ("" if br3_reads_br1 else " BR-1 reaches"),
+        goals.append({"metric": "pretrained beats random on every metric" + (
+                          "" if br3_reads_br1 else f" BR-1 reaches ({', '.join(compared)})"),
                       "goal": "yes", "value": all(better),
                       "status": "met" if all(better) else "not met"})
     by_seed = {}  # row -> metric -> its values over the seeds
