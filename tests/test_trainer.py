@@ -116,6 +116,17 @@ def test_resume_streaming_with_augmentation(shards, tmp_path):
         assert torch.equal(v, kb["model"][k]), k
 
 
+def test_resume_with_another_br3_is_refused_naming_both_values(shards, tmp_path):
+    """A run started under another BR-3 size (a recipe changed since) resumes only with the
+    saved values: last.pt's weights fit them."""
+    run = dict(data=[shards["sav"]], out=str(tmp_path / "r"), cache_features=True, epochs=2)
+    train(cfg(max_steps=1, top_layers=3, **run))
+    with pytest.raises(ValueError, match=r"--resume with other settings than .*last\.pt: top_layers \(saved 3, now 4\)$"):
+        train(cfg(resume=True, **run))
+    train(cfg(resume=True, top_layers=3, **run))
+    assert metrics(tmp_path / "r")[-1]["epoch"] == 1
+
+
 def test_stage1_on_the_front_box_alone_never_runs_br1(shards, tmp_path, monkeypatch):
     """br3_input enc: the cache holds annotations only (no crop decoded, BR-1 never run) and
     trains BR-2/BR-3 to the same weights as a cache with BR-1's features (which BR-3 ignores);

@@ -69,7 +69,8 @@ from .model import RANDOM_INIT_WARNING, MonoBEVNet, load_backbone_weights, stage
 RESUME_VERSION = 1
 # settings a --resume must share with the run it continues
 RESUME_KEYS = ("stage", "data", "split", "batch_size", "seed", "backbone", "cache_features", "views", "augment",
-               "standardize_features", "image_size", "recipe", "optimizer", "schedule")
+               "standardize_features", "image_size", "recipe", "optimizer", "schedule",
+               "br3_input", "top_hidden", "top_layers")  # BR-3's architecture: what last.pt's weights fit
 
 @dataclass
 class Progress:
@@ -260,8 +261,9 @@ def restore(run: Run, resume: bool, ck: dict | None) -> Progress:
     if "recipe" not in ck["config"]:  # its optimiser and schedule were SGD/step whatever the options said
         raise ValueError(f"--resume: {path} has no recipe (its optimiser and schedule cannot be restored); start that run afresh")
     saved = TrainConfig(**ck["config"])
-    changed = [k for k in RESUME_KEYS if getattr(saved, k) != getattr(run.cfg, k)]
-    if changed:
+    changed = [f"{k} (saved {getattr(saved, k)!r}, now {getattr(run.cfg, k)!r})" for k in RESUME_KEYS
+               if getattr(saved, k) != getattr(run.cfg, k)]
+    if changed:  # e.g. a run started before a recipe changed: --set the saved values to resume it
         raise ValueError(f"--resume with other settings than {path}: {', '.join(changed)}")
     r = ck["resume"]
     if r.get("version") != RESUME_VERSION:
