@@ -35,7 +35,7 @@ bench-scale: $(STAMP)
 	mkdir -p bench_out
 	$(PY) tools/bench/convert_scale.py --json bench_out/scale.json
 
-# does the model learn from pixels? BR-1 pretraining, both stages, held-out metrics: ~45 min on 2 cores (the paper recipe row: learn.py --ablations)
+# does the model learn from pixels? BR-1 pretraining, both stages, held-out metrics: ~30 min on 2 cores
 bench-learn: $(STAMP)
 	mkdir -p bench_out
 	$(PY) tools/bench/learn.py --out bench_out/learn --json bench_out/learn.json

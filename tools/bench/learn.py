@@ -9,9 +9,9 @@ same run: random BR-1, BR-3's other input (``br3``: the paper's ``feat+enc``; le
 the front box alone), BR-3 at the paper's size (``br3_size``: 8 layers 1024 wide for 60 epochs;
 learn's is 4 x 256 for 200; asked for, not in the default list), BR-4 regressing the other yaw
 reading (alpha: the default is the paper's rotation_y), the depth term off,
-the paper's recipe (``paper``, asked for, not in the default list: on cached features, as the
-paper streams images through BR-1 every step, which a CPU cannot afford; a frozen BR-1 makes
-them the same computation without augmentation), and the paper's transfer (``sav_pretrain``: the SAV stage 1 fine-tuned on
+the paper's recipe (on cached features: the paper streams images through BR-1 every step,
+which a CPU cannot afford; a frozen BR-1 makes them the same computation without
+augmentation), and the paper's transfer (``sav_pretrain``: the SAV stage 1 fine-tuned on
 KITTI with ``train stage1 --init`` for as many KITTI epochs as the main row's KITTI stage 1,
 then stage 2; the main row is KITTI alone). Where a Car's position comes from (issue 31.3):
 ``position_<p>`` rows evaluate the main row's stage 2 at another ``--position`` than its
@@ -23,9 +23,9 @@ distance band (0-20, 20-40, 40+ m). ``--seeds 0,1,2`` repeats the main row's KIT
 (and the transfer's) per training seed (BR-1 and the SAV stage 1 shared) and prints the
 spread. Writes ``OUT/learn.json``.
 
-Default size: about 45 minutes on a 2-core CPU (2026-12-24: 3,174 s for every row then in the
-default list but BR-1's pretraining, 313 s, partly beside a test run; the paper row, 709 s of it,
-has been asked for since; docs/training-results.md). A GPU run would use ``--kitti-frames 3000
+Default size: about 30 minutes on a 2-core CPU with nothing else running (2026-12-24: every
+row but BR-1's pretraining 1,160 s, the paper row 342 s more; BR-1 313 s when it was trained;
+docs/training-results.md). A GPU run would use ``--kitti-frames 3000
 --sav-frames 3000 --image-size 224 --backbone-epochs 30 --backbone resnet50`` (hours on
 CPU). ``--smoke`` is the tiny size the tests run.
 """
@@ -149,12 +149,11 @@ def main(argv=None) -> int:
     ap.add_argument("--stage2-epochs", type=int, default=None, help="default: the recipe's")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--ablations", default="random,br3,yaw,no_depth,transfer,position_fit2d,position_br3,"
+    ap.add_argument("--ablations", default="random,br3,yaw,no_depth,paper,transfer,position_fit2d,position_br3,"
                     "position_br4,depth_log,depth_box_height,depth_linear",
                     help="comma list of random, br3, br3_size, yaw, no_depth, paper, transfer, position_{br4,fit2d,br3}, "
-                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; not in "
-                    "the default list: paper, the paper's recipe, ~12 min, and br3_size, the paper's BR-3 size for 60 "
-                    "epochs, ~10 min; '' for none)")
+                    "depth_{linear,log,box_height} (the default's position_ and depth_ rows are the main row; br3_size, "
+                    "the paper's BR-3 size for 60 epochs, is not in the default list; '' for none)")
     ap.add_argument("--seeds", default="0", help="comma list of training seeds of the main row's KITTI stages (and of "
                     "its position_ and transfer rows): every seed after the first adds a row main_seedN (and "
                     "position_X_seedN, sav_pretrain_seedN) "
