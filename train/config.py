@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from monobev_data.pipeline.defaults import DEFAULT_IO_TIMEOUT_S, IO_TIMEOUT_HELP
 
-from .options import ALL_STAGES, check_fields, option, read_recipe, recipe_keys, recipe_path
+from .options import ALL_STAGES, check_fields, option, options, read_recipe, recipe_keys, recipe_path
 
 # Feature width D of each supported BR-1 backbone (after global average pooling).
 BACKBONES = {"resnet18": 512, "resnet34": 512, "resnet50": 2048, "resnet101": 2048, "resnet152": 2048}
@@ -225,7 +225,7 @@ class TrainConfig:
 
     def __post_init__(self):
         if isinstance(self.model, dict):
-            for k in ("position", "br3_input", "top_hidden", "top_layers"):  # saved before they were run options
+            for k in RUN_MODEL_KEYS:  # left unset (saved before it was a run option): the model's
                 if getattr(self, k) is None and k in self.model:
                     setattr(self, k, self.model[k])
             self.model = ModelConfig.from_saved(self.model)
@@ -258,12 +258,17 @@ class TrainConfig:
             raise ValueError("stage 0 takes no --init (continue BR-1 from a file with --backbone-weights)")
         if self.standardize_features and not self.cache_features:
             raise ValueError("standardize_features needs cache_features (its statistics come from the cache)")
-        self.model = dataclasses.replace(self.model, backbone=self.backbone, dropout=self.dropout,
-                                         position=self.position, br3_input=self.br3_input,
-                                         top_hidden=self.top_hidden, top_layers=self.top_layers)
+        self.model = dataclasses.replace(self.model, **{k: getattr(self, k) for k in RUN_MODEL_KEYS})
 
     @property
     def every_epochs(self) -> int:
         """Epochs between epoch-end checkpoints (``save_epochs``, or ~20 per run)."""
         return self.save_epochs or max(1, self.epochs // 20)
 
+
+# The ModelConfig fields a run sets: TrainConfig's option of the same name overrides the model's
+# (backbone, dropout, position, br3_input, top_hidden, top_layers).
+RUN_MODEL_KEYS = tuple(k for k in options(TrainConfig) if k in options(ModelConfig))
+# BR-3's architecture among them: stage 2 and a fine-tune take --init's, --resume last.pt's.
+BR3_KEYS = ("br3_input", "top_hidden", "top_layers")
+assert set(BR3_KEYS) <= set(RUN_MODEL_KEYS)

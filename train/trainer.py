@@ -62,15 +62,14 @@ from .checkpoint import load_checkpoint, save_checkpoint
 from .backbone import BackboneNet, backbone_loss, resnet_state
 from .features import CachedBatches, build_feature_cache, feature_stats, model_features, normalize_features
 from .provenance import check_frame, data_records, frame_of, label_of, versions_for
-from .config import ModelConfig, TrainConfig
+from .config import BR3_KEYS, ModelConfig, TrainConfig
 from .options import options
 from .model import RANDOM_INIT_WARNING, MonoBEVNet, load_backbone_weights, stage1_loss, stage2_loss
 
 RESUME_VERSION = 1
-# settings a --resume must share with the run it continues
+# settings a --resume must share with the run it continues (BR-3's: what last.pt's weights fit)
 RESUME_KEYS = ("stage", "data", "split", "batch_size", "seed", "backbone", "cache_features", "views", "augment",
-               "standardize_features", "image_size", "recipe", "optimizer", "schedule",
-               "br3_input", "top_hidden", "top_layers")  # BR-3's architecture: what last.pt's weights fit
+               "standardize_features", "image_size", "recipe", "optimizer", "schedule") + BR3_KEYS
 
 @dataclass
 class Progress:
@@ -196,8 +195,7 @@ def resolve_config(cfg: TrainConfig) -> tuple[TrainConfig, dict | None]:
         if cfg.model.br4_input != saved.br4_input:
             m["target_hidden"], m["target_layers"] = cfg.model.target_hidden, cfg.model.target_layers
     # BR-3 as --init built it (what its weights fit), whatever this run's recipe says
-    resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"], br3_input=m["br3_input"],
-                                   top_hidden=m["top_hidden"], top_layers=m["top_layers"],
+    resolved = dataclasses.replace(cfg, model=ModelConfig(**m), backbone=m["backbone"], **{k: m[k] for k in BR3_KEYS},
                                    backbone_weights=ck["config"]["backbone_weights"],
                                    image_size=ck["config"].get("image_size", 224),
                                    standardize_features=ck.get("feature_norm") is not None,

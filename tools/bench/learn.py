@@ -73,15 +73,15 @@ def finished(run_dir: Path, cfg) -> bool:
         return False
     from dataclasses import asdict
 
+    from monobev_data.train.config import BR3_KEYS
     from monobev_data.train.model import ModelConfig
 
     want = json.loads(json.dumps(asdict(cfg)))
     keys = ["stage", "data", "split", "epochs", "recipe", "init", "optimizer", "dropout", "cache_features", "batch_size",
             "seed"]
-    # BR-3's input is stage 1's alone (stage 2 takes it from --init, stage 0 has no BR-3); the
+    # BR-3's architecture is stage 1's alone (stage 2 takes it from --init, stage 0 has no BR-3); the
     # backbone, its weights and image size stage 2 takes from --init too
-    model_keys = ["yaw", "depth_loss_weight", "depth_form"] + (["br3_input", "top_hidden", "top_layers"]
-                                                              if cfg.stage == 1 else [])
+    model_keys = ["yaw", "depth_loss_weight", "depth_form"] + (list(BR3_KEYS) if cfg.stage == 1 else [])
     keys += ["backbone_weights", "image_size", "backbone"] if cfg.stage < 2 else []
     default = asdict(ModelConfig())  # what a run saved before an option existed trained with
     same = all(saved.get(k) == want[k] for k in keys) and all(
