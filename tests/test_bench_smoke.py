@@ -295,6 +295,8 @@ def test_remote_rows(bench):
     cached2 = [x for x in r["runs"] if x["loader"] == "s3 cached" and x["epoch"] == 2]
     assert cached2 and cached2[0]["requests_per_shard"] == 0  # epoch 2 from the cache: nothing downloaded
     assert all(_positive(x["samples_per_s"]) for x in r["runs"]) and all(x["samples"] == r["runs"][0]["samples"] for x in r["runs"])
+    assert all(_positive(x["workers_cpu_ms_per_sample"]) for x in r["runs"])
+    assert all(_positive(x["workers CPU/sample s3/local"]) for x in r["rows"])
     # the peers (optional packages, .[bench]): rows for those installed, a note for each missing one
     assert set(r["peers"]) | {k for k in r["notes"] if "not installed" in r["notes"][k]} == {"litdata", "mds"}
     assert {(x["peer"], x["epoch"]) for x in r["peer_rows"]} == {(p, e) for p in r["peers"] for e in (1, 2)}
@@ -311,6 +313,9 @@ def test_remote_without_the_peers(monkeypatch):
     r = _load("remote_speed").main(["--frames", "4", "--shard-size", "8", "--workers", "1", "--latency-ms", "0", "--rounds", "1"])
     assert r["peers"] == [] and r["peer_rows"] == [] and all("not installed" in r["notes"][p] for p in ("litdata", "mds"))
     assert {x["loader"] for x in r["runs"]} == {"local", "s3 plain", "s3 prefetch", "s3 cached"}
+    # CPU seconds: the worker's, reaped at each epoch's end, and this process's (moto and the proxy run here)
+    assert all(x["workers_cpu_s"] > 0 and x["main_cpu_s"] > 0 for x in r["runs"])
+    assert all(x["workers CPU/sample s3/local"] > 0 and isinstance(x["server cores"], float) for x in r["rows"])
 
 
 def test_top_ceiling_fits_each_input_and_refuses_bad_epochs(tmp_path, capsys):

@@ -27,10 +27,13 @@ out with a line saying so (``--peers ""`` leaves both out).
 
 Per loader and epoch: samples/s after the first batch, time to the first batch (from
 ``iter``; building the dataset is ``open_s``, and ``open_first_s`` adds it in epoch 1),
-requests and bytes per shard seen by the proxy, peak RSS of the workers. Every loader
+requests and bytes per shard seen by the proxy, peak RSS of the workers, and CPU seconds:
+the workers' (per sample) and this process's (where moto's and the proxy's threads run, so
+beyond the local loader's it is the emulated server's share of the same cores). Every loader
 runs ``--rounds`` times round-robin (a fresh cache each round); a ratio is of the best
 rates (or first batches) over the rounds, with each round's ratio beside it. Ratios:
-s3 / local, and ours (s3 cached) / each peer, per epoch; nothing here asserts a timing.
+s3 / local, and ours (s3 cached) / each peer, per epoch, with the workers' CPU per sample
+in the same pairs (medians of the rounds); nothing here asserts a timing.
 """
 
 from __future__ import annotations
@@ -38,8 +41,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import socket
+import statistics
 import sys
 import tempfile
 import threading
@@ -92,7 +97,19 @@ class PeakRSS:
         self._t.join()
 
 
+def _cpu_s(who: int) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+
+
 def epoch(loader) -> dict:
+    """One pass over ``loader``: rates, first batch, peak RSS and CPU seconds.
+
+    ``main_cpu_s`` is this process: the loop, and through the proxy also moto's and the
+    proxy's threads, which run here. ``workers_cpu_s`` is the DataLoader workers', counted
+    when they are reaped at the epoch's end (the loaders here keep no persistent workers).
+    """
+    main0, kids0 = _cpu_s(resource.RUSAGE_SELF), _cpu_s(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     t1, n, after = None, 0, 0
     with PeakRSS() as rss:
@@ -105,8 +122,11 @@ def epoch(loader) -> dict:
                 after += b
     t2 = time.perf_counter()
     rate = after / (t2 - t1) if after else n / (t2 - t0)
+    main_cpu, workers_cpu = _cpu_s(resource.RUSAGE_SELF) - main0, _cpu_s(resource.RUSAGE_CHILDREN) - kids0
     return {"samples": n, "samples_per_s": round(rate, 1), "first_batch_s": round(t1 - t0, 3),
-            "wall_s": round(t2 - t0, 2), "workers_peak_rss_mb": round(rss.peak, 1)}
+            "wall_s": round(t2 - t0, 2), "workers_peak_rss_mb": round(rss.peak, 1),
+            "main_cpu_s": round(main_cpu, 3), "workers_cpu_s": round(workers_cpu, 3),
+            "workers_cpu_ms_per_sample": round(1000 * workers_cpu / max(n, 1), 3)}
 
 
 def build(tmp: Path, frames: int, shard_size: int, workers: int) -> Path:
@@ -216,6 +236,19 @@ def _ratios(got: dict, rounds: int, num: str, den: str, e: int, key: str, higher
     return round(best, 2), [round(got[(num, e, i)][key] / got[(den, e, i)][key], 2) for i in range(rounds)]
 
 
+def _cpu_terms(at: dict, rounds: int, name: str, base: str, e: int) -> tuple[float, float]:
+    """Medians over the rounds: ``name``'s workers' CPU per sample / ``base``'s, and the cores
+    this process spent beyond ``base``'s during ``name``'s epoch (moto's and the proxy's
+    threads serving it; about 0 for two local loaders)."""
+    per, cores = [], []
+    for i in range(rounds):
+        r, b = at[(name, e, i)], at[(base, e, i)]
+        per.append(r["workers_cpu_ms_per_sample"] / max(b["workers_cpu_ms_per_sample"], 1e-9))
+        # the loop's own share is per sample, the same in both: what is left is the serving
+        cores.append((r["main_cpu_s"] - b["main_cpu_s"]) / max(r["wall_s"], 1e-9))
+    return round(statistics.median(per), 2), round(statistics.median(cores), 2)
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=120)
@@ -304,17 +337,21 @@ def main(argv=None) -> dict:
             for name in ("s3 plain", "s3 prefetch", "s3 cached"):
                 rate, rate_rounds = _ratios(at, rounds, name, "local", e, "samples_per_s", True)
                 first, first_rounds = _ratios(at, rounds, name, "local", e, "first_batch_s", False)
+                cpu, server = _cpu_terms(at, rounds, name, "local", e)
                 last = at[(name, e, rounds - 1)]
                 rows.append({"latency_ms": ms, "epoch": e, "loader": name, "s3/local samples/s": rate, "rounds": rate_rounds,
                              "first batch s3/local": first, "first_rounds": first_rounds,
+                             "workers CPU/sample s3/local": cpu, "server cores": server,
                              "requests/shard": last["requests_per_shard"], "bytes/listed": last["downloaded_per_listed"],
                              "workers RSS MB": last["workers_peak_rss_mb"]})
             for name in names:
                 rate, rate_rounds = _ratios(at, rounds, "s3 cached", name, e, "samples_per_s", True)
                 first, first_rounds = _ratios(at, rounds, "s3 cached", name, e, "first_batch_s", False)
                 built, built_rounds = _ratios(at, rounds, "s3 cached", name, e, "open_first_s", False)
+                cpu, _ = _cpu_terms(at, rounds, "s3 cached", name, e)
                 last = at[(name, e, rounds - 1)]
                 peer_rows.append({"latency_ms": ms, "epoch": e, "peer": name, "ours/peer samples/s": rate, "rounds": rate_rounds,
+                                  "workers CPU/sample ours/peer": cpu,
                                   "goal": f">= {PEER_GOAL}", "met": rate >= PEER_GOAL,
                                   "first batch ours/peer": first, "first_rounds": first_rounds,
                                   "first_goal": f"<= {FIRST_GOAL}", "first_met": first <= FIRST_GOAL,
@@ -328,7 +365,8 @@ def main(argv=None) -> dict:
     for line in notes.values():
         print(line)
     print_table(runs, ["latency_ms", "round", "loader", "epoch", "samples_per_s", "first_batch_s", "open_s", "open_first_s", "requests_per_shard",
-                       "downloaded_per_listed", "max_concurrency", "connections", "workers_peak_rss_mb"])
+                       "downloaded_per_listed", "max_concurrency", "connections", "workers_peak_rss_mb", "main_cpu_s", "workers_cpu_s",
+                       "workers_cpu_ms_per_sample"])
     print()
     print_table(rows, list(rows[0]))
     if peer_rows:

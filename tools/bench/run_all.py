@@ -119,10 +119,17 @@ def summarize(results: dict) -> list[dict]:
         rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"{r['loader']} / local samples/s, epoch {r['epoch']}",
                      "measured": r["s3/local samples/s"], "goal": ">= 0.97" if r["epoch"] == 2 else ">= 0.90",
                      "met": r["s3/local samples/s"] >= (0.97 if r["epoch"] == 2 else 0.90) if r["loader"] == "s3 cached" else ""})
+        if r["loader"] == "s3 cached":  # where the CPU goes: the workers' per sample, and the server's on the same cores
+            rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"workers' CPU per sample, s3 cached / local, epoch {r['epoch']}",
+                         "measured": r["workers CPU/sample s3/local"], "goal": "(info)", "met": ""})
+            rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"cores moto + proxy used, s3 cached, epoch {r['epoch']}",
+                         "measured": r["server cores"], "goal": "(info)", "met": ""})
     for r in results.get("remote", {}).get("peer_rows", []):
         where = f"remote {r['latency_ms']:g} ms"
         rows.append({"benchmark": where, "ratio_is": f"ours (s3 cached) / {r['peer']} samples/s, epoch {r['epoch']}",
                      "measured": r["ours/peer samples/s"], "goal": r["goal"], "met": r["met"], "per_round": spread(r["rounds"])})
+        rows.append({"benchmark": where, "ratio_is": f"workers' CPU per sample, ours (s3 cached) / {r['peer']}, epoch {r['epoch']}",
+                     "measured": r["workers CPU/sample ours/peer"], "goal": "(info)", "met": ""})
         rows.append({"benchmark": where, "ratio_is": f"first batch ours (s3 cached) / {r['peer']}, epoch {r['epoch']}",
                      "measured": r["first batch ours/peer"], "goal": r["first_goal"], "met": r["first_met"],
                      "per_round": spread(r["first_rounds"])})
