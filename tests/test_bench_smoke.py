@@ -164,6 +164,7 @@ def test_convert_scale_smoke(tmp_path):
 def test_train_cache_row(bench):
     t = bench[0]["results"]["train"]
     assert _positive(t["ratio"])
+    assert t["rows"][0]["cache_has_features"] is True  # BR-1's features cached: what the ratio is about
 
 
 def test_memory_rows(bench):

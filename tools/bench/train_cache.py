@@ -10,6 +10,11 @@ timed by the trainer's own per-epoch ``seconds`` in ``metrics.jsonl``:
   cache's commit file), then ``--cache-epochs`` epochs of the heads over the cache.
 
 Ratio = epoch time without / mean epoch time with the cache.
+
+Both pin ``br3_input="feat+enc"`` (the paper recipe's): BR-3 reads BR-1's features, so the
+cache holds them. Under the learn recipe's ``enc`` a stage 1 reads no crop at all (its cache
+holds the annotations only, BR-1 never runs), which would time an epoch of the heads over
+nothing against the streamed one.
 """
 
 from __future__ import annotations
@@ -51,18 +56,21 @@ def main(argv=None) -> dict:
                     progress=False)
 
         batch = min(BATCH, a.samples)  # the smoke run's few samples still make one batch
-        common = dict(stage=1, data=[url], backbone=a.backbone, batch_size=batch, workers=a.workers, augment=True, lr=1e-3)
+        common = dict(stage=1, data=[url], backbone=a.backbone, batch_size=batch, workers=a.workers, augment=True, lr=1e-3,
+                      br3_input="feat+enc")
         train(TrainConfig(out=str(tmp / "stream"), epochs=1, cache_features=False, **common))
         stream = epochs(tmp / "stream")
         steps, stream_epoch = stream[0]["epoch_steps"], stream[0]["seconds"]
         train(TrainConfig(out=str(tmp / "cache"), epochs=max(1, a.cache_epochs), cache_features=True, **common))
         cache_epoch = sum(r["seconds"] for r in epochs(tmp / "cache")) / max(1, a.cache_epochs)
-        build_s = json.loads((tmp / "cache" / "features" / "train.json").read_text())["seconds"]
+        marker = json.loads((tmp / "cache" / "features" / "train.json").read_text())
+        build_s, features = marker["seconds"], marker["fingerprint"]["features"]
 
     ratio = stream_epoch / cache_epoch
-    row = {"samples": a.samples, "backbone": a.backbone, "batch": batch, "workers": a.workers, "steps": steps,
+    row = {"samples": a.samples, "backbone": a.backbone, "br3_input": "feat+enc", "batch": batch, "workers": a.workers, "steps": steps,
            "epoch_stream_s": round(stream_epoch, 3), "epoch_cached_s": round(cache_epoch, 4),
-           "cache_build_s": round(build_s, 3), "ratio": round(ratio, 1), "goal": f">= {GOAL}", "met": ratio >= GOAL}
+           "cache_build_s": round(build_s, 3), "cache_has_features": features, "ratio": round(ratio, 1),
+           "goal": f">= {GOAL}", "met": ratio >= GOAL}
     print_table([row], list(row))
     result = {"benchmark": "train_cache", "source": "tools/bench/train_cache.py", "rows": [row], "ratio": row["ratio"]}
     if a.json:
