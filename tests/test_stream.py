@@ -1,6 +1,8 @@
 """The streaming reader: every sample once per epoch across ranks and workers, exact resume."""
 
+import gc
 import json
+import os
 
 import pytest
 import torch
@@ -174,8 +176,80 @@ def test_loader_is_a_dataloader(shards):
     assert [k for b in again for k in b] == first and len(again) == len(loader)
     with pytest.raises(ValueError, match="shuffle= does not apply to a stream"):
         ds.loader(batch_size=4, shuffle=True)
-    with pytest.raises(ValueError, match="persistent_workers=True does not apply to a stream"):
-        ds.loader(batch_size=4, num_workers=1, persistent_workers=True)
+    with pytest.raises(ValueError, match="persistent_workers option needs num_workers > 0"):  # torch's own check
+        ds.loader(batch_size=4, num_workers=0, persistent_workers=True)
+
+
+def _keys_pids(items):
+    return [(x["key"], os.getpid()) for x in items]  # runs in the worker
+
+
+def test_persistent_workers_keep_their_processes_and_follow_the_epochs(shards):
+    def make():
+        return open_dataset(shards, shuffle=True, seed=3, buffer_size=5, transform=keep)
+
+    plain = make().loader(batch_size=8, num_workers=2, collate_fn=_keys_collate)
+    expected = [[k for b in plain for k in b] for _ in range(3)]
+    ds = make()
+    loader = ds.loader(batch_size=8, num_workers=2, collate_fn=_keys_pids, persistent_workers=True)
+    got, pids = [], set()
+    for _ in range(3):
+        pairs = [p for b in loader for p in b]
+        got.append([k for k, _ in pairs])
+        pids |= {pid for _, pid in pairs}
+    assert got == expected and len({tuple(e) for e in got}) == 3 and ds.epoch == 3
+    assert len(pids) == 2  # the same two processes served all three epochs
+    loader.set_epoch(1)  # and a chosen epoch reaches them
+    assert [k for b in loader for k, _ in b] == expected[1]
+    folder = os.path.dirname(loader._state_file)
+    assert os.listdir(folder) == ["state.json"]
+    del loader
+    gc.collect()
+    assert not os.path.exists(folder)  # the loader's temporary folder goes with it
+
+
+@pytest.mark.parametrize("workers, persistent", [(0, False), (2, False), (2, True)])
+def test_a_pass_that_stops_early_continues_where_the_consumer_stopped(shards, workers, persistent):
+    def make():
+        return open_dataset(shards, shuffle=True, seed=8, buffer_size=6, transform=keep)
+
+    def take(loader, n):
+        out = []
+        for i, b in enumerate(loader):
+            out += b
+            if i == n - 1:
+                break
+        return out
+
+    full = [k for b in make().loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate) for k in b]
+    ds = make()
+    loader = ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate, persistent_workers=persistent)
+    head = take(loader, 5)
+    mid = take(loader, 3)  # iterating again continues: no sample twice
+    assert len(head) == 20 and len(mid) == 12 and not set(head) & set(mid)
+    resumed = make()
+    resumed.load_state_dict(json.loads(json.dumps(loader.state_dict())))  # the state counts both passes, exactly
+    rest_fresh = [k for b in resumed.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate) for k in b]
+    rest = [k for b in loader for k in b]
+    assert rest == rest_fresh and sorted(head + mid + rest) == sorted(full) and ds.epoch == 1
+    # a state loaded into the same loader between passes is where its next pass starts
+    ds.load_state_dict(_state_after(make, workers, 7))
+    assert [k for b in loader for k in b] == _rest_after(make, workers, 7)
+
+
+def _state_after(make, workers, n):
+    ds = make()
+    loader = ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate)
+    for i, _ in enumerate(loader):
+        if i == n - 1:
+            break
+    return loader.state_dict()
+
+
+def _rest_after(make, workers, n):
+    ds = make()
+    ds.load_state_dict(_state_after(make, workers, n))
+    return [k for b in ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate) for k in b]
 
 
 def test_loader_state_is_exact_with_any_collate(shards):

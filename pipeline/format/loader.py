@@ -5,11 +5,22 @@ imports this module."""
 
 from __future__ import annotations
 
+import json
+import os
+import shutil
+import tempfile
+import weakref
 from collections.abc import Callable
 
 from torch.utils.data import DataLoader
 
+from ..storage.files import atomic_write
 from .tensors import collate
+
+
+def _remove(folder: str, pid: int) -> None:
+    if os.getpid() == pid:  # a forked worker holds a copy of the loader: the folder is its parent's
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 class _TaggedCollate:
@@ -35,6 +46,12 @@ class StreamLoader(DataLoader):
     ``.collate_fn`` wraps it (it also returns the batch's stream and count); a StreamLoader
     built again from its attributes, as some libraries do, unwraps it. Every batch comes
     from one worker's stream, as with any IterableDataset DataLoader.
+
+    A pass that stops early (``break``) leaves the stream where the consumer stopped:
+    iterating again continues the epoch, as a resume from ``state_dict()`` would.
+    ``persistent_workers=True`` keeps the workers from one pass to the next (no new
+    processes, S3 clients and page copies each epoch): each pass's state (epoch, positions)
+    reaches them through a small JSON file in a temporary folder of this loader's.
     """
 
     def __init__(self, dataset, batch_size: int = 1, num_workers: int = 0, collate_fn: Callable | None = None,
@@ -47,9 +64,12 @@ class StreamLoader(DataLoader):
             if kwargs.get(k) not in (None, False):
                 raise ValueError(f"{k}= does not apply to a stream: open_dataset(..., shuffle=True, seed=...) orders it")
             kwargs.pop(k, None)
-        if kwargs.get("persistent_workers"):  # its workers would keep the first epoch's copy of the stream
-            raise ValueError("persistent_workers=True does not apply to a stream: each epoch's workers must start "
-                             "from the stream's epoch and positions (set_epoch, load_state_dict)")
+        # persistent workers keep their copy of the stream: each pass tells them its state
+        self._state_file = None
+        if kwargs.get("persistent_workers") and num_workers > 0:
+            folder = tempfile.mkdtemp(prefix="monobev-stream-")
+            weakref.finalize(self, _remove, folder, os.getpid())
+            self._state_file = os.path.join(folder, "state.json")
         user = collate_fn.collate_fn if isinstance(collate_fn, _TaggedCollate) else collate_fn or collate
         dataset.num_workers = num_workers
         dataset._tagged = True
@@ -68,6 +88,10 @@ class StreamLoader(DataLoader):
         ds = self.dataset
         rank, world = self.dataset.rank_world()
         ds.cursor.adopt((world, max(1, self.num_workers)))
+        ds.cursor.rebase()
+        if self._state_file:  # written before the workers hear of the pass (super().__iter__ tells them)
+            atomic_write(self._state_file, json.dumps(ds.state_dict()).encode())
+        ds._state_file = self._state_file  # what workers started now copy
         for (stream, n_streams, workers), count, batch in super().__iter__():
             ds.cursor.record(stream, count, n_streams, workers)
             yield batch

@@ -175,6 +175,13 @@ class Cursor:
         self.epoch, self.start, self.consumed = epoch, {}, {}
         self.rotation, self.next, self.excluded = {}, {}, {}
 
+    def rebase(self) -> None:
+        """Begin a pass where the consumer is: what it consumed becomes the start, as a
+        resume from :meth:`encode` would have it, so iterating again after a pass that
+        stopped early continues the epoch (and ``encode`` stays exact)."""
+        self.start, self.consumed = self.positions(), {}
+        self.rotation, self.next = {**self.rotation, **self.next}, {}
+
     def positions(self) -> dict[int, int]:
         """stream -> its position (samples delivered in the epoch), for the streams known here."""
         pos = {**self.start}

@@ -27,8 +27,10 @@ module is the shell that finds its stream and reads and decodes what the order n
 Consuming. ``ds.loader(batch_size, num_workers, collate_fn)`` is a
 ``torch.utils.data.DataLoader`` subclass (:class:`StreamLoader`: ``.dataset``,
 ``.num_workers``, ``set_epoch``, ``state_dict``) that counts what it delivers (any
-collate), knows its exact length and moves to the next epoch after a full pass; the trainer,
-the feature cache and ``predict`` consume the stream this way. With a plain DataLoader,
+collate), knows its exact length and moves to the next epoch after a full pass; a pass that
+stops early leaves the stream where the consumer stopped, and ``persistent_workers=True``
+keeps the workers across passes. The trainer, the feature cache and ``predict`` consume the
+stream this way. With a plain DataLoader,
 call ``ds.advance(batch)`` per batch (the collate
 must keep the ``__`` fields, as :func:`.tensors.collate` does) and ``ds.set_epoch(e)``.
 """
@@ -121,6 +123,7 @@ class ShardStream(IterableDataset):
         self.images = None if images is None else tuple(images)
         self.num_workers = 0  # of the DataLoader this feeds (loader() sets it): for len()
         self._tagged = False  # set by loader(): items travel as (position, item) pairs
+        self._state_file = None  # a persistent-workers loader's: the state each pass starts from
         self._starts = np.cumsum([0] + [s.samples for s in self.shards]).tolist()  # for ds[i]
         self._layouts: OrderedDict[int, Layout] = OrderedDict()  # of the shards ds[i] read last
 
@@ -236,7 +239,11 @@ class ShardStream(IterableDataset):
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         if info is not None:  # a process that only loads. Not cv2.setNumThreads: a forked child may hang in it
             keep_freed_memory()
+            if self._state_file:  # a persistent worker: its copy is of an earlier pass
+                with open(self._state_file, "rb") as f:
+                    self.load_state_dict(json.loads(f.read()))
         self.cursor.adopt((world, nw))
+        self.cursor.rebase()
         stream, n_streams = self.cursor.stream_of(rank, wid, nw), world * nw
         for pos, key, members in self._stream(stream, n_streams, self.cursor.start.get(stream, 0)):
             item = decode_sample(members) if self.decode else dict(members)
