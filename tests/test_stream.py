@@ -201,6 +201,7 @@ def test_persistent_workers_keep_their_processes_and_follow_the_epochs(shards):
     assert len(pids) == 2  # the same two processes served all three epochs
     loader.set_epoch(1)  # and a chosen epoch reaches them
     assert [k for b in loader for k, _ in b] == expected[1]
+    assert ds._state_file is None  # between passes: not for a plain DataLoader's workers of the same stream
     folder = os.path.dirname(loader._state_file)
     assert os.listdir(folder) == ["state.json"]
     del loader

@@ -91,10 +91,13 @@ class StreamLoader(DataLoader):
         ds.cursor.rebase()
         if self._state_file:  # written before the workers hear of the pass (super().__iter__ tells them)
             atomic_write(self._state_file, json.dumps(ds.state_dict()).encode())
-        ds._state_file = self._state_file  # what workers started now copy
-        for (stream, n_streams, workers), count, batch in super().__iter__():
-            ds.cursor.record(stream, count, n_streams, workers)
-            yield batch
+        ds._state_file = self._state_file  # what workers started in this pass copy
+        try:
+            for (stream, n_streams, workers), count, batch in super().__iter__():
+                ds.cursor.record(stream, count, n_streams, workers)
+                yield batch
+        finally:  # not for another loader's (or a plain DataLoader's) workers of the same stream
+            ds._state_file = None
         ds.set_epoch(ds.epoch + 1)
 
     def set_epoch(self, epoch: int) -> None:
