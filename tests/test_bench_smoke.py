@@ -319,6 +319,19 @@ def test_remote_without_the_peers(monkeypatch):
     assert all(x["workers CPU/sample s3/local"] > 0 and isinstance(x["server cores"], float) for x in r["rows"])
 
 
+def test_remote_cpu_terms():
+    """The CPU ratios: medians over rounds; None where a loader ran without workers."""
+    terms = _load("remote_speed")._cpu_terms
+
+    def run(workers_cpu, main_cpu, wall=1.0, samples=100):
+        return {"workers_cpu_s": workers_cpu, "main_cpu_s": main_cpu, "wall_s": wall, "samples": samples}
+
+    at = {("s3", 1, 0): run(2.0, 0.5), ("local", 1, 0): run(1.0, 0.1), ("s3", 1, 1): run(3.0, 0.3), ("local", 1, 1): run(1.0, 0.1)}
+    assert terms(at, 2, "s3", "local", 1) == (2.5, 0.3)
+    at[("local", 1, 1)] = run(0.0, 1.1)  # --workers 0: the loading ran in the bench process
+    assert terms(at, 2, "s3", "local", 1) == (None, None)
+
+
 def test_top_ceiling_fits_each_input_and_refuses_bad_epochs(tmp_path, capsys):
     """tools/bench/top_ceiling.py: one row per input, hit rates that are fractions; --epochs 0 refused."""
     from builders import synth_shards

@@ -236,16 +236,19 @@ def _ratios(got: dict, rounds: int, num: str, den: str, e: int, key: str, higher
     return round(best, 2), [round(got[(num, e, i)][key] / got[(den, e, i)][key], 2) for i in range(rounds)]
 
 
-def _cpu_terms(at: dict, rounds: int, name: str, base: str, e: int) -> tuple[float, float]:
+def _cpu_terms(at: dict, rounds: int, name: str, base: str, e: int) -> tuple[float | None, float | None]:
     """Medians over the rounds: ``name``'s workers' CPU per sample / ``base``'s, and the cores
     this process spent beyond ``base``'s during ``name``'s epoch (moto's and the proxy's
-    threads serving it; about 0 for two local loaders)."""
+    threads serving it; about 0 for two local loaders). None without workers (``--workers
+    0``: the loading runs in this process, beside the server)."""
+    if any(at[(n, e, i)]["workers_cpu_s"] <= 0 for n in (name, base) for i in range(rounds)):
+        return None, None
     per, cores = [], []
     for i in range(rounds):
         r, b = at[(name, e, i)], at[(base, e, i)]
-        per.append(r["workers_cpu_ms_per_sample"] / max(b["workers_cpu_ms_per_sample"], 1e-9))
+        per.append((r["workers_cpu_s"] / r["samples"]) / (b["workers_cpu_s"] / b["samples"]))
         # the loop's own share is per sample, the same in both: what is left is the serving
-        cores.append((r["main_cpu_s"] - b["main_cpu_s"]) / max(r["wall_s"], 1e-9))
+        cores.append((r["main_cpu_s"] - b["main_cpu_s"]) / max(r["wall_s"], 0.01))
     return round(statistics.median(per), 2), round(statistics.median(cores), 2)
 
 
