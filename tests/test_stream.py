@@ -214,19 +214,11 @@ def test_a_pass_that_stops_early_continues_where_the_consumer_stopped(shards, wo
     def make():
         return open_dataset(shards, shuffle=True, seed=8, buffer_size=6, transform=keep)
 
-    def take(loader, n):
-        out = []
-        for i, b in enumerate(loader):
-            out += b
-            if i == n - 1:
-                break
-        return out
-
     full = [k for b in make().loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate) for k in b]
     ds = make()
     loader = ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate, persistent_workers=persistent)
-    head = take(loader, 5)
-    mid = take(loader, 3)  # iterating again continues: no sample twice
+    head = _take(loader, 5)
+    mid = _take(loader, 3)  # iterating again continues: no sample twice
     assert len(head) == 20 and len(mid) == 12 and not set(head) & set(mid)
     resumed = make()
     resumed.load_state_dict(json.loads(json.dumps(loader.state_dict())))  # the state counts both passes, exactly
@@ -238,12 +230,19 @@ def test_a_pass_that_stops_early_continues_where_the_consumer_stopped(shards, wo
     assert [k for b in loader for k in b] == _rest_after(make, workers, 7)
 
 
-def _state_after(make, workers, n):
-    ds = make()
-    loader = ds.loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate)
-    for i, _ in enumerate(loader):
+def _take(loader, n):
+    """The keys of ``loader``'s next ``n`` batches (a pass that stops early)."""
+    out = []
+    for i, b in enumerate(loader):
+        out += b
         if i == n - 1:
             break
+    return out
+
+
+def _state_after(make, workers, n):
+    loader = make().loader(batch_size=4, num_workers=workers, collate_fn=_keys_collate)
+    _take(loader, n)
     return loader.state_dict()
 
 
