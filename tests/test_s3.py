@@ -145,11 +145,12 @@ def test_forked_workers_leave_the_parents_kept_alive_connection_working(kitti_sr
     its request and waited a whole read timeout before a new connection: 10 s an open."""
     remote = f"{s3_bucket}/kitti-fork"
     assert run("convert", "kitti", kitti_src, remote, "--shard-size", 5, "--workers", 1).exit_code == 0
-    # the workers' reads get a wide budget: one of five full CI runs saw a worker's first read
-    # make no progress for 3 s (not reproduced since); what this test checks is the parent's open below
+    # a wide budget: one of five full CI runs saw a worker's first read make no progress for
+    # 3 s (not reproduced since). Both opens need the same one (it is part of the S3 client's
+    # options: another would be another client, on a new connection)
     ds = open_dataset(remote, io_timeout=10)
     assert sum(ds.loader(batch_size=4, num_workers=2, collate_fn=len)) == 12  # two forked workers read it all
     proxy.reset()
-    again = open_dataset(remote, io_timeout=3)
+    again = open_dataset(remote, io_timeout=10)
     assert len(again) == 12
     assert proxy.stats()["connections"] == 0  # the open reused the parent's connection: it still works
