@@ -106,12 +106,14 @@ class MonoBEVNet(nn.Module):
         """Give exactly one of ``images`` (B,3,H,W) or cached ``features`` (B,D), and
         ``front_box`` (B,4) in [-1, 1]. Returns ``top`` (B,4) and ``target`` (B,8).
 
-        Where BR-3 does not read BR-1 (``br3_input`` ``enc``), ``front_box`` alone gives ``top``
-        only: stage 1's loss, without a BR-1 forward.
+        Where BR-3 does not read BR-1 (``br3_input`` ``enc``), ``front_box`` alone (or with
+        features of width 0, a cache that holds none) gives ``top`` only: stage 1's loss,
+        without a BR-1 forward.
         """
         if front_box is None:
             raise ValueError("front_box (B,4) is required")
-        if images is None and features is None and "feat" not in self.br3_parts:
+        no_features = features is None or features.shape[-1] == 0
+        if images is None and no_features and "feat" not in self.br3_parts:
             front_box = front_box.to(next(self.box_encoder.parameters()).dtype)
             return {"top": self.top_head(self.box_encoder(front_box))}
         if (images is None) == (features is None):

@@ -313,8 +313,6 @@ def forward(run: Run, module: torch.nn.Module, batch: dict) -> tuple[dict, dict]
         return module(batch["image"].to(run.device)), b
     feat = batch.get("features")
     b = {k: v.to(run.device) for k, v in batch.items() if isinstance(v, torch.Tensor) and k not in ("image", "features")}
-    if feat is not None and feat.shape[-1] == 0:  # a cache without features: BR-3 reads the front box alone
-        return module(front_box=b["front_box"]), b
     feat = model_features(run.model, batch["image"].to(run.device)) if feat is None else feat.to(run.device)
     return module(front_box=b["front_box"], features=normalize_features(feat, run.feature_norm)), b
 

@@ -88,7 +88,6 @@ class StreamLoader(DataLoader):
         ds = self.dataset
         rank, world = self.dataset.rank_world()
         ds.cursor.adopt((world, max(1, self.num_workers)))
-        ds.cursor.rebase()
         if self._state_file:  # written before the workers hear of the pass (super().__iter__ tells them)
             atomic_write(self._state_file, json.dumps(ds.state_dict()).encode())
         ds._state_file = self._state_file  # what workers started in this pass copy

@@ -116,13 +116,14 @@ def summarize(results: dict) -> list[dict]:
         rows.append({"benchmark": "versions", "ratio_is": r["what"], "measured": r["ratio"], "goal": r["goal"],
                      "met": r["met"], "per_round": spread(r.get("rounds", []))})
     for r in results.get("remote", {}).get("rows", []):
-        rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"{r['loader']} / local samples/s, epoch {r['epoch']}",
+        where = f"remote {r['latency_ms']:g} ms"
+        rows.append({"benchmark": where, "ratio_is": f"{r['loader']} / local samples/s, epoch {r['epoch']}",
                      "measured": r["s3/local samples/s"], "goal": ">= 0.97" if r["epoch"] == 2 else ">= 0.90",
                      "met": r["s3/local samples/s"] >= (0.97 if r["epoch"] == 2 else 0.90) if r["loader"] == "s3 cached" else ""})
         if r["loader"] == "s3 cached":  # where the CPU goes: the workers' per sample, and the server's on the same cores
-            rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"workers' CPU per sample, s3 cached / local, epoch {r['epoch']}",
+            rows.append({"benchmark": where, "ratio_is": f"workers' CPU per sample, s3 cached / local, epoch {r['epoch']}",
                          "measured": r["workers CPU/sample s3/local"], "goal": "(info)", "met": ""})
-            rows.append({"benchmark": f"remote {r['latency_ms']:g} ms", "ratio_is": f"cores moto + proxy used, s3 cached, epoch {r['epoch']}",
+            rows.append({"benchmark": where, "ratio_is": f"cores moto + proxy used, s3 cached, epoch {r['epoch']}",
                          "measured": r["server cores"], "goal": "(info)", "met": ""})
     for r in results.get("remote", {}).get("peer_rows", []):
         where = f"remote {r['latency_ms']:g} ms"

@@ -31,6 +31,7 @@ from common import print_table, write_sav_lines  # noqa: E402
 
 BATCH = 64
 GOAL = 20.0
+BR3_INPUT = "feat+enc"  # BR-3 reads BR-1's features: the cache holds them (see above)
 
 
 def main(argv=None) -> dict:
@@ -57,7 +58,7 @@ def main(argv=None) -> dict:
 
         batch = min(BATCH, a.samples)  # the smoke run's few samples still make one batch
         common = dict(stage=1, data=[url], backbone=a.backbone, batch_size=batch, workers=a.workers, augment=True, lr=1e-3,
-                      br3_input="feat+enc")
+                      br3_input=BR3_INPUT)
         train(TrainConfig(out=str(tmp / "stream"), epochs=1, cache_features=False, **common))
         stream = epochs(tmp / "stream")
         steps, stream_epoch = stream[0]["epoch_steps"], stream[0]["seconds"]
@@ -67,7 +68,7 @@ def main(argv=None) -> dict:
         build_s, features = marker["seconds"], marker["fingerprint"]["features"]
 
     ratio = stream_epoch / cache_epoch
-    row = {"samples": a.samples, "backbone": a.backbone, "br3_input": "feat+enc", "batch": batch, "workers": a.workers, "steps": steps,
+    row = {"samples": a.samples, "backbone": a.backbone, "br3_input": BR3_INPUT, "batch": batch, "workers": a.workers, "steps": steps,
            "epoch_stream_s": round(stream_epoch, 3), "epoch_cached_s": round(cache_epoch, 4),
            "cache_build_s": round(build_s, 3), "cache_has_features": features, "ratio": round(ratio, 1),
            "goal": f">= {GOAL}", "met": ratio >= GOAL}
